@@ -105,6 +105,11 @@ def antialias(
         pb_list.append(b)
         horiz_list.append(torch.full_like(a, int(horizontal), dtype=torch.bool))
     pa, pb, horiz = torch.cat(pa_list), torch.cat(pb_list), torch.cat(horiz_list)
+    # where both colours are equal, blending changes nothing and has no gradient (e.g. a
+    # coverage mask between two faces): skip those pairs
+    flat_d = color.detach().reshape(-1, C)
+    differs = (flat_d.index_select(0, pa) != flat_d.index_select(0, pb)).any(-1)
+    pa, pb, horiz = pa[differs], pb[differs], horiz[differs]
     if len(pa) == 0:
         return color
 
@@ -144,14 +149,16 @@ def antialias(
     with torch.no_grad():
         # Walk from the front face along p -> q through faces of the same orientation until a
         # silhouette edge (boundary, or the neighbour faces the other way) is crossed.
-        face = fp.clone()
         s0 = _screen(corners(fp), H, W)
         ref_sign = torch.sign(_cross(s0[:, 1] - s0[:, 0], s0[:, 2] - s0[:, 0]))
-        active = torch.ones_like(fp, dtype=torch.bool)
         fin_face, fin_k, fin_t = fp.clone(), torch.zeros_like(fp), torch.full_like(pcol, float("inf"))
         ev_fin = torch.zeros(len(fp), 2, dtype=pos.dtype, device=pos.device)
         steps = _MAX_WALK if neighbors is not None else 1
+        act = torch.arange(len(fp), device=fp.device)  # pairs still walking
+        face = fp
+        all_view, all_pxy, all_dvec = view, pxy, dvec
         for step in range(steps):
+            view, pxy, dvec = all_view[act], all_pxy[act], all_dvec[act]
             v = corners(face)
             e, de, area, ev = exit_edge(face, v)
             leaving = (de / area[:, None]) < 0
@@ -159,22 +166,24 @@ def antialias(
             t_min, k = t_edge.min(-1)
             good = (v[..., 3] > 0).all(-1) & (area.abs() > 1e-12)
             if neighbors is None or step == steps - 1:
-                stop = active.clone()
+                stop = torch.ones_like(good)
             else:
                 nb = neighbors[face, k]
                 vn = corners(nb.clamp(min=0))
                 sn = _screen(vn, H, W)
                 an = _cross(sn[:, 1] - sn[:, 0], sn[:, 2] - sn[:, 0])
-                stop = active & ((nb < 0) | (torch.sign(an) != ref_sign) | (vn[..., 3] <= 0).any(-1) | (t_min > 1) | ~good)
-            rec = stop
-            fin_face = torch.where(rec, face, fin_face)
-            fin_k = torch.where(rec, k, fin_k)
-            fin_t = torch.where(rec & good, t_min, fin_t)
-            ev_fin = torch.where(rec[:, None], ev.gather(1, k[:, None, None].expand(-1, 1, 2))[:, 0], ev_fin)
-            active &= ~stop
-            if not active.any():
+                stop = (nb < 0) | (torch.sign(an) != ref_sign[act]) | (vn[..., 3] <= 0).any(-1) | (t_min > 1) | ~good
+            done = act[stop]
+            fin_face[done] = face[stop]
+            fin_k[done] = k[stop]
+            fin_t[done] = torch.where(good[stop], t_min[stop], torch.full_like(t_min[stop], float("inf")))
+            ev_fin[done] = ev.gather(1, k[:, None, None].expand(-1, 1, 2))[:, 0][stop]
+            go = ~stop
+            if not go.any():
                 break
-            face = torch.where(active, neighbors[face, k], face)
+            face = neighbors[face[go], k[go]]
+            act = act[go]
+        view, pxy, dvec = all_view, all_pxy, all_dvec
         ok = torch.isfinite(fin_t) & (fin_t >= 0) & (fin_t <= 1)
         steep = ev_fin[:, 1].abs() >= ev_fin[:, 0].abs()
         ok &= torch.where(horiz, steep, ~steep)

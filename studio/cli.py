@@ -1,0 +1,269 @@
+"""``python -m studio <subcommand>``: info, synth, reconstruct, evaluate, render.
+
+Every subcommand exits 0 on success and 2 with a one-line ``error: ...`` on bad input
+(a malformed dataset, run folder or mesh), never with a traceback.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Literal, Union
+
+import numpy as np
+import torch
+import tyro
+
+from studio.cameras import Cameras
+
+
+# --------------------------------------------------------------------------------- commands
+@dataclass
+class Info:
+    """Print what a dataset folder holds: format, views, resolution, bounding box, what is missing."""
+
+    data: tyro.conf.Positional[Path]
+    """Dataset folder (NDS, IDR/NeuS, NeRF-synthetic/Blender or COLMAP layout)."""
+
+    def run(self) -> int:
+        from studio.data.info import run_info
+
+        return run_info(self.data)
+
+
+@dataclass
+class Reconstruct:
+    """Fit a mesh and a neural shader to a dataset (Neural Deferred Shading)."""
+
+    data: tyro.conf.Positional[Path]
+    """Dataset folder."""
+    out: Path = Path("runs/latest")
+    """Run folder to write (mesh.ply, shader.pt, config.json, losses.csv, snapshots/)."""
+    preset: Literal["default", "fast", "silhouette-only"] = "default"
+    """Hyperparameter preset: the published NDS defaults, a 3x faster schedule, or LEO's baseline."""
+    iterations: int | None = None
+    """Override the preset's iteration count (the remesh schedule scales with it)."""
+    holdout: int = 0
+    """Leave every k-th view out of training for evaluation (0: train on all)."""
+    downscale: float = 1.0
+    """Divide the image resolution by this factor."""
+    device: str = "cpu"
+    """Torch device: cpu or cuda."""
+    init: Literal["hull", "sphere", "mesh"] | None = None
+    """Initial mesh (default from the preset: the visual hull)."""
+    init_mesh: Path | None = None
+    """Mesh file for --init mesh (world units)."""
+    hull_resolution: int | None = None
+    """Visual hull grid resolution (16, 32, 64)."""
+    precision: Literal["bf16", "fp32"] | None = None
+    """Shader arithmetic (default bf16 where supported)."""
+    seed: int = 0
+    """Random seed."""
+    snapshot_every: int = 500
+    """Write snapshots/mesh_NNNNN.ply and session.pt every N iterations (0: never)."""
+    resume: bool = False
+    """Continue from OUT/session.pt."""
+    profile: bool = False
+    """Write profile.json and print the hierarchical timing table at the end."""
+
+    def config(self):
+        from studio.reconstruct import preset
+
+        cfg = preset(self.preset)
+        if self.iterations is not None:
+            scale = self.iterations / cfg.optim.iterations
+            cfg.remesh.iterations = tuple(int(round(i * scale)) for i in cfg.remesh.iterations)
+            cfg.optim.iterations = self.iterations
+        if self.init is not None:
+            cfg.init.kind = self.init
+        if self.init_mesh is not None:
+            cfg.init.mesh = self.init_mesh
+            cfg.init.kind = "mesh" if self.init is None else cfg.init.kind
+        if self.hull_resolution is not None:
+            cfg.init.hull_resolution = self.hull_resolution
+        if self.precision is not None:
+            cfg.optim.precision = self.precision
+        cfg.seed = self.seed
+        return cfg
+
+    def run(self) -> int:
+        from tqdm import tqdm
+
+        from studio.data import load_dataset
+        from studio.reconstruct import ReconstructionSession
+        from studio.runio import save_mesh, save_run
+
+        if self.device.startswith("cuda") and not torch.cuda.is_available():
+            raise ValueError("--device cuda: no CUDA device is available")
+        cfg = self.config()
+        t0 = time.perf_counter()
+        ds = load_dataset(self.data, downscale=self.downscale, holdout=self.holdout)
+        t_read = time.perf_counter() - t0
+        logs: list[str] = []
+        bar = None
+
+        def log(msg: str) -> None:
+            logs.append(msg)
+            (bar.write if bar is not None else print)(msg)
+
+        session = ReconstructionSession(ds.images, ds.masks, ds.cameras, ds.bbox, cfg, device=self.device, log=log)
+        session.profiler.totals["reading data"] = t_read
+        session.profiler.counts["reading data"] = 1
+        out = Path(self.out)
+        run_info = {
+            "data": str(Path(self.data).resolve()),
+            "holdout": self.holdout,
+            "downscale": self.downscale,
+            "device": self.device,
+            "command": " ".join(sys.argv),
+        }
+        if self.resume:
+            sp = out / "session.pt"
+            if not sp.exists():
+                raise ValueError(f"{sp}: nothing to resume from")
+            session.load_state_dict(torch.load(sp, map_location=self.device, weights_only=False))
+            log(f"resumed from {sp} at iteration {session.iteration}")
+        out.mkdir(parents=True, exist_ok=True)
+        print(
+            f"{ds.format} dataset {self.data}: {len(ds)} training views"
+            + (f", {len(ds.heldout)} held out" if ds.heldout is not None else "")
+            + f", {ds.width}x{ds.height}; initial mesh {session.faces.shape[0]} faces"
+        )
+        n = cfg.optim.iterations
+        bar = tqdm(total=n, initial=session.iteration, unit="it", dynamic_ncols=True, file=sys.stdout)
+        try:
+            while session.iteration < n:
+                r = session.step()
+                bar.update(1)
+                bar.set_postfix_str(
+                    f"loss {r.losses['total']:.4f} mask {r.losses['mask']:.4f} shade {r.losses['shading']:.4f} "
+                    f"faces {session.faces.shape[0]}",
+                    refresh=False,
+                )
+                if self.snapshot_every and session.iteration % self.snapshot_every == 0 and session.iteration < n:
+                    V, F = session.mesh_world()
+                    save_mesh(out / "snapshots" / f"mesh_{session.iteration:05d}.ply", V, F)
+                    save_run(session, out, run_info)
+        except KeyboardInterrupt:
+            bar.close()
+            save_run(session, out, run_info)
+            print(f"interrupted at iteration {session.iteration}; saved to {out} (resume with --resume)")
+            return 130
+        bar.close()
+        save_run(session, out, run_info)
+        (out / "log.txt").write_text("\n".join(logs) + "\n")
+        elapsed = time.perf_counter() - t0
+        print(f"done: {session.iteration} iterations in {elapsed:.1f} s; mesh {session.faces.shape[0]} faces -> {out}/mesh.ply")
+        if self.profile:
+            session.profiler.save(out / "profile.json")
+            print(session.profiler.table())
+        return 0
+
+
+@dataclass
+class Evaluate:
+    """Score a run: held-out mask IoU, PSNR and SSIM; surface distances with a ground-truth mesh."""
+
+    run_dir: tyro.conf.Positional[Path]
+    """Run folder written by `reconstruct`."""
+    data: Path | None = None
+    """Dataset (default: the one the run was trained on)."""
+    gt_mesh: Path | None = None
+    """Ground-truth mesh (default: the dataset's gt_mesh.ply when present)."""
+    samples: int = 100_000
+    """Surface samples per mesh for the distances."""
+    device: str = "cpu"
+
+    def run(self) -> int:
+        from studio.evaluation import evaluate_run
+
+        metrics = evaluate_run(self.run_dir, self.data, self.gt_mesh, self.samples, self.device)
+        print(format_metrics(metrics))
+        return 0
+
+
+@dataclass
+class Render:
+    """Render a mesh or a finished run from every camera of a dataset, or an orbit video."""
+
+    source: tyro.conf.Positional[Path]
+    """A mesh file (any trimesh-readable format) or a run folder (for --mode shaded)."""
+    data: Path | None = None
+    """Dataset whose cameras to render (default for a run: its training data)."""
+    out: Path = Path("renders")
+    """Output folder."""
+    mode: Literal["mask", "normals", "depth", "shaded"] = "mask"
+    """mask: 0/255 grayscale; normals; depth; shaded: the run's neural shader."""
+    orbit: int = 0
+    """Render N views on a circle around the object and write orbit.mp4 instead."""
+    downscale: float = 1.0
+    """Divide the dataset's resolution by this factor."""
+    device: str = "cpu"
+
+    def run(self) -> int:
+        from studio.evaluation import render_command
+
+        return render_command(self)
+
+
+def _synth_type():
+    try:
+        from studio.data.synth import SynthConfig, run_synth  # noqa: F401
+
+        return SynthConfig
+    except ImportError:
+        return None
+
+
+def format_metrics(m: dict) -> str:
+    lines = [f"{'metric':<22} {'value':>12}"]
+    for k, v in m.items():
+        if isinstance(v, (int, float)):
+            lines.append(f"{k:<22} {v:>12.4f}")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------- main
+def main(argv: list[str] | None = None) -> None:
+    commands: dict = {"info": Info, "reconstruct": Reconstruct, "evaluate": Evaluate, "render": Render}
+    synth_cfg = _synth_type()
+    if synth_cfg is not None:
+        commands["synth"] = synth_cfg
+    try:
+        from studio.poses import PosesConfig  # issue 6
+
+        commands["poses"] = PosesConfig
+    except ImportError:
+        pass
+    union = Union[tuple(Annotated[c, tyro.conf.subcommand(name)] for name, c in commands.items())]  # type: ignore
+    args = tyro.cli(union, args=argv, description="Neural Deferred Shading studio: multi-view mesh reconstruction.")
+    sys.exit(run_command(args))
+
+
+def run_command(args) -> int:
+    from studio.data import DatasetError
+    from studio.geometry import VisualHullError
+    from studio.reconstruct import ReconstructionError
+    from studio.runio import RunError
+
+    try:
+        if synth_cfg_is(args):
+            from studio.data.synth import run_synth
+
+            return run_synth(args)
+        if hasattr(args, "run") and callable(args.run):
+            return int(args.run() or 0)
+        return args.main()
+    except (DatasetError, RunError, VisualHullError, ReconstructionError, FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+def synth_cfg_is(args) -> bool:
+    t = _synth_type()
+    return t is not None and isinstance(args, t)

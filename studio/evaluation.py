@@ -1,0 +1,164 @@
+"""Scoring and rendering of finished runs (``studio evaluate`` and ``studio render``)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+import torch
+
+from studio.cameras import Cameras
+from studio.metrics import mask_iou, psnr, ssim, surface_metrics
+from studio.reconstruct import Normalization, RenderSnapshot
+from studio.runio import Run, RunError, atomic_write_bytes, load_run
+
+
+def snapshot_of(run: Run, device: str = "cpu", precision: str = "fp32") -> RenderSnapshot:
+    V = run.norm.to_norm(torch.tensor(run.vertices, dtype=torch.float32)).to(device)
+    F = torch.tensor(run.faces, dtype=torch.int64, device=device)
+    shader = run.shader.to(device).eval() if run.shader is not None else None
+    return RenderSnapshot(V, F, shader, run.norm, precision)
+
+
+def _to_u8(img: np.ndarray) -> np.ndarray:
+    return (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+def view_metrics(pred: dict, image: np.ndarray, mask: np.ndarray) -> dict:
+    """IoU of the silhouettes; PSNR and SSIM of the shaded image inside the true mask."""
+    m = mask > 0.5
+    return {
+        "iou": mask_iou(pred["mask"], m),
+        "psnr": psnr(pred["image"], image * m[..., None], m),
+        "ssim": ssim(pred["image"] * m[..., None], image * m[..., None], m),
+    }
+
+
+def error_panel(true: np.ndarray, pred: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """[H, 3W, 3] uint8: true | rendered | |error| (x4, inside the true mask)."""
+    err = np.abs(pred - true).mean(-1, keepdims=True) * 4 * (mask[..., None] > 0.5)
+    heat = np.concatenate([err, err * 0.4, 1 - np.clip(err, 0, 1)], -1) * (err > 0.01)
+    return _to_u8(np.concatenate([true, pred, np.clip(heat, 0, 1)], 1))
+
+
+def evaluate_run(
+    run_dir: Path, data: Path | None = None, gt_mesh: Path | None = None, samples: int = 100_000, device: str = "cpu"
+) -> dict:
+    """Write ``metrics.json`` and ``heldout.png`` into the run folder and return the metrics."""
+    from studio.data import load_dataset
+
+    run = load_run(run_dir)
+    data = Path(data) if data is not None else (Path(run.data) if run.data else None)
+    if data is None:
+        raise RunError(f"{Path(run_dir) / 'config.json'}: no dataset recorded; pass --data")
+    downscale = float(run.config.get("run", {}).get("downscale", 1.0) or 1.0)
+    ds = load_dataset(data, downscale=downscale, holdout=run.holdout)
+    views = ds.heldout if ds.heldout is not None else ds
+    snap = snapshot_of(run, device)
+    per_view, panels = [], []
+    for i in range(len(views)):
+        pred = snap.render(views.cameras[i], "shaded")
+        img, m = views.images[i].numpy(), views.masks[i].numpy()
+        per_view.append(view_metrics(pred, img, m))
+        if len(panels) < 8:
+            panels.append(error_panel(img * (m[..., None] > 0.5), pred["image"], m))
+    metrics: dict = {k: float(np.mean([v[k] for v in per_view])) for k in ("iou", "psnr", "ssim")}
+    metrics["views"] = len(views)
+    metrics["heldout"] = ds.heldout is not None
+    metrics["faces"] = int(len(run.faces))
+    gt = gt_mesh if gt_mesh is not None else ds.gt_mesh
+    if gt is not None:
+        import trimesh
+
+        g = trimesh.load(gt, force="mesh", process=False)
+        metrics.update(surface_metrics(run.vertices, run.faces, np.asarray(g.vertices), np.asarray(g.faces), samples))
+    metrics["per_view"] = [{"name": views.names[i], **per_view[i]} for i in range(len(views))]
+    out = Path(run_dir)
+    atomic_write_bytes(out / "metrics.json", json.dumps(metrics, indent=2).encode())
+    if panels:
+        iio.imwrite(out / "heldout.png", np.concatenate(panels, 0))
+    return {k: v for k, v in metrics.items() if k != "per_view"}
+
+
+def orbit_cameras(cameras: Cameras, bbox: torch.Tensor, n: int) -> Cameras:
+    """``n`` cameras on a circle around the box centre, at the dataset's mean distance and
+    elevation, with the dataset's mean up direction and first camera's intrinsics."""
+    c = (bbox[0] + bbox[1]) / 2
+    centers = cameras.centers
+    up = -cameras.R[:, 1, :].mean(0)  # image-up (-y) in world coordinates, averaged
+    up = up / up.norm()
+    rel = centers - c
+    dist = rel.norm(dim=1).mean()
+    h = (rel @ up).mean()  # mean height above the centre along up
+    # orthonormal basis of the orbit plane
+    a = rel[0] - (rel[0] @ up) * up
+    a = a / a.norm()
+    b = torch.cross(up, a, dim=0)
+    r = torch.sqrt(torch.clamp(dist**2 - h**2, min=1e-8))
+    ang = torch.linspace(0, 2 * math.pi, n + 1)[:-1]
+    eyes = c + h * up + r * (torch.cos(ang)[:, None] * a + torch.sin(ang)[:, None] * b)
+    return Cameras.look_at(eyes, c, up, cameras.K[0], cameras.width, cameras.height)
+
+
+def render_command(args) -> int:
+    from studio.data import load_dataset
+
+    src = Path(args.source)
+    if src.is_dir():
+        run = load_run(src, need_shader=args.mode == "shaded")
+        data = args.data or (Path(run.data) if run.data else None)
+    else:
+        if args.mode == "shaded":
+            raise RunError(f"{src}: --mode shaded needs a run folder (mesh.ply + shader.pt), not a mesh file")
+        import trimesh
+
+        if not src.exists():
+            raise RunError(f"{src}: no such mesh file")
+        try:
+            m = trimesh.load(src, force="mesh", process=False)
+        except Exception as e:  # trimesh raises many types
+            raise RunError(f"{src}: unreadable mesh ({type(e).__name__}: {e})") from None
+        if len(m.faces) == 0:
+            raise RunError(f"{src}: the mesh has no faces")
+        V = np.asarray(m.vertices, dtype=np.float32)
+        norm = Normalization.from_bbox(torch.tensor(np.stack([V.min(0), V.max(0)])))
+        run = Run(src, V, np.asarray(m.faces, dtype=np.int64), None, norm, {})
+        data = args.data
+    if data is None:
+        raise RunError("render: pass --data DATA (whose cameras to render)")
+    ds = load_dataset(data, downscale=args.downscale)
+    snap = snapshot_of(run, args.device)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.orbit:
+        cams = orbit_cameras(ds.cameras, ds.bbox, args.orbit)
+        frames = [_to_u8(snap.render(cams[i], args.mode)["image"]) for i in range(len(cams))]
+        path = out / "orbit.mp4"
+        try:
+            _write_video(path, frames)
+        except Exception as e:  # no ffmpeg: fall back to a GIF
+            path = out / "orbit.gif"
+            iio.imwrite(path, np.stack(frames), duration=1000 / 24, loop=0)
+            print(f"note: MP4 writing failed ({e}); wrote a GIF")
+        print(f"wrote {path} ({len(frames)} frames)")
+        return 0
+    for i in range(len(ds)):
+        r = snap.render(ds.cameras[i], args.mode)
+        name = ds.names[i]
+        if args.mode == "mask":
+            iio.imwrite(out / f"{name}.png", (r["mask"] * 255).astype(np.uint8))
+        else:
+            iio.imwrite(out / f"{name}.png", _to_u8(r["image"]))
+    print(f"wrote {len(ds)} {args.mode} images to {out}")
+    return 0
+
+
+def _write_video(path: Path, frames: list[np.ndarray]) -> None:
+    import imageio.v2 as iio2
+
+    with iio2.get_writer(path, fps=24, codec="libx264", quality=8, macro_block_size=1) as w:
+        for f in frames:
+            w.append_data(f)

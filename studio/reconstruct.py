@@ -1,0 +1,604 @@
+"""The NDS optimization as one stateful session, advanced with ``step()``.
+
+The session owns the mesh (base vertices + per-vertex offsets), the neural shader, both
+optimizers, the remesh schedule and the iteration counter. Hyperparameters live in
+:class:`ReconConfig` (plain dataclasses, tyro-parsable); running state lives on the session.
+Everything that touches the model takes ``session.lock``, so a viewer thread may change loss
+weights, learning rates or the schedule between steps, and read a consistent snapshot.
+
+Coordinates: like NDS, the optimization runs in a normalized space where the dataset's
+bounding box becomes a cube centred at 0 with half side 1 (uniform scale, so angles and the
+cameras' intrinsics are unchanged). Exported meshes are mapped back to world units.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Literal
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from studio.cameras import Cameras
+from studio.geometry import MeshTopology, face_normals, mean_edge_length, safe_remesh, vertex_normals
+from studio.geometry.visual_hull import load_init_mesh, sphere_mesh, visual_hull
+from studio.losses import LossWeights, mask_loss, normal_consistency_loss, sample_pixels, shading_loss
+from studio.profiling import Profiler
+from studio.render import antialias, face_neighbors, interpolate_packed, rasterize
+from studio.shader import NeuralShader, ShaderConfig, shade
+
+
+# ---------------------------------------------------------------------------------- configs
+@dataclass
+class InitConfig:
+    """Initial mesh."""
+
+    kind: Literal["hull", "sphere", "mesh"] = "hull"
+    """Visual hull of the masks (NDS), an icosphere inscribed in the bounding box, or a mesh file."""
+    hull_resolution: int = 32
+    """Grid points per axis of the visual hull (NDS: 32; 16 and 64 as options)."""
+    sphere_subdivisions: int = 3
+    """Icosphere subdivisions for ``kind=sphere`` (3: 1280 faces)."""
+    mesh: Path | None = None
+    """Mesh file (any trimesh-readable format, world units) for ``kind=mesh``."""
+
+
+@dataclass
+class OptimConfig:
+    """Gradient descent (NDS Sec. 4 of the supplementary: Adam, 1e-3 for both)."""
+
+    iterations: int = 2000
+    """Total iterations."""
+    lr_vertices: float = 1e-3
+    """Adam step size of the vertex offsets (normalized units)."""
+    lr_shader: float = 1e-3
+    """Adam step size of the neural shader."""
+    views_per_iter: int = 1
+    """Random views rendered per iteration (NDS: 1)."""
+    precision: Literal["bf16", "fp32"] = "bf16"
+    """Shader arithmetic: bfloat16 autocast (4x faster on CPUs with AMX) or float32."""
+    cull_backfaces: bool = True
+    """Skip back faces when rasterizing (exact for the closed meshes NDS optimizes)."""
+
+
+@dataclass
+class RemeshConfig:
+    """Coarse-to-fine remeshing (NDS: at 500/1000/1500, half the mean edge length)."""
+
+    iterations: tuple[int, ...] = (500, 1000, 1500)
+    """Iterations at which to remesh."""
+    edge_length_factor: float = 0.5
+    """Target edge length as a fraction of the current mean edge length."""
+    laplacian_factor: float = 4.0
+    """Laplacian weight multiplier after each remesh."""
+    normal_factor: float = 4.0
+    """Normal-consistency weight multiplier after each remesh."""
+    lr_vertices_factor: float = 0.75
+    """Vertex step size multiplier after each remesh."""
+    max_faces: int = 150_000
+    """Never remesh to more faces than this: NDS ends near 100k triangles; a looser bounding box
+    (a larger visual hull) would otherwise give 200k+ and halve the speed for no detail at
+    these image resolutions."""
+
+
+@dataclass
+class ReconConfig:
+    """Everything a reconstruction needs; saved as ``config.json`` with each run."""
+
+    preset: str = "default"
+    """Name of the preset these values came from."""
+    init: InitConfig = field(default_factory=InitConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    remesh: RemeshConfig = field(default_factory=RemeshConfig)
+    weights: LossWeights = field(default_factory=LossWeights)
+    shader: ShaderConfig = field(default_factory=ShaderConfig)
+    seed: int = 0
+    """Seed of the view sampling, the pixel subsets and the shader initialization."""
+
+
+def _preset_fast() -> ReconConfig:
+    c = ReconConfig(preset="fast")
+    c.optim.iterations = 700
+    c.remesh.iterations = (175, 350, 525)
+    return c
+
+
+def _preset_silhouette_only() -> ReconConfig:
+    # LEO's baseline: a sphere deformed by a silhouette loss with smoothness regularizers only.
+    c = ReconConfig(preset="silhouette-only")
+    c.init.kind = "sphere"
+    c.weights.shading = 0.0
+    return c
+
+
+PRESETS: dict[str, Callable[[], ReconConfig]] = {
+    "default": ReconConfig,
+    "fast": _preset_fast,
+    "silhouette-only": _preset_silhouette_only,
+}
+
+
+def preset(name: str) -> ReconConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
+    return PRESETS[name]()
+
+
+def config_to_dict(cfg: ReconConfig) -> dict:
+    def conv(x):
+        if isinstance(x, Path):
+            return str(x)
+        if isinstance(x, tuple):
+            return list(x)
+        if isinstance(x, dict):
+            return {k: conv(v) for k, v in x.items()}
+        return x
+
+    return conv(dataclasses.asdict(cfg))
+
+
+def config_from_dict(d: dict) -> ReconConfig:
+    cfg = ReconConfig()
+    for section, cls in (("init", InitConfig), ("optim", OptimConfig), ("remesh", RemeshConfig), ("weights", LossWeights), ("shader", ShaderConfig)):
+        vals = dict(d.get(section, {}))
+        known = {f.name for f in dataclasses.fields(cls)}
+        vals = {k: v for k, v in vals.items() if k in known}
+        if section == "remesh" and "iterations" in vals:
+            vals["iterations"] = tuple(vals["iterations"])
+        if section == "init" and vals.get("mesh"):
+            vals["mesh"] = Path(vals["mesh"])
+        setattr(cfg, section, cls(**vals))
+    cfg.preset = d.get("preset", "default")
+    cfg.seed = int(d.get("seed", 0))
+    return cfg
+
+
+# ------------------------------------------------------------------------------ normalization
+@dataclass
+class Normalization:
+    """World <-> normalized space: ``X_world = scale * X_norm + center``."""
+
+    center: Tensor  # [3]
+    scale: float
+
+    @staticmethod
+    def from_bbox(bbox: Tensor) -> "Normalization":
+        bbox = bbox.double()
+        return Normalization(((bbox[0] + bbox[1]) / 2).float(), float((bbox[1] - bbox[0]).max() / 2))
+
+    def to_world(self, V: Tensor) -> Tensor:
+        return V * self.scale + self.center.to(V)
+
+    def to_norm(self, V: Tensor) -> Tensor:
+        return (V - self.center.to(V)) / self.scale
+
+    def cameras(self, cams: Cameras) -> Cameras:
+        """The same cameras seeing normalized points: ``t' = (R c + t) / s``."""
+        c = self.center.to(cams.t)
+        t = (cams.R @ c + cams.t) / self.scale
+        return Cameras(cams.K, cams.R, t, cams.width, cams.height)
+
+
+_GOOD_STATE_EVERY = 50  # iterations between copies of the last good state (for roll-backs)
+
+
+class ReconstructionError(RuntimeError):
+    """The optimization cannot go on (a clear message for the user)."""
+
+
+# ---------------------------------------------------------------------------------- session
+@dataclass
+class StepResult:
+    iteration: int
+    views: list[int]
+    losses: dict[str, float]
+    seconds: float
+    remeshed: bool = False
+
+
+class ReconstructionSession:
+    """One NDS optimization, advanced by :meth:`step`.
+
+    Args:
+        images: [N, H, W, 3] float training images.
+        masks: [N, H, W] float training masks.
+        cameras: N training cameras (world units).
+        bbox: [2, 3] object bounding box (world units).
+        config: hyperparameters (a preset).
+        device: where to optimize ("cpu", "cuda").
+        log: where messages go (remeshing, guards).
+        profile: record a hierarchical timing table.
+    """
+
+    def __init__(
+        self,
+        images: Tensor,
+        masks: Tensor,
+        cameras: Cameras,
+        bbox: Tensor,
+        config: ReconConfig | None = None,
+        device: str | torch.device = "cpu",
+        log: Callable[[str], None] | None = None,
+        profile: bool = True,
+    ) -> None:
+        self.config = config if config is not None else ReconConfig()
+        self.device = torch.device(device)
+        self.lock = threading.RLock()
+        self.messages: list[str] = []
+        self._log_fn = log
+        self.profiler = Profiler(enabled=profile, sync=self.device.type == "cuda")
+        prof = self.profiler
+
+        with prof("setup"):
+            self.bbox = torch.as_tensor(bbox, dtype=torch.float32)
+            self.norm = Normalization.from_bbox(self.bbox)
+            self.cameras_world = cameras.to(self.device, torch.float32)
+            self.cameras = self.norm.cameras(self.cameras_world)
+            self.images = images.to(self.device, torch.float32)
+            self.masks = masks.to(self.device, torch.float32)
+            self.H, self.W = self.images.shape[1:3]
+            self.n_views = self.images.shape[0]
+            nb = torch.tensor([[-1.0] * 3, [1.0] * 3], device=self.device) * 1.25  # room for growth
+            self.near, self.far = self.cameras.near_far(nb)
+            self.centers = self.cameras.centers
+
+        with prof("visual hull"):
+            V0, F0 = self._initial_mesh()
+        self.initial_mesh = (V0.clone(), F0.clone())
+        self.generator = torch.Generator().manual_seed(self.config.seed)
+        torch.manual_seed(self.config.seed)
+        self.shader = NeuralShader(self.config.shader).to(self.device)
+        self.shader_optimizer = torch.optim.Adam(self.shader.parameters(), lr=self.config.optim.lr_shader)
+        self._set_mesh(V0, F0)
+        self.iteration = 0
+        self.weights = copy.deepcopy(self.config.weights)  # running weights (x4 after remeshing)
+        self.lr_vertices = self.config.optim.lr_vertices
+        self._new_vertex_optimizer()
+        self.history: dict[str, list[float]] = {k: [] for k in ("iteration", "total", "mask", "shading", "laplacian", "normal")}
+        self.last_views: list[int] = []
+        self.last_step_seconds = 0.0
+        self.remesh_count = 0
+        self.topology_version = 0
+        self.rollbacks = 0
+        self._last_good = None
+
+    # ------------------------------------------------------------------ set-up helpers
+    def log(self, msg: str) -> None:
+        self.messages.append(msg)
+        if self._log_fn is not None:
+            self._log_fn(msg)
+
+    def _initial_mesh(self) -> tuple[Tensor, Tensor]:
+        init = self.config.init
+        if init.kind == "hull":
+            V, F = visual_hull(self.cameras_world.to("cpu"), self.masks.cpu(), self.bbox, init.hull_resolution)
+        elif init.kind == "sphere":
+            V, F = sphere_mesh(self.bbox, init.sphere_subdivisions)
+        elif init.kind == "mesh":
+            if init.mesh is None:
+                raise ReconstructionError("init.kind=mesh needs --init.mesh PATH")
+            V, F = load_init_mesh(init.mesh)
+        else:
+            raise ReconstructionError(f"unknown initial mesh kind {init.kind!r}")
+        V = self.norm.to_norm(torch.as_tensor(V, dtype=torch.float32))
+        return V.to(self.device), torch.as_tensor(F, dtype=torch.int64).to(self.device)
+
+    def _set_mesh(self, V: Tensor, F: Tensor) -> None:
+        self.base_vertices = V.detach().to(self.device, torch.float32).contiguous()
+        self.faces = F.to(self.device, torch.int64).contiguous()
+        self.topology = MeshTopology(self.faces, self.base_vertices.shape[0])
+        self.neighbors = face_neighbors(self.faces)
+        self.offsets = torch.zeros_like(self.base_vertices, requires_grad=True)
+        self.topology_version = getattr(self, "topology_version", 0) + 1
+
+    def _new_vertex_optimizer(self) -> None:
+        self.vertex_optimizer = torch.optim.Adam([self.offsets], lr=self.lr_vertices)
+
+    # ------------------------------------------------------------------ state for viewers
+    @property
+    def vertices(self) -> Tensor:
+        """[V, 3] current vertices, normalized space (detached)."""
+        return (self.base_vertices + self.offsets).detach()
+
+    def mesh_world(self) -> tuple[np.ndarray, np.ndarray]:
+        """Current mesh in world units: (V [V, 3] float32, F [F, 3] int32)."""
+        with self.lock:
+            V = self.norm.to_world(self.vertices).cpu().numpy().astype(np.float32)
+            F = self.faces.cpu().numpy().astype(np.int32)
+        return V, F
+
+    def snapshot(self) -> "RenderSnapshot":
+        """A consistent copy of mesh and shader that renders without holding the lock."""
+        with self.lock:
+            return RenderSnapshot(
+                self.vertices.clone(), self.faces.clone(), copy.deepcopy(self.shader).eval(), self.norm, self.config.optim.precision
+            )
+
+    def set_lr(self, vertices: float | None = None, shader: float | None = None) -> None:
+        with self.lock:
+            if vertices is not None:
+                self.lr_vertices = float(vertices)
+                for g in self.vertex_optimizer.param_groups:
+                    g["lr"] = self.lr_vertices
+            if shader is not None:
+                self.config.optim.lr_shader = float(shader)
+                for g in self.shader_optimizer.param_groups:
+                    g["lr"] = float(shader)
+
+    def reset(self) -> None:
+        """Back to the initial mesh and a fresh shader (iteration 0)."""
+        with self.lock:
+            torch.manual_seed(self.config.seed)
+            self.generator = torch.Generator().manual_seed(self.config.seed)
+            self.shader = NeuralShader(self.config.shader).to(self.device)
+            self.shader_optimizer = torch.optim.Adam(self.shader.parameters(), lr=self.config.optim.lr_shader)
+            self._set_mesh(*self.initial_mesh)
+            self.weights = copy.deepcopy(self.config.weights)
+            self.lr_vertices = self.config.optim.lr_vertices
+            self._new_vertex_optimizer()
+            self.iteration = 0
+            self.remesh_count = 0
+            for v in self.history.values():
+                v.clear()
+            self.log("reset to the initial mesh")
+
+    # ------------------------------------------------------------------ remeshing
+    def remesh(self) -> bool:
+        """Isotropic remesh to ``edge_length_factor`` x the mean edge length (guarded)."""
+        with self.lock, self.profiler("remeshing"):
+            rc = self.config.remesh
+            V = self.vertices
+            target = float(mean_edge_length(V, self.faces)) * rc.edge_length_factor
+            V2, F2, ok, msg = safe_remesh(V.cpu(), self.faces.cpu(), target, log=lambda m: None, max_faces=rc.max_faces)
+            self.log(f"iteration {self.iteration}: {msg}")
+            if not ok:
+                return False
+            self._set_mesh(torch.as_tensor(V2), torch.as_tensor(F2))
+            self._last_good = None
+            self.weights.laplacian *= rc.laplacian_factor
+            self.weights.normal *= rc.normal_factor
+            self.lr_vertices *= rc.lr_vertices_factor
+            self._new_vertex_optimizer()
+            self.remesh_count += 1
+            return True
+
+    # ------------------------------------------------------------------ the iteration
+    def losses(self, views: list[int]) -> dict[str, Tensor]:
+        """Weighted-objective terms for the given training views (graph kept for backward)."""
+        prof = self.profiler
+        w = self.weights
+        with prof("applying offsets"):
+            V = self.base_vertices + self.offsets
+        F = self.faces
+        idx = torch.as_tensor(views, device=self.device)
+        cams = self.cameras[idx]
+        with prof("g-buffers"):
+            with prof("rasterization"):
+                pos = cams.project_clip(V, self.near[idx], self.far[idx])
+                frags = rasterize(pos, F, (self.H, self.W), cull_backfaces=self.config.optim.cull_backfaces)
+            with prof("interpolating coverage"):
+                mask = antialias(frags.mask.to(V.dtype)[..., None], frags, pos, F, self.neighbors)[..., 0]
+            gt_mask = self.masks[idx]
+            out: dict[str, Tensor] = {}
+            need_shading = w.shading > 0
+            if need_shading:
+                # shade covered pixels inside the true mask, a random fraction of them
+                inside = gt_mask.reshape(-1)[frags.pix] > 0.5
+                cand = inside.nonzero()[:, 0]
+                if len(cand):
+                    k = max(1, int(w.shading_fraction * len(cand))) if w.shading_fraction < 1 else len(cand)
+                    pick = cand[torch.randperm(len(cand), generator=self.generator)[:k].to(self.device)] if k < len(cand) else cand
+                    pick = pick.sort().values
+                    sub = _subset_fragments(frags, pick)
+                    with prof("interpolating positions and normals"):
+                        vn = vertex_normals(V, F)
+                        g = interpolate_packed(torch.cat([V, vn], -1), sub, F)
+                    p_px, n_px = g[:, :3], g[:, 3:]
+        with prof("objective"):
+            with prof("silhouette"):
+                out["mask"] = mask_loss(mask, gt_mask)
+            if need_shading and len(cand):
+                with prof("shading"):
+                    view_dir = torch.nn.functional.normalize(self.centers[idx][sub.pix_batch] - p_px, dim=-1)
+                    rgb = shade(self.shader, p_px, n_px, view_dir, self.config.optim.precision)
+                    gt_rgb = self.images[idx].reshape(-1, 3)[sub.pix]
+                    out["shading"] = shading_loss(rgb, gt_rgb)
+            else:
+                out["shading"] = V.new_zeros(())
+            with prof("laplacian"):
+                out["laplacian"] = self.topology.laplacian(V).square().sum(-1).mean()
+            with prof("normal consistency"):
+                out["normal"] = normal_consistency_loss(face_normals(V, F), self.topology.face_pairs)
+            with prof("aggregating terms"):
+                out["total"] = (
+                    w.mask * out["mask"] + w.shading * out["shading"] + w.laplacian * out["laplacian"] + w.normal * out["normal"]
+                )
+        return out
+
+    def step(self) -> StepResult:
+        """One NDS iteration (remeshing first when the schedule says so)."""
+        with self.lock:
+            t0 = time.perf_counter()
+            prof = self.profiler
+            remeshed = False
+            if self.iteration in set(self.config.remesh.iterations) and self.iteration > 0:
+                remeshed = self.remesh()
+            with prof("iteration"):
+                with prof("sampling views"):
+                    n = min(self.config.optim.views_per_iter, self.n_views)
+                    views = torch.randperm(self.n_views, generator=self.generator)[:n].tolist()
+                terms = self.losses(views)
+                total = terms["total"]
+                with prof("computing gradients"):
+                    self.vertex_optimizer.zero_grad(set_to_none=True)
+                    self.shader_optimizer.zero_grad(set_to_none=True)
+                    if torch.isfinite(total):
+                        total.backward()
+                with prof("descent step"):
+                    ok = self._guarded_step(total)
+            self.iteration += 1
+            losses = {k: float(v.detach()) for k, v in terms.items()}
+            self.history["iteration"].append(self.iteration)
+            for k in ("total", "mask", "shading", "laplacian", "normal"):
+                self.history[k].append(losses[k])
+            self.last_views = views
+            self.last_step_seconds = time.perf_counter() - t0
+            if not ok:
+                losses["rolled_back"] = 1.0
+            return StepResult(self.iteration, views, losses, self.last_step_seconds, remeshed)
+
+    def _guarded_step(self, total: Tensor) -> bool:
+        """Adam steps unless the loss, a gradient or the result is non-finite; then roll back."""
+        grads_ok = bool(torch.isfinite(total))
+        if grads_ok and self.offsets.grad is not None:
+            grads_ok = bool(torch.isfinite(self.offsets.grad).all())
+        if grads_ok:
+            grads_ok = all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in self.shader.parameters())
+        if grads_ok:
+            if self._last_good is None or self.iteration % _GOOD_STATE_EVERY == 0:
+                self._last_good = (self.offsets.detach().clone(), copy.deepcopy(self.shader.state_dict()))
+            self.vertex_optimizer.step()
+            self.shader_optimizer.step()
+            if bool(torch.isfinite(self.offsets).all()):
+                return True
+        # roll back to the last good state and lower the step sizes
+        self.rollbacks += 1
+        if self._last_good is not None and self._last_good[0].shape == self.offsets.shape:
+            with torch.no_grad():
+                self.offsets.copy_(self._last_good[0])
+            self.shader.load_state_dict(self._last_good[1])
+        else:
+            with torch.no_grad():
+                self.offsets.zero_()
+        self.set_lr(vertices=self.lr_vertices * 0.5, shader=self.config.optim.lr_shader * 0.5)
+        self._new_vertex_optimizer()
+        self.shader_optimizer = torch.optim.Adam(self.shader.parameters(), lr=self.config.optim.lr_shader)
+        self.log(
+            f"iteration {self.iteration}: non-finite loss or gradient; rolled back to the last good state "
+            f"and halved the step sizes (vertices {self.lr_vertices:.2g}, shader {self.config.optim.lr_shader:.2g})"
+        )
+        return False
+
+    def run(self, iterations: int | None = None, callback: Callable[[StepResult], None] | None = None) -> None:
+        """Step until ``iterations`` (default: the configured total)."""
+        end = self.config.optim.iterations if iterations is None else iterations
+        while self.iteration < end:
+            r = self.step()
+            if callback is not None:
+                callback(r)
+
+    # ------------------------------------------------------------------ rendering
+    def render(self, camera: Cameras, mode: str = "shaded") -> dict[str, np.ndarray]:
+        """Render world-unit cameras with the current mesh and shader (see ``RenderSnapshot.render``)."""
+        return self.snapshot().render(camera, mode)
+
+    # ------------------------------------------------------------------ persistence
+    def state_dict(self) -> dict:
+        with self.lock:
+            return {
+                "iteration": self.iteration,
+                "base_vertices": self.base_vertices.cpu(),
+                "faces": self.faces.cpu(),
+                "offsets": self.offsets.detach().cpu(),
+                "shader": self.shader.state_dict(),
+                "shader_optimizer": self.shader_optimizer.state_dict(),
+                "vertex_optimizer": self.vertex_optimizer.state_dict(),
+                "weights": dataclasses.asdict(self.weights),
+                "lr_vertices": self.lr_vertices,
+                "lr_shader": self.config.optim.lr_shader,
+                "remesh_count": self.remesh_count,
+                "history": {k: list(v) for k, v in self.history.items()},
+                "generator": self.generator.get_state(),
+                "torch_rng": torch.get_rng_state(),
+                "config": config_to_dict(self.config),
+            }
+
+    def load_state_dict(self, s: dict) -> None:
+        with self.lock:
+            self._set_mesh(s["base_vertices"], s["faces"])
+            with torch.no_grad():
+                self.offsets.copy_(s["offsets"].to(self.device))
+            self.shader.load_state_dict(s["shader"])
+            self.shader_optimizer = torch.optim.Adam(self.shader.parameters(), lr=s["lr_shader"])
+            self.shader_optimizer.load_state_dict(s["shader_optimizer"])
+            self.lr_vertices = s["lr_vertices"]
+            self._new_vertex_optimizer()
+            self.vertex_optimizer.load_state_dict(s["vertex_optimizer"])
+            self.weights = LossWeights(**s["weights"])
+            self.config.optim.lr_shader = s["lr_shader"]
+            self.iteration = int(s["iteration"])
+            self.remesh_count = int(s["remesh_count"])
+            self.history = {k: list(v) for k, v in s["history"].items()}
+            self.generator.set_state(s["generator"])
+            torch.set_rng_state(s["torch_rng"])
+
+
+def _subset_fragments(frags, pick: Tensor):
+    """Fragments restricted to the packed pixels ``pick`` (differentiable barycentrics kept)."""
+    return dataclasses.replace(
+        frags, pix=frags.pix[pick], pix_face=frags.pix_face[pick], pix_bary=frags.pix_bary[pick], pix_depth=frags.pix_depth[pick]
+    )
+
+
+# ---------------------------------------------------------------------------- rendering
+@dataclass
+class RenderSnapshot:
+    """Mesh (normalized space) + shader, frozen for rendering novel views from any thread."""
+
+    vertices: Tensor
+    faces: Tensor
+    shader: NeuralShader
+    norm: Normalization
+    precision: str = "bf16"
+
+    @torch.no_grad()
+    def render(self, camera: Cameras, mode: str = "shaded", background: float = 0.0) -> dict[str, np.ndarray]:
+        """Render one world-unit camera.
+
+        Args:
+            camera: 1 camera (world units); its width/height set the resolution.
+            mode: "shaded" (neural shader), "normals" (world normals as colours), "mask", or
+                "depth" (camera z, world units, 0 on background).
+
+        Returns:
+            {"image": [H, W, 3] float32 in [0, 1], "mask": [H, W] bool, "depth": [H, W] float32
+            world-unit camera depth (0 on background)}.
+        """
+        cam = self.norm.cameras(camera.to(self.vertices.device, torch.float32))
+        V, F = self.vertices, self.faces
+        near, far = cam.near_far(torch.stack([V.min(0).values, V.max(0).values]), margin=0.05)
+        pos = cam.project_clip(V, near, far)
+        frags = rasterize(pos, F, (cam.height, cam.width), cull_backfaces=False)
+        H, W = cam.height, cam.width
+        mask = frags.mask[0]
+        depth = (frags.depth[0] * self.norm.scale).float()
+        img = torch.full((H * W, 3), float(background), device=V.device)
+        if len(frags.pix):
+            vn = vertex_normals(V, F)
+            if mode == "shaded":
+                g = interpolate_packed(torch.cat([V, vn], -1), frags, F)
+                vd = torch.nn.functional.normalize(cam.centers[0] - g[:, :3], dim=-1)
+                img[frags.pix] = shade(self.shader, g[:, :3], g[:, 3:], vd, self.precision).clamp(0, 1)
+            elif mode == "normals":
+                n = torch.nn.functional.normalize(interpolate_packed(vn, frags, F), dim=-1)
+                img[frags.pix] = n * 0.5 + 0.5
+            elif mode == "mask":
+                img[frags.pix] = 1.0
+            elif mode == "depth":
+                d = frags.pix_depth
+                dn = (d - d.min()) / (d.max() - d.min()).clamp(min=1e-8)
+                img[frags.pix] = (1 - dn)[:, None].expand(-1, 3)
+            else:
+                raise ValueError(f"unknown render mode {mode!r}; use shaded, normals, mask or depth")
+        return {
+            "image": img.reshape(H, W, 3).cpu().numpy(),
+            "mask": mask.cpu().numpy(),
+            "depth": depth.cpu().numpy(),
+        }
