@@ -501,8 +501,9 @@ class ReconstructionSession:
 
     # ------------------------------------------------------------------ persistence
     def state_dict(self) -> dict:
+        """A deep copy of everything needed to continue exactly (``load_state_dict``)."""
         with self.lock:
-            return {
+            return copy.deepcopy({
                 "iteration": self.iteration,
                 "base_vertices": self.base_vertices.cpu(),
                 "faces": self.faces.cpu(),
@@ -518,7 +519,7 @@ class ReconstructionSession:
                 "generator": self.generator.get_state(),
                 "torch_rng": torch.get_rng_state(),
                 "config": config_to_dict(self.config),
-            }
+            })
 
     def load_state_dict(self, s: dict) -> None:
         with self.lock:

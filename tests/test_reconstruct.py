@@ -1,0 +1,135 @@
+"""The NDS session end to end on a small synthetic scene, plus guards and persistence."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from scene_utils import make_scene, render_truth, ring_cameras, dented_sphere
+from studio.data import load_dataset
+from studio.metrics import surface_metrics
+from studio.reconstruct import ReconstructionSession, config_from_dict, config_to_dict, preset
+
+
+def _session(tmp_path, iterations=300, **kw):
+    root, gt = make_scene(tmp_path / "scene", n_views=12, size=64)
+    ds = load_dataset(root)
+    cfg = preset("default")
+    cfg.optim.iterations = iterations
+    cfg.remesh.iterations = (100, 200)
+    cfg.init.hull_resolution = 16
+    for k, v in kw.items():
+        setattr(cfg.optim, k, v)
+    logs = []
+    s = ReconstructionSession(ds.images, ds.masks, ds.cameras, ds.bbox, cfg, log=logs.append)
+    return s, gt, logs
+
+
+def _chamfer(session, gt):
+    V, F = session.mesh_world()
+    return surface_metrics(V, F, gt.vertices, gt.faces, n_samples=20000)["chamfer"]
+
+
+def test_optimization_reduces_surface_distance_from_the_visual_hull(tmp_path):
+    s, gt, logs = _session(tmp_path)
+    before = _chamfer(s, gt)
+    s.run()
+    after = _chamfer(s, gt)
+    assert s.iteration == 300
+    assert s.remesh_count == 2, logs
+    assert s.faces.shape[0] > s.initial_mesh[1].shape[0]
+    hist = s.history["mask"]
+    assert np.mean(hist[-30:]) < np.mean(hist[:30])
+    assert after < 0.6 * before, (before, after)
+
+
+def test_settings_change_between_steps_and_reset(tmp_path):
+    s, _, _ = _session(tmp_path, iterations=10)
+    s.step()
+    s.weights.mask = 0.0
+    s.weights.shading = 0.0
+    s.weights.laplacian = 0.0
+    s.weights.normal = 0.0
+    r = s.step()
+    assert r.losses["total"] == 0.0  # the new weights were used
+    s.set_lr(vertices=0.5, shader=0.25)
+    assert s.vertex_optimizer.param_groups[0]["lr"] == 0.5
+    assert s.shader_optimizer.param_groups[0]["lr"] == 0.25
+    s.reset()
+    assert s.iteration == 0 and torch.equal(s.vertices, s.initial_mesh[0])
+
+
+def test_remesh_guard_keeps_the_mesh_on_a_broken_result(tmp_path):
+    s, _, logs = _session(tmp_path, iterations=10)
+    with torch.no_grad():
+        s.offsets[:5] = float("nan")  # a tangled / NaN mesh that remeshing must not accept
+    faces_before = s.faces.clone()
+    assert s.remesh() is False
+    assert torch.equal(s.faces, faces_before)
+    assert any("rejected" in m or "kept" in m for m in logs), logs
+
+
+def test_non_finite_gradient_rolls_back_and_continues(tmp_path):
+    s, _, logs = _session(tmp_path, iterations=10)
+    s.step()
+    good = s.vertices.clone()
+    lr = s.lr_vertices
+    s.base_vertices[0, 0] = float("nan")  # poison the geometry: loss and gradients go NaN
+    r = s.step()
+    assert r.losses.get("rolled_back") == 1.0
+    assert any("rolled back" in m for m in logs)
+    assert s.lr_vertices == pytest.approx(lr / 2)
+    s.base_vertices[0, 0] = good[0, 0] - s.offsets[0, 0].detach()
+    r = s.step()
+    assert math.isfinite(r.losses["total"]) and torch.isfinite(s.vertices).all()
+
+
+def test_session_state_round_trip_is_exact(tmp_path):
+    s, _, _ = _session(tmp_path, iterations=20, precision="fp32")
+    for _ in range(5):
+        s.step()
+    state = s.state_dict()
+    a = [s.step().losses["total"] for _ in range(3)]
+    s2, _, _ = _session(tmp_path / "b", iterations=20, precision="fp32")
+    s2.load_state_dict(state)
+    b = [s2.step().losses["total"] for _ in range(3)]
+    assert a == pytest.approx(b, rel=1e-5)
+
+
+def test_config_dict_round_trip():
+    cfg = preset("fast")
+    cfg.remesh.iterations = (3, 7)
+    again = config_from_dict(json.loads(json.dumps(config_to_dict(cfg))))
+    assert again == cfg
+
+
+def test_cli_reconstruct_evaluate_render(tmp_path):
+    root, _ = make_scene(tmp_path / "scene", n_views=8, size=48)
+    out = tmp_path / "run"
+    env_py = [sys.executable, "-m", "studio"]
+    r = subprocess.run(
+        env_py + ["reconstruct", str(root), "--out", str(out), "--iterations", "30", "--holdout", "4", "--hull-resolution", "16"],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    for f in ("mesh.ply", "shader.pt", "config.json", "losses.csv", "session.pt"):
+        assert (out / f).exists(), f
+    r = subprocess.run(env_py + ["evaluate", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    m = json.loads((out / "metrics.json").read_text())
+    for k in ("iou", "psnr", "ssim", "chamfer", "chamfer_rel", "accuracy", "completeness", "normal_consistency", "fscore_0.5", "fscore_1"):
+        assert k in m, k
+    assert m["views"] == 2 and m["iou"] > 0.8
+    assert (out / "heldout.png").exists()
+    r = subprocess.run(env_py + ["render", str(out), "--mode", "shaded", "--out", str(tmp_path / "r")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert len(list((tmp_path / "r").glob("*.png"))) == 8
+    # bad input: a clear one-line error and exit code 2, no traceback
+    r = subprocess.run(env_py + ["reconstruct", str(tmp_path / "nope"), "--out", str(tmp_path / "x")], capture_output=True, text=True)
+    assert r.returncode == 2 and r.stderr.startswith("error:") and "Traceback" not in r.stderr
