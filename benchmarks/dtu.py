@@ -1,0 +1,80 @@
+"""Reconstruction quality and time on the DTU scans in ../shared/data (issue 3).
+
+    python benchmarks/dtu.py [--scans 65 24 37] [--presets default fast] [--iterations N]
+
+Every 8th view held out; 400x300 images; prints held-out mask IoU, PSNR and SSIM inside the
+true mask, wall time, iterations per second and final face count per scan and preset.
+Goals: IoU >= 0.97 and PSNR >= 25 dB (default preset); 2000 iterations <= 10 min on 2 cores;
+`fast` within 0.01 IoU of `default` in a third of the time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from studio.data import load_dataset
+from studio.evaluation import view_metrics
+from studio.reconstruct import ReconstructionSession, preset
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def run(scan: str, preset_name: str, iterations: int | None, holdout: int, out: Path | None) -> dict:
+    ds = load_dataset(DATA / f"dtu_scan{scan}_400", holdout=holdout)
+    cfg = preset(preset_name)
+    if iterations:
+        s = iterations / cfg.optim.iterations
+        cfg.remesh.iterations = tuple(int(round(i * s)) for i in cfg.remesh.iterations)
+        cfg.optim.iterations = iterations
+    t0 = time.perf_counter()
+    session = ReconstructionSession(ds.images, ds.masks, ds.cameras, ds.bbox, cfg, log=lambda m: None)
+    session.run()
+    wall = time.perf_counter() - t0
+    ho = ds.heldout
+    snap = session.snapshot()
+    per = [view_metrics(snap.render(ho.cameras[i]), ho.images[i].numpy(), ho.masks[i].numpy()) for i in range(len(ho))]
+    res = {k: float(np.mean([p[k] for p in per])) for k in ("iou", "psnr", "ssim")}
+    res.update(scan=scan, preset=preset_name, seconds=wall, its=cfg.optim.iterations / wall, faces=int(session.faces.shape[0]))
+    if out is not None:
+        from studio.runio import save_run
+
+        save_run(session, out / f"scan{scan}_{preset_name}", {"data": str(DATA / f"dtu_scan{scan}_400"), "holdout": holdout})
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scans", nargs="+", default=["65", "24", "37"])
+    ap.add_argument("--presets", nargs="+", default=["default"])
+    ap.add_argument("--iterations", type=int, default=None)
+    ap.add_argument("--holdout", type=int, default=8)
+    ap.add_argument("--out", type=Path, default=None, help="also save each run folder here")
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    if not DATA.exists():
+        print(f"skipped: {DATA} not found")
+        return
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+    print(f"{'scan':>5} {'preset':>16} {'IoU':>7} {'PSNR':>7} {'SSIM':>6} {'time s':>8} {'it/s':>6} {'faces':>8}")
+    rows = []
+    for scan in args.scans:
+        for p in args.presets:
+            r = run(scan, p, args.iterations, args.holdout, args.out)
+            rows.append(r)
+            print(
+                f"{scan:>5} {p:>16} {r['iou']:>7.4f} {r['psnr']:>7.2f} {r['ssim']:>6.3f} {r['seconds']:>8.1f} "
+                f"{r['its']:>6.2f} {r['faces']:>8d}",
+                flush=True,
+            )
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=2))
+
+
+if __name__ == "__main__":
+    main()

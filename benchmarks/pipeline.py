@@ -1,0 +1,122 @@
+"""Iterations per second and the per-stage breakdown of the default preset (issue 8).
+
+    python benchmarks/pipeline.py [--scenes satellite dtu65] [--iterations 200] [--precision bf16 fp32]
+
+Runs the default preset with its remesh schedule scaled to ``--iterations`` (so the mix of
+mesh sizes matches a full 2000-iteration run), prints it/s, the hierarchical timing table,
+and how close the shading MLP comes to this machine's own matrix-multiply throughput for
+the same FLOPs. Goals on 2 cores: >= 10 it/s on the procedural satellite (256x256), >= 4 it/s
+on dtu_scan65_400, MLP within 2x of matmul throughput.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from studio.reconstruct import ReconstructionSession, preset
+from studio.shader import NeuralShader, shade
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def load_scene(name: str):
+    from studio.data import load_dataset
+
+    if name == "satellite":
+        from studio.data.synth import default_scene
+
+        return load_dataset(default_scene())
+    if name == "dtu65":
+        p = DATA / "dtu_scan65_400"
+        if not p.exists():
+            return None
+        return load_dataset(p)
+    return load_dataset(name)
+
+
+def matmul_gflops(dtype: torch.dtype, n: int = 2048, reps: int = 5) -> float:
+    a = torch.randn(n, n)
+    b = torch.randn(n, n)
+    if dtype == torch.bfloat16:
+        a, b = a.bfloat16(), b.bfloat16()
+    a @ b
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        a @ b
+        ts.append(time.perf_counter() - t0)
+    return 2 * n**3 / min(ts) / 1e9
+
+
+def mlp_gflops(points: int, precision: str, reps: int = 5) -> tuple[float, float]:
+    """Achieved GFLOP/s of shader forward+backward+Adam on ``points`` points (3x forward FLOPs)."""
+    sh = NeuralShader()
+    opt = torch.optim.Adam(sh.parameters(), 1e-3)
+    n_params = sum(p.numel() for p in sh.parameters())
+    x = torch.rand(points, 3) * 2 - 1
+    nrm = torch.nn.functional.normalize(torch.randn(points, 3), dim=-1)
+    vd = torch.nn.functional.normalize(torch.randn(points, 3), dim=-1)
+    ts = []
+    for i in range(reps + 1):
+        t0 = time.perf_counter()
+        opt.zero_grad()
+        shade(sh, x, nrm, vd, precision).mean().backward()
+        opt.step()
+        if i:
+            ts.append(time.perf_counter() - t0)
+    t = statistics.median(ts)
+    return 6 * n_params * points / t / 1e9, t
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scenes", nargs="+", default=["satellite", "dtu65"])
+    ap.add_argument("--iterations", type=int, default=200)
+    ap.add_argument("--precision", nargs="+", default=["bf16"])
+    args = ap.parse_args()
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+    summary = []
+    for name in args.scenes:
+        ds = load_scene(name)
+        if ds is None:
+            print(f"{name}: skipped (data not found)")
+            continue
+        for prec in args.precision:
+            cfg = preset("default")
+            s = args.iterations / cfg.optim.iterations
+            cfg.remesh.iterations = tuple(int(round(i * s)) for i in cfg.remesh.iterations)
+            cfg.optim.iterations = args.iterations
+            cfg.optim.precision = prec
+            session = ReconstructionSession(ds.images, ds.masks, ds.cameras, ds.bbox, cfg, log=lambda m: None)
+            session.step()  # warm-up
+            session.profiler.reset()
+            n_pts = []
+            t0 = time.perf_counter()
+            while session.iteration < args.iterations:
+                session.step()
+                n_pts.append(int(session.masks[session.last_views].sum() * session.weights.shading_fraction))
+            wall = time.perf_counter() - t0
+            its = (args.iterations - 1) / wall
+            print(f"\n== {name} ({ds.width}x{ds.height}, {len(ds)} views), precision {prec}: {its:.2f} it/s, final faces {session.faces.shape[0]}")
+            print(session.profiler.table())
+            pts = int(statistics.median(n_pts))
+            dt = torch.bfloat16 if prec == "bf16" else torch.float32
+            mm = matmul_gflops(dt)
+            mg, mt = mlp_gflops(pts, prec)
+            print(
+                f"shading MLP at {pts} points: {mt * 1e3:.1f} ms fwd+bwd+step = {mg:.0f} GFLOP/s; "
+                f"{prec} matmul {mm:.0f} GFLOP/s; ratio matmul/MLP = {mm / mg:.2f}x (goal <= 2)"
+            )
+            summary.append((name, prec, its, mm / mg))
+    print(f"\n{'scene':>10} {'precision':>9} {'it/s':>7} {'matmul/MLP':>11}")
+    for n, p, i, r in summary:
+        print(f"{n:>10} {p:>9} {i:>7.2f} {r:>11.2f}")
+
+
+if __name__ == "__main__":
+    main()
