@@ -269,7 +269,7 @@ class Cameras:
         target = _as_tensor(target, like=eye).expand_as(eye)
         up = _as_tensor(up, like=eye).expand_as(eye)
         z = torch.nn.functional.normalize(target - eye, dim=-1)
-        x = torch.nn.functional.normalize(torch.cross(z, -up, dim=-1), dim=-1)
+        x = torch.nn.functional.normalize(torch.cross(z, up, dim=-1), dim=-1)  # y = z x x = -up
         y = torch.cross(z, x, dim=-1)
         R = torch.stack([x, y, z], 1)  # rows: camera axes in world coordinates
         t = -(R @ eye[..., None])[..., 0]

@@ -135,6 +135,12 @@ class Reconstruct:
             + f", {ds.width}x{ds.height}; initial mesh {session.faces.shape[0]} faces"
         )
         n = cfg.optim.iterations
+        import signal
+
+        def _terminate(signum, frame):  # SIGTERM: save like Ctrl-C does
+            raise KeyboardInterrupt
+
+        signal.signal(signal.SIGTERM, _terminate)
         bar = tqdm(total=n, initial=session.iteration, unit="it", dynamic_ncols=True, file=sys.stdout)
         try:
             while session.iteration < n:

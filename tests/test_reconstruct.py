@@ -133,3 +133,34 @@ def test_cli_reconstruct_evaluate_render(tmp_path):
     # bad input: a clear one-line error and exit code 2, no traceback
     r = subprocess.run(env_py + ["reconstruct", str(tmp_path / "nope"), "--out", str(tmp_path / "x")], capture_output=True, text=True)
     assert r.returncode == 2 and r.stderr.startswith("error:") and "Traceback" not in r.stderr
+
+
+def test_kill_9_mid_run_then_resume_matches_an_uninterrupted_run(tmp_path):
+    """Checkpoints are atomic: a hard kill loses at most --snapshot-every iterations and resume is exact."""
+    import os
+    import signal
+    import time
+
+    root, _ = make_scene(tmp_path / "scene", n_views=8, size=48)
+    base = [sys.executable, "-m", "studio", "reconstruct", str(root), "--iterations", "30", "--hull-resolution", "16",
+            "--precision", "fp32", "--snapshot-every", "10"]
+    ref = tmp_path / "ref"
+    r = subprocess.run(base + ["--out", str(ref)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+
+    out = tmp_path / "killed"
+    p = subprocess.Popen(base + ["--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t0 = time.time()
+    while not (out / "snapshots" / "mesh_00020.ply").exists():
+        assert p.poll() is None and time.time() - t0 < 240, "run ended before the kill"
+        time.sleep(0.05)
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    state = torch.load(out / "session.pt", weights_only=False)  # never half-written
+    assert state["iteration"] >= 10  # at most --snapshot-every iterations lost
+    r = subprocess.run(base + ["--out", str(out), "--resume"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    a = np.loadtxt(ref / "losses.csv", delimiter=",", skiprows=1)
+    b = np.loadtxt(out / "losses.csv", delimiter=",", skiprows=1)
+    assert a.shape == b.shape == (30, 6)
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
