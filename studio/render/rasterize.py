@@ -235,25 +235,47 @@ def _visibility(pos: Tensor, tri: Tensor, H: int, W: int, cull_backfaces: bool) 
     keep = area.abs() > 1e-12
     if cull_backfaces:
         keep &= area < 0
-    x0 = torch.ceil(sx.min(-1).values).clamp(min=0)
-    x1 = torch.floor(sx.max(-1).values).clamp(max=W - 1)
     y0 = torch.ceil(sy.min(-1).values).clamp(min=0)
     y1 = torch.floor(sy.max(-1).values).clamp(max=H - 1)
-    keep &= (x1 >= x0) & (y1 >= y0) & (sz.min(-1).values <= 1)
+    x_lo = sx.min(-1).values
+    x_hi = sx.max(-1).values
+    keep &= (y1 >= y0) & (x_hi >= 0) & (x_lo <= W - 1) & (sz.min(-1).values <= 1)
     idx = keep.nonzero()[:, 0]
     sx, sy, sz, area = sx[idx], sy[idx], sz[idx], area[idx]
     face_ids, view_ids = face_ids[idx], view_ids[idx]
-    x0, y0 = x0[idx].long(), y0[idx].long()
-    nx = x1[idx].long() - x0 + 1
+    y0 = y0[idx].long()
     ny = y1[idx].long() - y0 + 1
-    counts = nx * ny
-    inv_area = 1.0 / area
+    tf = torch.cat([sx, sy, sz, (1.0 / area)[:, None]], -1)  # [T, 10]
 
-    # Per-triangle data packed once, gathered per candidate with a single index_select each.
-    tf = torch.cat([sx, sy, sz, inv_area[:, None]], -1)  # [T, 10]
-    ti = torch.stack([x0, y0, nx, face_ids, view_ids], -1)  # [T, 5]
+    # Row spans: each triangle expands into the pixel rows it crosses, each row into the
+    # pixel centres between the row's intersections with the triangle's edges. Candidates
+    # are then about the covered pixels plus two per row, instead of the whole bounding box
+    # (>= 2x fewer for any triangle, 100x fewer for long thin ones).
+    n_rows = int(ny.sum())
+    rt = torch.repeat_interleave(torch.arange(len(ny), device=device), ny, output_size=n_rows)
+    rstart = torch.cumsum(ny, 0) - ny
+    ry = y0.index_select(0, rt) + (torch.arange(n_rows, device=device) - rstart.index_select(0, rt))
+    rf = tf.index_select(0, rt)
+    y = ry.to(rf.dtype)
+    xl = torch.full_like(y, float("inf"))
+    xr = torch.full_like(y, -float("inf"))
+    for a_, b_ in ((0, 1), (1, 2), (2, 0)):
+        xa, xb, ya, yb = rf[:, a_], rf[:, b_], rf[:, 3 + a_], rf[:, 3 + b_]
+        on = (torch.minimum(ya, yb) <= y) & (y <= torch.maximum(ya, yb))
+        dy = yb - ya
+        flat = dy == 0
+        x = xa + (y - ya) / torch.where(flat, torch.ones_like(dy), dy) * (xb - xa)
+        x_min = torch.where(flat, torch.minimum(xa, xb), x)
+        x_max = torch.where(flat, torch.maximum(xa, xb), x)
+        xl = torch.where(on, torch.minimum(xl, x_min), xl)
+        xr = torch.where(on, torch.maximum(xr, x_max), xr)
+    pad = 0.05  # pixels; the exact edge test below decides, the span only has to contain it
+    rx0 = torch.ceil((xl - pad).clamp(min=0, max=W)).long()
+    rx1 = torch.floor((xr + pad).clamp(min=-1, max=W - 1)).long()
+    counts = (rx1 - rx0 + 1).clamp(min=0)
+    ti = torch.stack([rx0, ry, face_ids.index_select(0, rt), view_ids.index_select(0, rt)], -1)  # [R, 4]
 
-    # Process triangles in chunks of bounded candidate count.
+    # Process rows in chunks of bounded candidate count.
     csum = torch.cumsum(counts, 0)
     start_t, T = 0, len(counts)
     while start_t < T:
@@ -262,7 +284,7 @@ def _visibility(pos: Tensor, tri: Tensor, H: int, W: int, cull_backfaces: bool) 
         c = counts[start_t:end_t]
         n_cand = int(c.sum())
         if n_cand:
-            _rasterize_chunk(keys, c, n_cand, tf[start_t:end_t], ti[start_t:end_t], H, W)
+            _rasterize_chunk(keys, c, n_cand, rf[start_t:end_t], ti[start_t:end_t], H, W)
         start_t = end_t
 
     tri_id = torch.where(keys == _KEY_EMPTY, torch.full_like(keys, -1), keys & 0xFFFFFFFF)
@@ -270,15 +292,14 @@ def _visibility(pos: Tensor, tri: Tensor, H: int, W: int, cull_backfaces: bool) 
 
 
 def _rasterize_chunk(keys, counts, n_cand, tf, ti, H, W):
+    """Test the candidate pixels of a chunk of row spans and resolve them into ``keys``."""
     device = keys.device
     t = torch.repeat_interleave(torch.arange(len(counts), device=device), counts, output_size=n_cand)
     start = torch.cumsum(counts, 0) - counts
     local = torch.arange(n_cand, device=device) - start.index_select(0, t)
-    g = ti.index_select(0, t)  # x0, y0, nx, face, view
-    nxt = g[:, 2]
-    py_local = torch.div(local, nxt, rounding_mode="floor")
-    px = g[:, 0] + (local - py_local * nxt)
-    py = g[:, 1] + py_local
+    g = ti.index_select(0, t)  # x0, y, face, view
+    px = g[:, 0] + local
+    py = g[:, 1]
     f = tf.index_select(0, t)  # sx0..2, sy0..2, sz0..2, 1/area
 
     # Edge functions relative to the pixel (precise for thin triangles).
@@ -300,6 +321,6 @@ def _rasterize_chunk(keys, counts, n_cand, tf, ti, H, W):
         return
     g, px, py, z = g[sel], px[sel], py[sel], z[sel]
     zq = ((z.double() + 1) * (0.5 * (2**31 - 2))).long()
-    key = (zq << 32) | g[:, 3]
-    flat = (g[:, 4] * H + py) * W + px
+    key = (zq << 32) | g[:, 2]
+    flat = (g[:, 3] * H + py) * W + px
     keys.scatter_reduce_(0, flat, key, reduce="amin", include_self=True)

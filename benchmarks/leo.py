@@ -1,0 +1,107 @@
+"""The LEO study, reproduced and surpassed (issue 4).
+
+    python benchmarks/leo.py [--scenes satellite hubble] [--presets default silhouette-only]
+                             [--iterations N] [--holdout 6]
+
+Scenes: the procedural satellite (the embedded default scene) and the Hubble model from
+../shared/data (skipped when absent), 60 views at 256x256 in a tumble. For each preset the
+script reconstructs on the training views and reports, over the held-out poses, LEO's metrics
+(silhouette IoU, image SSIM) and PSNR, plus Chamfer / F-score against ``gt_mesh.ply``.
+``silhouette-only`` is LEO's baseline: a sphere deformed by a silhouette loss with
+smoothness regularizers only. Goal for ``default`` on the satellite: IoU >= 0.97,
+SSIM >= 0.9, Chamfer <= 0.5% of the bounding-box diagonal.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from studio.data import load_dataset
+from studio.evaluation import view_metrics
+from studio.metrics import surface_metrics
+from studio.reconstruct import ReconstructionSession, preset
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def scene_dir(name: str) -> Path | None:
+    from studio.data.synth import SynthConfig, synthesize
+    from studio.data.procedural import default_cache_dir, default_scene
+
+    if name == "satellite":
+        return default_scene()
+    if name == "hubble":
+        glb = DATA / "hubble" / "hubble.glb"
+        if not glb.exists():
+            return None
+        out = default_cache_dir().parent / "hubble-60-256"
+        if not (out / "poses.json").exists():
+            synthesize(SynthConfig(mesh=glb, out=out, views=60, resolution=256, trajectory="tumble", seed=0))
+        return out
+    return Path(name)
+
+
+def run(root: Path, preset_name: str, iterations: int | None, holdout: int, save: Path | None) -> dict:
+    ds = load_dataset(root, holdout=holdout)
+    cfg = preset(preset_name)
+    if iterations:
+        s = iterations / cfg.optim.iterations
+        cfg.remesh.iterations = tuple(int(round(i * s)) for i in cfg.remesh.iterations)
+        cfg.optim.iterations = iterations
+    t0 = time.perf_counter()
+    session = ReconstructionSession(ds.images, ds.masks, ds.cameras, ds.bbox, cfg, log=lambda m: None)
+    session.run()
+    wall = time.perf_counter() - t0
+    ho = ds.heldout
+    snap = session.snapshot()
+    per = [view_metrics(snap.render(ho.cameras[i]), ho.images[i].numpy(), ho.masks[i].numpy()) for i in range(len(ho))]
+    res = {k: float(np.mean([p[k] for p in per])) for k in ("iou", "psnr", "ssim")}
+    V, F = session.mesh_world()
+    gt = trimesh.load(ds.gt_mesh, force="mesh", process=False)
+    res.update(surface_metrics(V, F, np.asarray(gt.vertices), np.asarray(gt.faces), 100_000))
+    res.update(preset=preset_name, seconds=wall, faces=int(len(F)))
+    if save is not None:
+        from studio.runio import save_run
+
+        save_run(session, save / f"{root.name}_{preset_name}", {"data": str(root), "holdout": holdout})
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scenes", nargs="+", default=["satellite", "hubble"])
+    ap.add_argument("--presets", nargs="+", default=["default", "silhouette-only"])
+    ap.add_argument("--iterations", type=int, default=None)
+    ap.add_argument("--holdout", type=int, default=6, help="every k-th pose held out (60 views: 10 held out)")
+    ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    print(f"{'scene':>10} {'preset':>16} {'IoU':>7} {'SSIM':>6} {'PSNR':>6} {'Chamfer%':>9} {'F@0.5%':>7} {'F@1%':>6} {'NC':>6} {'time s':>7}")
+    rows = []
+    for name in args.scenes:
+        root = scene_dir(name)
+        if root is None:
+            print(f"{name:>10}: skipped ({DATA / 'hubble'} not found)")
+            continue
+        for p in args.presets:
+            r = run(root, p, args.iterations, args.holdout, args.out)
+            r["scene"] = name
+            rows.append(r)
+            print(
+                f"{name:>10} {p:>16} {r['iou']:>7.4f} {r['ssim']:>6.3f} {r['psnr']:>6.2f} {100 * r['chamfer_rel']:>9.3f} "
+                f"{r['fscore_0.5']:>7.3f} {r['fscore_1']:>6.3f} {r['normal_consistency']:>6.3f} {r['seconds']:>7.0f}",
+                flush=True,
+            )
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=2))
+
+
+if __name__ == "__main__":
+    main()
