@@ -266,7 +266,7 @@ def run_command(args) -> int:
             return int(args.run() or 0)
         return args.main()
     except (DatasetError, RunError, VisualHullError, ReconstructionError, FileNotFoundError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
+        print("error: " + " ".join(str(e).split()), file=sys.stderr)  # always one line
         return 2
 
 

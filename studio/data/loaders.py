@@ -485,7 +485,7 @@ def _load_pixels(v: _Views, ids: list[int]) -> tuple[np.ndarray, np.ndarray]:
             images = np.empty((len(ids), H, W, 3), np.float32)
             masks = np.empty((len(ids), H, W), np.float32)
         elif a.shape[:2] != (H, W):
-            raise DatasetError(f"{v.image_files[i]}: image is {a.shape[1]}x{a.shape[0]}, the first image is {W}x{H}")
+            raise DatasetError(f"{v.image_files[i]}: image is {a.shape[1]}x{a.shape[0]}, but {v.image_files[ids[0]].name} is {W}x{H}")
         if v.mask_files is None:
             if a.shape[2] not in (2, 4):
                 raise DatasetError(f"{v.image_files[i]}: no alpha channel to take the mask from ({v.no_alpha_hint})")
@@ -502,18 +502,24 @@ def _load_pixels(v: _Views, ids: list[int]) -> tuple[np.ndarray, np.ndarray]:
     return images, masks
 
 
+def _camera_ref(v: _Views, i: int, part: str) -> str:
+    """The file holding ``part`` ('k', 'r' or 't') of camera i (NDS keeps one file per part)."""
+    return v.camera_refs[i].replace("[krt]", part)
+
+
 def _check_cameras(v: _Views) -> None:
     for i in range(len(v.names)):
         K, R, t = v.K[i], v.R[i], v.t[i]
-        if not (np.isfinite(K).all() and np.isfinite(R).all() and np.isfinite(t).all()):
-            raise DatasetError(f"{v.camera_refs[i]}: non-finite camera for view {v.names[i]}")
+        for part, M in (("k", K), ("r", R), ("t", t)):
+            if not np.isfinite(M).all():
+                raise DatasetError(f"{_camera_ref(v, i, part)}: non-finite camera for view {v.names[i]}")
         if not (K[0, 0] > 0 and K[1, 1] > 0):
             raise DatasetError(
-                f"{v.camera_refs[i]}: focal lengths must be positive for view {v.names[i]}"
+                f"{_camera_ref(v, i, 'k')}: focal lengths must be positive for view {v.names[i]}"
                 f" (got {K[0, 0]:g}, {K[1, 1]:g})"
             )
         if np.abs(R @ R.T - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
-            raise DatasetError(f"{v.camera_refs[i]}: rotation of view {v.names[i]} is not a proper rotation matrix")
+            raise DatasetError(f"{_camera_ref(v, i, 'r')}: rotation of view {v.names[i]} is not a proper rotation matrix")
 
 
 def resize_views(images: torch.Tensor, masks: torch.Tensor, cameras: Cameras, width: int, height: int,

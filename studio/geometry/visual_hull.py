@@ -147,7 +147,8 @@ def _diagnose(
     if outside:
         lines.append(
             f"{_views_text(outside, ('sees', 'see'))} none of the bounding box inside their image: the box is probably "
-            "in the wrong place or units (or the intrinsics / image size do not match)."
+            "in the wrong place or units, the intrinsics / image size do not match, or the cameras are in another "
+            "convention (expected OpenCV world-to-camera R, t; not camera-to-world poses)."
         )
     if no_fg:
         lines.append(
