@@ -34,7 +34,11 @@ def run(scan: str, preset_name: str, iterations: int | None, holdout: int, out: 
         cfg.optim.iterations = iterations
     t0 = time.perf_counter()
     session = ReconstructionSession(ds.images, ds.masks, ds.cameras, ds.bbox, cfg, log=lambda m: None)
-    session.run()
+    def progress(r):
+        if r.iteration % 250 == 0:
+            print(f"  [{r.iteration}/{cfg.optim.iterations}] {time.perf_counter() - t0:.0f} s, {session.faces.shape[0]} faces", flush=True)
+
+    session.run(callback=progress)
     wall = time.perf_counter() - t0
     ho = ds.heldout
     snap = session.snapshot()
