@@ -78,10 +78,11 @@ def hand_model(name: str, path: Path) -> Path:
     return path
 
 
-def recover(root: Path, model: str, args, out: Path) -> dict:
+def recover(root: Path, name: str, model: str, args, out: Path) -> dict:
     from studio.poses import PosesConfig
 
-    init = hand_model(root.name.split("-")[1], out.parent / f"{out.name}_hand.ply") if model == "hand" else None
+    out.parent.mkdir(parents=True, exist_ok=True)
+    init = hand_model(name, out.parent / f"{out.name}_hand.ply") if model == "hand" else None
     cfg = PosesConfig(root, out=out, init_mesh=init, fov=25.0, preset=args.preset, starts=args.starts,
                       steps=args.steps, rounds=args.rounds, max_resolution=args.max_resolution, threads=args.threads)
     t0 = time.perf_counter()
@@ -91,7 +92,7 @@ def recover(root: Path, model: str, args, out: Path) -> dict:
     return rep
 
 
-def reconstruct(data: Path, args, sim: dict | None) -> tuple[float, float]:
+def reconstruct(data: Path, gt_path: Path, args, sim: dict | None) -> tuple[float, float]:
     """Chamfer (relative to the gt diagonal) of an NDS run on ``data``, in the truth's frame."""
     from studio.data import load_dataset
     from studio.metrics import surface_metrics
@@ -110,7 +111,6 @@ def reconstruct(data: Path, args, sim: dict | None) -> tuple[float, float]:
     V = V.astype(np.float64)
     if sim is not None:
         V = sim["scale"] * V @ np.asarray(sim["rotation"]).T + np.asarray(sim["translation"])
-    gt_path = data / "gt_mesh.ply" if (data / "gt_mesh.ply").exists() else None
     gt = trimesh.load(gt_path, force="mesh", process=False)
     m = surface_metrics(V, F, np.asarray(gt.vertices), np.asarray(gt.faces), 50_000)
     return m["chamfer_rel"], time.perf_counter() - t0
@@ -146,19 +146,18 @@ def main() -> None:
             continue
         chamfer_true = None
         if not args.no_recon:
-            chamfer_true, t_rec = reconstruct(root, args, None)
+            chamfer_true, t_rec = reconstruct(root, root / "gt_mesh.ply", args, None)
             print(f"{name}: NDS ({args.recon_preset}) on the true cameras: Chamfer {100 * chamfer_true:.3f} % in {t_rec:.0f} s", flush=True)
         for model in args.models:
             out = args.out / f"{name}-{model}"
-            rep = recover(root, model, args, out)
+            rep = recover(root, name, model, args, out)
             e = rep["errors"]
             row = dict(scene=name, model=model, views=rep["views"], resolution=rep["image_size"][1],
                        rot_geodesic=e["rotation_error_deg"]["mean_geodesic"], rot_euler=e["rotation_error_deg"]["mean_abs_euler_xyz"],
                        trans_pct=e["translation_error_pct"]["mean"], dice=rep["dice_loss"]["mean"], seconds=rep["wall_seconds"],
                        chamfer_true=chamfer_true, chamfer_recovered=None)
             if not args.no_recon:
-                row["chamfer_recovered"], _ = reconstruct(out, args, e["alignment"])
-                (out / "gt_mesh.ply").unlink(missing_ok=True)
+                row["chamfer_recovered"], _ = reconstruct(out, root / "gt_mesh.ply", args, e["alignment"])
             rows.append(row)
             print(f"{name} / {model}: rotation {row['rot_geodesic']:.2f} deg, translation {row['trans_pct']:.2f} %, "
                   f"{row['seconds']:.0f} s", flush=True)

@@ -21,7 +21,7 @@ def _png() -> bytes:
 
 def _zip(entries: dict[str, bytes], link: str | None = None) -> bytes:
     buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w") as z:
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as z:
         for n, d in entries.items():
             z.writestr(n, d)
         if link:
