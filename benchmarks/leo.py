@@ -14,6 +14,8 @@ SSIM >= 0.9, Chamfer <= 0.5% of the bounding-box diagonal.
 
 from __future__ import annotations
 
+import studio  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads OpenMP)
+
 import argparse
 import json
 import os

@@ -11,6 +11,8 @@ on dtu_scan65_400, MLP within 2x of matmul throughput.
 
 from __future__ import annotations
 
+import studio  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads OpenMP)
+
 import argparse
 import statistics
 import time

@@ -27,14 +27,22 @@ from recovered cameras within 20 % of the one from true cameras.
 
 from __future__ import annotations
 
+import studio  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads OpenMP)
+
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
-import numpy as np
-import torch
-import trimesh
+# benchmarks/studio.py would shadow the studio package for `python benchmarks/poses.py`
+_HERE = Path(__file__).resolve().parent
+sys.path = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+sys.path.insert(0, str(_HERE.parent))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import trimesh  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 

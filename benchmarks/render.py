@@ -11,6 +11,8 @@ the vertex positions. Targets (issue 2, 2-core CPU): 2k faces at 256x256 <= 0.05
 
 from __future__ import annotations
 
+import studio  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads OpenMP)
+
 import argparse
 import statistics
 import time

@@ -12,6 +12,8 @@ step uses the matmul units. On a shared machine the numbers move by 10-30 %.
 
 from __future__ import annotations
 
+import studio  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads OpenMP)
+
 import platform
 import statistics
 import time

@@ -12,13 +12,15 @@ Phases, on the embedded satellite scene (or DATA) with the "fast" preset:
    the load of other processes on the machine drifts out of the ratio;
 3. camera stops, ``--stops`` times: the full-resolution (512 x 512 for ``sim``) neural view's
    render time and its latency after the last camera update (which includes the 0.3 s the
-   camera must stay still).
+   camera must stay still); then the same with training paused, for reference.
 
 The mesh lag is measured server-side for every push to the browser: from the end of the
 oldest step not yet shown to the push. Prints a table with the targets.
 """
 
 from __future__ import annotations
+
+import studio  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads OpenMP)
 
 import argparse
 import math
@@ -119,8 +121,12 @@ def run(args) -> int:
     rows = []
     coverage: list[tuple[int, float]] = []  # (pixels, covered fraction) of every view rendered
 
+    render_only: list[tuple[int, float]] = []  # (pixels, seconds in render_fn) of every view
+
     def render_fn(camera, mode, priority=False):
+        t0 = time.perf_counter()
         out = studio.render_view(camera, mode, priority=priority)
+        render_only.append((camera.width * camera.height, time.perf_counter() - t0))
         coverage.append((camera.width * camera.height, float(out["mask"].mean())))
         return out
 
@@ -205,21 +211,31 @@ def run(args) -> int:
         low_times = renderer.render_seconds[-max(1, renderer.rendered_low - low0):]
         moving_renders = renderer.rendered - r0
 
-        # 3. camera stops: full-resolution view latency, training still running
-        full_render, latencies = [], []
-        for _ in range(args.stops):
-            move_for(0.6)
-            n_full = renderer.rendered_full
-            t_wait = time.perf_counter()
-            while renderer.rendered_full == n_full and time.perf_counter() - t_wait < 10:
-                time.sleep(0.005)
-            full_render.append(renderer.last_render_seconds)
-            latencies.append(renderer.last_latency_seconds)
-            time.sleep(0.3)
-        full_cov = [c for n, c in coverage if n >= 512 * 512 * 0.9]
-        full_size = next(((w, h) for (_, w, h, f) in reversed(renderer.log) if f), (0, 0))
+        # 3. camera stops: full-resolution view latency, training still running (then paused)
+        def stops() -> tuple[list[float], list[float]]:
+            full_render, latencies = [], []
+            for _ in range(args.stops):
+                move_for(0.6)
+                n_full = renderer.rendered_full
+                t_wait = time.perf_counter()
+                while renderer.rendered_full == n_full and time.perf_counter() - t_wait < 10:
+                    time.sleep(0.005)
+                full_render.append(renderer.last_render_seconds)
+                latencies.append(renderer.last_latency_seconds)
+                time.sleep(0.3)
+            return full_render, latencies
+
+        n_before = len(render_only)
+        full_render, latencies = stops()
+        full_render_fn = [t for n, t in render_only[n_before:] if n >= 512 * 512 * 0.9]
         lag_max, lag_p95, n_push = lag_stats(studio.mesh_pushes, t_moving)
         studio.pause()
+        time.sleep(0.5)
+        n_before = len(render_only)
+        full_alone, _ = stops()
+        alone_render_fn = [t for n, t in render_only[n_before:] if n >= 512 * 512 * 0.9]
+        full_cov = [c for n, c in coverage if n >= 512 * 512 * 0.9]
+        full_size = next(((w, h) for (_, w, h, f) in reversed(renderer.log) if f), (0, 0))
         if browser_ctx is not None:
             browser_ctx.__exit__(None, None, None)
 
@@ -231,6 +247,9 @@ def run(args) -> int:
             (f"full view {full_size[0]}x{full_size[1]}: render+send",
              f"{1e3 * np.median(full_render):.0f} ms median, {1e3 * np.max(full_render):.0f} max"
              + (f" ({100 * np.mean(full_cov):.0f}% of pixels shaded)" if full_cov else ""), "<= 300 ms"),
+            ("  of which rendering", f"{1e3 * np.median(full_render_fn):.0f} ms median" if full_render_fn else "-", ""),
+            ("  same, training paused", f"{1e3 * np.median(full_alone):.0f} ms median"
+             + (f" ({1e3 * np.median(alone_render_fn):.0f} ms rendering)" if alone_render_fn else ""), ""),
             ("  after the camera stops",
              f"{1e3 * np.median(latencies):.0f} ms median"
              f" (incl. {1e3 * studio.options.render.still_delay:.0f} ms still delay)", ""),
