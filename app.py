@@ -1,0 +1,103 @@
+"""The reconstruction studio: ``python app.py [DATA] [--port 8080] [--preset fast] ...``.
+
+Loads a multi-view dataset (the embedded satellite scene when DATA is not given), starts the
+NDS optimization in a background thread and serves the viser studio: the live mesh, the
+cameras, neural novel views, the controls, plots and exports. Open the printed URL.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from pathlib import Path
+from typing import Literal
+
+import tyro
+
+from studio.reconstruct import PRESETS
+
+PresetName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
+
+
+@dataclasses.dataclass
+class AppArgs:
+    """Serve the reconstruction studio in the browser."""
+
+    data: tyro.conf.Positional[Path | None] = None
+    """Dataset folder (NDS, IDR/NeuS, NeRF-synthetic or COLMAP layout); the embedded satellite when omitted."""
+    port: int = 8080
+    """Port of the web server (the next free one if it is taken)."""
+    host: str = "127.0.0.1"
+    """Interface to listen on (0.0.0.0 to serve other machines)."""
+    preset: PresetName = "default"
+    """Reconstruction preset (see studio.reconstruct.PRESETS)."""
+    iterations: int | None = None
+    """Total iterations (default: the preset's)."""
+    holdout: int = 8
+    """Hold out every k-th view for the held-out IoU/PSNR plot (0: none)."""
+    downscale: float = 1.0
+    """Divide the image size by this factor when loading."""
+    device: str = "cpu"
+    """Where to optimize: cpu or cuda."""
+    paused: bool = False
+    """Wait for "Start" instead of training at once."""
+    run_dir: Path | None = None
+    """Default folder of "Save run" (runs/studio-<time> when omitted)."""
+    eval_every: int = 100
+    """Evaluate the held-out views every this many iterations."""
+
+
+def default_data() -> Path:
+    """The embedded default scene (rendered once, then cached)."""
+    try:
+        from studio.data.synth import default_scene  # type: ignore[attr-defined]
+    except ImportError:
+        from studio.data.procedural import default_scene
+    return default_scene()
+
+
+def main(args: AppArgs) -> int:
+    from studio.data import DatasetError, load_dataset
+    from studio.reconstruct import ReconstructionError, ReconstructionSession, preset
+    from studio.ui import Studio, StudioOptions
+
+    data = args.data
+    if data is None:
+        print("no dataset given: using the embedded satellite scene (rendered on first use) ...", flush=True)
+        data = default_data()
+    try:
+        ds = load_dataset(data, downscale=args.downscale, holdout=args.holdout)
+    except (DatasetError, ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    cfg = preset(args.preset)
+    if args.iterations is not None:
+        cfg.optim.iterations = int(args.iterations)
+    print(f"{data}: {len(ds)} training views of {ds.width}x{ds.height} ({ds.format})"
+          + (f", {len(ds.heldout)} held out" if ds.heldout is not None else ""), flush=True)
+    try:
+        session = ReconstructionSession(
+            ds.images, ds.masks, ds.cameras, ds.bbox, cfg, device=args.device, log=lambda m: print(m, flush=True)
+        )
+    except ReconstructionError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except ValueError as e:  # e.g. an empty visual hull, with its diagnosis
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    opts = StudioOptions(autostart=not args.paused, eval_every=args.eval_every)
+    studio = Studio(session, ds, host=args.host, port=args.port, options=opts, dataset_path=data, run_dir=args.run_dir).start()
+    print(f"studio running at {studio.url}  (Ctrl+C to stop)", flush=True)
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        studio.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(tyro.cli(AppArgs)))

@@ -1,0 +1,20 @@
+"""The browser studio (viser): live mesh, cameras, novel views, controls, plots, export.
+
+Nothing in the library imports this package; it imports the library. Entry point: ``app.py``.
+"""
+
+from studio.ui.export import mesh_bytes, save_run, shader_bytes
+from studio.ui.render_thread import RENDER_MODES, ClientRenderer, RenderOptions, camera_from_viser
+from studio.ui.server import Studio, StudioOptions
+
+__all__ = [
+    "RENDER_MODES",
+    "ClientRenderer",
+    "RenderOptions",
+    "Studio",
+    "StudioOptions",
+    "camera_from_viser",
+    "mesh_bytes",
+    "save_run",
+    "shader_bytes",
+]

@@ -1,0 +1,265 @@
+"""One render thread per connected browser: novel views of the trained shader.
+
+The browser's camera callback only records that the camera moved and wakes the thread
+(heavy work never runs in ``camera.on_update``, the nerfstudio / nerfview pattern). The thread
+renders a low-resolution view while the camera moves and a full-resolution one once it has
+been still for ``still_delay`` seconds, and refreshes the still view while training changes the
+model. Images go to the browser with ``client.scene.set_background_image(..., depth=...)`` so
+that frusta and overlays are occluded by the rendered surface where it is in front of them.
+
+The renderer never touches the session: it calls ``render_fn(camera, mode)`` (gsplat's viewer
+contract), which renders from a snapshot without holding the training lock.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import math
+import threading
+import time
+from typing import Callable
+
+import numpy as np
+
+from studio.cameras import Cameras, intrinsics_from_fov, wxyz_to_rotmat
+
+# viser packs background depth as 24-bit fixed point with 1e-5 steps (``set_background_image``).
+VISER_MAX_DEPTH = (2**24 - 1) / 100_000  # 167.77 scene units
+
+RENDER_MODES = {"neural shading": "shaded", "normals": "normals", "mask": "mask", "mesh only": None}
+"""GUI label -> ``RenderSnapshot.render`` mode (None: no background image, the mesh only)."""
+
+
+@dataclasses.dataclass
+class RenderOptions:
+    """How the per-client renderer trades latency for resolution."""
+
+    moving_resolution: int = 128
+    """Long side in pixels of the views rendered while the camera moves."""
+    still_resolution: int = 512
+    """Long side in pixels of the view rendered once the camera stops."""
+    still_delay: float = 0.3
+    """Seconds without camera updates after which the camera counts as still."""
+    max_moving_fps: float = 12.0
+    """Upper bound on low-resolution renders per second."""
+    max_moving_duty: float = 0.2
+    """Fraction of the time at most spent rendering while the camera moves (the rest of the CPU
+    stays with training): after a render of ``dt`` seconds the next one waits ``dt (1/duty - 1)``."""
+    refresh_seconds: float = 2.0
+    """Re-render the still view at most this often while the model changes (live preview)."""
+    jpeg_quality: int = 85
+    torch_threads: int = 1
+    """Intra-op threads of the render thread (0: torch's default). One keeps the render from
+    oversubscribing the cores next to the training thread's OpenMP team: two teams of two
+    threads on two cores made a 512 px view 3-5x slower than one thread did."""
+
+
+def camera_from_viser(wxyz, position, fov: float, aspect: float, long_side: int) -> Cameras:
+    """A world-unit :class:`Cameras` for a viser client camera.
+
+    Args:
+        wxyz: quaternion of ``R_world_camera`` (viser's camera frame is OpenCV's: +z forward,
+            +y down).
+        position: camera centre in world coordinates.
+        fov: vertical field of view, radians.
+        aspect: width / height of the browser's canvas.
+        long_side: pixels along the longer image side.
+
+    Returns:
+        One camera of size W x H with square pixels and a centred principal point.
+    """
+    aspect = float(aspect) if aspect and math.isfinite(aspect) and aspect > 0 else 1.0
+    if aspect >= 1:
+        W, H = long_side, max(1, round(long_side / aspect))
+    else:
+        W, H = max(1, round(long_side * aspect)), long_side
+    R_world_camera = wxyz_to_rotmat(wxyz)
+    R_camera_world = R_world_camera.T
+    t = -R_camera_world @ np.asarray(position, dtype=np.float64)
+    K = intrinsics_from_fov(math.degrees(fov), W, H)
+    return Cameras(K, np.asarray(R_camera_world, np.float32), np.asarray(t, np.float32), W, H)
+
+
+def background_depth(depth: np.ndarray, mask: np.ndarray) -> np.ndarray | None:
+    """Depth for viser's compositing: the surface's camera z, far away on the background.
+
+    Returns None when the surface lies beyond what viser can encode (``VISER_MAX_DEPTH`` scene
+    units; e.g. DTU in millimetres): the image is then shown behind the whole scene.
+    """
+    if mask.any() and float(depth[mask].max()) >= VISER_MAX_DEPTH * 0.99:
+        return None
+    out = np.where(mask, depth, VISER_MAX_DEPTH).astype(np.float32)
+    return out
+
+
+class ClientRenderer:
+    """Renders one client's camera in a daemon thread.
+
+    Args:
+        client: a viser ``ClientHandle`` (or anything with ``.camera`` and
+            ``.scene.set_background_image``).
+        render_fn: ``(camera, mode) -> {"image", "mask", "depth"}``, thread-safe; when it takes a
+            ``priority`` keyword, the first still view after a camera move is asked with
+            ``priority=True`` (the studio then holds training back for it).
+        mode_fn: returns the current GUI render mode label (a key of ``RENDER_MODES``).
+        model_version_fn: returns a value that changes whenever the model changes.
+        options: resolutions and delays.
+    """
+
+    def __init__(
+        self,
+        client,
+        render_fn: Callable[[Cameras, str], dict],
+        mode_fn: Callable[[], str],
+        model_version_fn: Callable[[], object] = lambda: 0,
+        options: RenderOptions | None = None,
+    ) -> None:
+        self.client = client
+        self.render_fn = render_fn
+        self.mode_fn = mode_fn
+        self.model_version_fn = model_version_fn
+        self.options = options or RenderOptions()
+        try:
+            self._takes_priority = "priority" in inspect.signature(render_fn).parameters
+        except (TypeError, ValueError):
+            self._takes_priority = False
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._cam_version = 0
+        self._last_move = 0.0
+        # what was last shown
+        self._shown_cam = -1
+        self._shown_full_cam = -1
+        self._shown_mode: str | None = None
+        self._shown_model: object = None
+        self._shown_time = 0.0
+        self._background_set = False
+        # statistics (read by tests and benchmarks)
+        self.rendered = 0
+        self.rendered_full = 0
+        self.rendered_low = 0
+        self.last_render_seconds = 0.0
+        self._last_low_seconds = 0.0
+        self.last_latency_seconds = 0.0
+        """Seconds from the camera's last update to the full-resolution image being sent."""
+        self.render_seconds: list[float] = []
+        self.log: list[tuple[float, int, int, bool]] = []  # (time, width, height, full) of the last renders
+        self.errors: list[str] = []
+        self._thread = threading.Thread(target=self._run, name=f"render-client-{getattr(client, 'client_id', '?')}", daemon=True)
+        client.camera.on_update(self._on_camera_update)
+
+    # ------------------------------------------------------------------ signalling only
+    def _on_camera_update(self, _camera) -> None:
+        self._cam_version += 1
+        self._last_move = time.monotonic()
+        self._wake.set()
+
+    def notify(self) -> None:
+        """Wake the thread (render mode or model changed)."""
+        self._wake.set()
+
+    def invalidate(self) -> None:
+        """Render the still view again (e.g. its resolution changed)."""
+        self._shown_full_cam = -1
+        self._wake.set()
+
+    def start(self) -> "ClientRenderer":
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self._stop.set()
+        self._wake.set()
+        if self._thread.is_alive() and threading.current_thread() is not self._thread:
+            self._thread.join(timeout)
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    # ------------------------------------------------------------------ the loop
+    def _run(self) -> None:
+        opt = self.options
+        if opt.torch_threads > 0:
+            import torch
+
+            torch.set_num_threads(opt.torch_threads)  # per calling thread (OpenMP ICV)
+        timeout = 0.25
+        while not self._stop.is_set():
+            self._wake.wait(timeout=timeout)
+            self._wake.clear()
+            if self._stop.is_set():
+                break
+            try:
+                timeout = self._tick(opt)
+            except Exception as e:  # noqa: BLE001 - a render error must not kill the thread
+                self.errors.append(f"{type(e).__name__}: {e}")
+                timeout = 0.5
+
+    def _tick(self, opt: RenderOptions) -> float:
+        """Render if needed; returns the seconds after which to look again without a wake-up."""
+        label = self.mode_fn()
+        mode = RENDER_MODES.get(label, "shaded")
+        if mode is None:
+            if self._background_set:
+                self.client.scene.set_background_image(None)
+                self._background_set = False
+            self._shown_mode = label
+            return 0.25
+        try:
+            self.client.camera.wxyz  # noqa: B018 - raises until the client sent its camera
+        except AssertionError:
+            return 0.1
+        now = time.monotonic()
+        cam = self._cam_version
+        still_for = now - self._last_move
+        if still_for < opt.still_delay:
+            # moving: a low-resolution view when the camera changed, at a bounded rate
+            if cam != self._shown_cam or label != self._shown_mode:
+                gap = max(1.0 / opt.max_moving_fps, self._last_low_seconds * (1.0 / opt.max_moving_duty - 1.0))
+                wait = self._shown_time + gap - now
+                if wait > 0:
+                    return min(wait, max(0.01, opt.still_delay - still_for))
+                self._show(opt.moving_resolution, label, mode, full=False)
+            return max(0.01, opt.still_delay - (time.monotonic() - self._last_move))
+        model = self.model_version_fn()
+        stale_model = model != self._shown_model and now - self._shown_time >= opt.refresh_seconds
+        if cam != self._shown_full_cam or label != self._shown_mode or stale_model:
+            # someone waits for this view unless it only refreshes a changed model
+            self._show(opt.still_resolution, label, mode, full=True, priority=cam != self._shown_full_cam)
+        if self.model_version_fn() != self._shown_model:
+            return max(0.01, opt.refresh_seconds - (time.monotonic() - self._shown_time))
+        return 0.25
+
+    def _show(self, long_side: int, label: str, mode: str, full: bool, priority: bool = False) -> None:
+        cam_version = self._cam_version
+        camera_state = self.client.camera
+        cam = camera_from_viser(camera_state.wxyz, camera_state.position, camera_state.fov, camera_state.aspect, long_side)
+        model = self.model_version_fn()
+        t0 = time.perf_counter()
+        out = self.render_fn(cam, mode, priority=True) if priority and self._takes_priority else self.render_fn(cam, mode)
+        img = (np.clip(out["image"], 0, 1) * 255).astype(np.uint8)
+        depth = background_depth(out["depth"], out["mask"])
+        if self._stop.is_set():  # the client left while we rendered
+            return
+        self.client.scene.set_background_image(img, format="jpeg", jpeg_quality=self.options.jpeg_quality, depth=depth)
+        dt = time.perf_counter() - t0
+        self._background_set = True
+        self.rendered += 1
+        self.last_render_seconds = dt
+        self.render_seconds.append(dt)
+        del self.render_seconds[:-200]
+        self._shown_cam = cam_version
+        self._shown_mode = label
+        self._shown_model = model
+        self._shown_time = time.monotonic()
+        self.log.append((self._shown_time, cam.width, cam.height, full))
+        del self.log[:-100]
+        if full:
+            self.rendered_full += 1
+            self._shown_full_cam = cam_version
+            self.last_latency_seconds = self._shown_time - self._last_move if self._last_move else dt
+        else:
+            self.rendered_low += 1
+            self._last_low_seconds = dt

@@ -1,0 +1,433 @@
+"""The studio without a browser: GUI callbacks, run control, render threads, exports, server."""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("viser")
+
+from studio.reconstruct import ReconstructionSession, config_from_dict, preset  # noqa: E402
+from studio.shader import load_shader, read_shader_checkpoint  # noqa: E402
+from studio.ui import RenderOptions, Studio, StudioOptions, camera_from_viser, mesh_bytes, save_run  # noqa: E402
+from studio.ui.demo import sphere_dataset  # noqa: E402
+from studio.ui.render_thread import VISER_MAX_DEPTH, ClientRenderer, background_depth  # noqa: E402
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(cond, timeout: float = 10.0, every: float = 0.02) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(every)
+    return bool(cond())
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return sphere_dataset(n_views=8, size=48, holdout=4, root=tmp_path_factory.mktemp("sphere"))
+
+
+def make_session(ds) -> ReconstructionSession:
+    cfg = preset("fast")
+    cfg.init.kind = "sphere"
+    cfg.init.sphere_subdivisions = 2
+    cfg.optim.iterations = 10_000
+    return ReconstructionSession(ds.images, ds.masks, ds.cameras, ds.bbox, cfg, profile=True)
+
+
+@pytest.fixture
+def studio(dataset, tmp_path):
+    opts = StudioOptions(autostart=False, eval_every=0, mesh_hz=20.0, gui_hz=20.0, plot_seconds=0.05)
+    st = Studio(make_session(dataset), dataset, port=free_port(), options=opts, run_dir=tmp_path / "run").start()
+    yield st
+    st.stop()
+    assert st.errors == [], st.errors  # no studio thread failed behind the test's back
+
+
+# ------------------------------------------------------------------------------ cameras
+def test_camera_from_viser_inverts_viser_poses(dataset):
+    cams = dataset.cameras
+    for i, pose in enumerate(cams.viser_poses()):
+        c = camera_from_viser(pose["wxyz"], pose["position"], pose["fov"], pose["aspect"], cams.width)
+        assert (c.width, c.height) == (cams.width, cams.height)
+        torch.testing.assert_close(c.R[0], cams.R[i], atol=1e-5, rtol=0)
+        torch.testing.assert_close(c.t[0], cams.t[i], atol=1e-4, rtol=0)
+        torch.testing.assert_close(c.K[0], cams.K[i], atol=1e-3, rtol=0)
+
+
+def test_camera_from_viser_long_side_and_aspect():
+    c = camera_from_viser([1, 0, 0, 0], [0, 0, 0], math.radians(60), 2.0, 128)
+    assert (c.width, c.height) == (128, 64)
+    c = camera_from_viser([1, 0, 0, 0], [0, 0, 0], math.radians(60), 0.5, 128)
+    assert (c.width, c.height) == (64, 128)
+    # vertical fov is kept whatever the size
+    assert float(c.fov_y[0]) == pytest.approx(math.radians(60), abs=1e-5)
+
+
+def test_background_depth_marks_background_far_and_gives_up_beyond_viser_range():
+    depth = np.array([[0.0, 2.0], [3.0, 0.0]], np.float32)
+    mask = depth > 0
+    d = background_depth(depth, mask)
+    assert d[0, 1] == 2.0 and d[1, 0] == 3.0
+    assert d[0, 0] == pytest.approx(VISER_MAX_DEPTH) and d[1, 1] == pytest.approx(VISER_MAX_DEPTH)
+    assert background_depth(depth * 1000, mask) is None  # millimetre scenes: no compositing depth
+
+
+# ------------------------------------------------------------------------- gui callbacks
+def test_gui_weights_and_learning_rates_reach_the_session(studio):
+    s = studio.session
+    for key, value in (("mask", 3.5), ("shading", 0.25), ("laplacian", 12.0), ("normal", 0.05), ("shading_fraction", 0.4)):
+        studio.gui_weights[key].value = value
+        assert getattr(s.weights, key) == pytest.approx(value), key
+    studio.gui_lr_vertices.value = 5e-4
+    studio.gui_lr_shader.value = 2e-3
+    assert s.lr_vertices == pytest.approx(5e-4)
+    assert all(g["lr"] == pytest.approx(5e-4) for g in s.vertex_optimizer.param_groups)
+    assert s.config.optim.lr_shader == pytest.approx(2e-3)
+    assert all(g["lr"] == pytest.approx(2e-3) for g in s.shader_optimizer.param_groups)
+    # the next step uses the new weights: the total is the weighted sum with them
+    studio.step_once()
+    h = s.history
+    w = s.weights
+    total = w.mask * h["mask"][-1] + w.shading * h["shading"][-1] + w.laplacian * h["laplacian"][-1] + w.normal * h["normal"][-1]
+    assert h["total"][-1] == pytest.approx(total, rel=1e-4)
+
+
+def test_gui_remesh_controls_and_iterations(studio):
+    s = studio.session
+    studio.gui_schedule.value = "30, 10 20"
+    assert s.config.remesh.iterations == (10, 20, 30)
+    studio.gui_schedule.value = "10, banana"  # rejected: the schedule stays and the text reverts
+    assert s.config.remesh.iterations == (10, 20, 30)
+    assert studio.gui_schedule.value == "10, 20, 30"
+    studio.gui_edge_factor.value = 0.7
+    assert s.config.remesh.edge_length_factor == pytest.approx(0.7)
+    studio.gui_iterations.value = 123
+    assert s.config.optim.iterations == 123
+    with pytest.raises(ValueError, match="-5"):
+        Studio.parse_schedule("-5")
+
+
+def test_gui_shows_weights_the_session_changed_itself(studio):
+    s = studio.session
+    lap = s.weights.laplacian
+    assert studio.remesh_now()
+    assert s.weights.laplacian == pytest.approx(lap * s.config.remesh.laplacian_factor)
+    assert wait_until(lambda: studio.gui_weights["laplacian"].value == pytest.approx(s.weights.laplacian))
+    assert wait_until(lambda: studio.gui_lr_vertices.value == pytest.approx(s.lr_vertices))
+
+
+# ------------------------------------------------------------------------- run control
+def test_pause_stops_iterations_and_resume_goes_on(studio):
+    s = studio.session
+    assert studio.gui_run.label == "Start"
+    studio.gui_run.value = True  # the button's callbacks, as a click
+    assert studio.state == "training"
+    assert wait_until(lambda: s.iteration >= 3)
+    assert studio.gui_run.label == "Pause"
+    studio.gui_run.value = True
+    assert studio.state == "paused"
+    time.sleep(0.3)  # a step in flight may finish
+    it = s.iteration
+    time.sleep(0.5)
+    assert s.iteration == it
+    assert studio.gui_run.label == "Resume"
+    studio.resume()
+    assert wait_until(lambda: s.iteration > it + 2)
+    studio.pause()
+
+
+def test_training_completes_at_the_iteration_count(studio):
+    s = studio.session
+    studio.gui_iterations.value = 4
+    studio.resume()
+    assert wait_until(lambda: studio.state == "completed")
+    assert s.iteration == 4
+    studio.resume()  # nothing more to do
+    assert studio.state == "completed"
+    studio.gui_iterations.value = 6
+    studio.resume()
+    assert wait_until(lambda: studio.state == "completed" and s.iteration == 6)
+
+
+def test_step_once_and_reset_restore_the_initial_mesh(studio):
+    s = studio.session
+    V0, F0 = s.mesh_world()
+    for _ in range(3):
+        studio.step_once()
+    assert s.iteration == 3 and studio.state == "paused"
+    V1, _ = s.mesh_world()
+    assert np.abs(V1 - V0).max() > 0
+    assert wait_until(lambda: np.allclose(studio.mesh_handle.vertices, V1))  # the browser's copy follows
+    studio.reset()
+    assert s.iteration == 0
+    V2, F2 = s.mesh_world()
+    np.testing.assert_allclose(V2, V0, atol=1e-6)
+    np.testing.assert_array_equal(F2, F0)
+    assert wait_until(lambda: np.allclose(studio.mesh_handle.vertices, V0, atol=1e-6))
+
+
+def test_remesh_replaces_the_browser_mesh(studio):
+    s = studio.session
+    n_faces = len(s.faces)
+    studio.gui_edge_factor.value = 0.5
+    studio.gui_remesh.value = True
+    assert len(s.faces) > n_faces
+    assert wait_until(lambda: len(studio.mesh_handle.faces) == len(s.faces)), (len(studio.mesh_handle.faces), studio.errors)
+    assert any(p["full"] for p in studio.mesh_pushes)
+
+
+def test_frustum_highlight_follows_the_sampled_view(studio):
+    studio.step_once()
+    (v,) = studio.session.last_views
+    assert wait_until(lambda: tuple(studio.frusta[v].color) != tuple(studio.frusta[(v + 1) % len(studio.frusta)].color))
+
+
+# ------------------------------------------------------------------------- panels
+def test_plots_timings_and_heldout_metrics(studio):
+    for _ in range(3):
+        studio.step_once()
+    assert wait_until(lambda: len(studio.gui_loss_plot.data[0]) == 3)
+    assert "rasterization" in studio.gui_timings.content
+    rows = studio.timing_rows()
+    it = next(r for r in rows if r["stage"] == "iteration")
+    assert it["window_ms"] > 0
+    res = studio.evaluate_heldout()
+    assert 0 <= res["iou"] <= 1 and math.isfinite(res["psnr"])
+    assert wait_until(lambda: len(studio.gui_eval_plot.data[0]) == 1)
+    click = type("Event", (), {"client": None})()
+    studio._frustum_click_handler("heldout", 1)(click)
+    assert "held-out view" in studio.gui_compare_text.content
+    assert not studio.heldout_frusta[1].visible  # the camera sits in it: its thumbnail would cover the view
+    studio._frustum_click_handler("train", 2)(click)
+    assert studio.heldout_frusta[1].visible and not studio.frusta[2].visible
+    stats = studio.show_comparison("train", 0)
+    assert 0 <= stats["iou"] <= 1
+    img = studio.gui_compare.image
+    assert img.shape[1] > 3 * img.shape[0] - 1  # photo | render | error side by side
+
+
+def test_eval_thread_runs_every_n_iterations(dataset):
+    opts = StudioOptions(autostart=True, eval_every=3)
+    st = Studio(make_session(dataset), dataset, port=free_port(), options=opts).start()
+    try:
+        assert wait_until(lambda: len(st.eval_history["iteration"]) >= 2, timeout=20)
+    finally:
+        st.stop()
+    assert st.errors == []
+
+
+# ------------------------------------------------------------------------- render thread
+class FakeCamera:
+    def __init__(self, pose):
+        self.wxyz = np.asarray(pose["wxyz"])
+        self.position = np.asarray(pose["position"])
+        self.fov = pose["fov"]
+        self.aspect = 1.0
+        self._cbs = []
+
+    def on_update(self, fn):
+        self._cbs.append(fn)
+        return fn
+
+    def move(self, dz: float) -> None:
+        self.position = self.position * (1 + dz)
+        for fn in self._cbs:
+            fn(self)
+
+
+class FakeScene:
+    def __init__(self):
+        self.images: list[tuple] = []
+        self.lock = threading.Lock()
+
+    def set_background_image(self, image, format="auto", jpeg_quality=None, depth=None):
+        with self.lock:
+            self.images.append((None if image is None else image.shape, depth is not None, time.monotonic()))
+
+
+class FakeClient:
+    client_id = 99
+
+    def __init__(self, pose):
+        self.camera = FakeCamera(pose)
+        self.scene = FakeScene()
+
+
+def test_render_thread_low_res_while_moving_full_res_when_still(dataset):
+    session = make_session(dataset)
+    client = FakeClient(dataset.cameras.viser_poses()[0])
+    mode = ["neural shading"]
+    opts = RenderOptions(moving_resolution=32, still_resolution=96, still_delay=0.2, max_moving_fps=50)
+    r = ClientRenderer(client, session.render, lambda: mode[0], lambda: 0, opts).start()
+    try:
+        for _ in range(5):
+            client.camera.move(0.01)
+            time.sleep(0.05)
+        assert wait_until(lambda: r.rendered_full >= 1, timeout=10)
+        shapes = [im[0] for im in client.scene.images]
+        assert (32, 32, 3) in shapes
+        assert shapes[-1] == (96, 96, 3)
+        assert all(im[1] for im in client.scene.images)  # depth sent for compositing
+        n = r.rendered
+        time.sleep(0.4)
+        assert r.rendered == n  # still camera, unchanged model: nothing more to render
+        mode[0] = "mesh only"
+        r.notify()
+        assert wait_until(lambda: client.scene.images[-1][0] is None)
+        assert r.errors == []
+    finally:
+        r.stop()
+
+
+def test_studio_snapshot_does_not_wait_for_training(studio):
+    with studio.render_snapshot():
+        pass
+    studio.resume()
+    assert wait_until(lambda: studio.session.iteration > 2)
+    with studio.session.lock:  # as if a long step were running
+        t0 = time.perf_counter()
+        with studio.render_snapshot() as snap:
+            assert time.perf_counter() - t0 < 0.05
+    assert snap is not None
+    studio.pause()
+
+
+def test_shader_buckets_cover_every_count_with_little_padding():
+    from studio.ui.server import _BucketedShader
+
+    for n in [1, 1023, 1024, 1025, 8192, 8193, 50_000, 262_144]:
+        q = _BucketedShader.bucket(n)
+        assert n <= q and (q - n < 1024 if n <= 8192 else q <= 1.151 * n), (n, q)
+    assert len({_BucketedShader.bucket(n) for n in range(1, 262_145, 97)}) < 60
+
+
+def test_priority_render_holds_training_back(studio, dataset):
+    s = studio.session
+    studio.options.priority_wait = 5.0
+    studio.resume()
+    assert wait_until(lambda: s.iteration > 1)
+    with studio._priority_cv:
+        studio._priority_renders += 1  # a still view is being rendered
+    time.sleep(0.3)  # the step in flight ends
+    it = s.iteration
+    time.sleep(0.4)
+    assert s.iteration == it
+    with studio._priority_cv:
+        studio._priority_renders -= 1
+        studio._priority_cv.notify_all()
+    assert wait_until(lambda: s.iteration > it)
+    pose = dataset.cameras.viser_poses()[0]
+    cam = camera_from_viser(pose["wxyz"], pose["position"], pose["fov"], 1.0, 32)
+    assert studio.render_view(cam, "shaded", priority=True)["image"].shape == (32, 32, 3)
+    assert studio._priority_renders == 0
+    studio.pause()
+
+
+def test_snapshot_pool_never_overwrites_a_shader_in_use(studio):
+    with studio.render_snapshot() as held:
+        frozen = [p.detach().clone() for p in held.shader.parameters()]
+        for _ in range(3):
+            studio.step_once()
+            with studio.render_snapshot() as newer:  # paused: a current snapshot at once
+                assert newer.shader is not held.shader
+        for a, b in zip(frozen, held.shader.parameters()):
+            torch.testing.assert_close(a, b)  # untouched while in use
+    # the newest snapshot equals the session's shader and shades like it; the pool stays small
+    with studio.render_snapshot() as snap:
+        for a, b in zip(snap.shader.parameters(), studio.session.shader.parameters()):
+            torch.testing.assert_close(a, b.detach())
+        x = torch.rand(1500, 3)
+        n = torch.nn.functional.normalize(torch.randn(1500, 3), dim=-1)
+        with torch.no_grad():
+            torch.testing.assert_close(snap.shader(x, n, -n), studio.session.shader(x, n, -n))
+    assert len(studio._shader_pool) <= 3
+
+
+# ------------------------------------------------------------------------- export and server
+def test_mesh_bytes_round_trip():
+    import io
+
+    import trimesh
+
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float32)
+    F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]], np.int32)
+    for fmt in ("ply", "obj", "glb"):
+        m = trimesh.load(io.BytesIO(mesh_bytes(V, F, fmt)), file_type=fmt, force="mesh", process=False)
+        assert len(m.faces) == 4 and np.allclose(sorted(map(tuple, m.vertices)), sorted(map(tuple, V))), fmt
+
+
+def test_save_run_writes_a_loadable_run_folder(studio, tmp_path):
+    import trimesh
+
+    studio.step_once()
+    out = save_run(studio.session, "/data/sphere", tmp_path / "run")
+    V, F = studio.session.mesh_world()
+    m = trimesh.load(out / "mesh.ply", process=False)
+    np.testing.assert_allclose(m.vertices, V, atol=1e-5)  # world units
+    shader = load_shader(out / "shader.pt")
+    extra = read_shader_checkpoint(out / "shader.pt")["extra"]
+    norm = studio.session.norm
+    assert extra["normalization"]["scale"] == pytest.approx(norm.scale)
+    np.testing.assert_allclose(extra["normalization"]["center"], norm.center.numpy(), atol=1e-6)
+    assert extra["iteration"] == 1
+    for a, b in zip(shader.state_dict().values(), studio.session.shader.state_dict().values()):
+        torch.testing.assert_close(a, b.cpu())
+    cfg_dict = json.loads((out / "config.json").read_text())
+    assert cfg_dict["dataset"].endswith("sphere") and cfg_dict["iteration"] == 1
+    cfg = config_from_dict(cfg_dict)
+    assert cfg.remesh.iterations == studio.session.config.remesh.iterations
+    # the GUI's button writes the same layout into the folder typed in the run folder field,
+    # resolved inside the runs root (the fixture's run_dir is tmp_path / "run")
+    assert studio.runs_root == tmp_path.resolve()
+    studio.gui_run_dir.value = "run2"
+    studio.gui_save.value = True
+    assert (tmp_path / "run2" / "shader.pt").is_file() and (tmp_path / "run2" / "mesh.ply").is_file()
+    for outside in ("../escaped", "/tmp/studio-escaped-run"):
+        studio.gui_run_dir.value = outside
+        studio.gui_save.value = True
+    assert len(studio.save_errors) == 2 and "outside" in studio.save_errors[0]
+    assert not (tmp_path.parent / "escaped").exists() and not Path("/tmp/studio-escaped-run").exists()
+
+
+def test_headless_server_starts_and_stops(dataset):
+    port = free_port()
+    st = Studio(make_session(dataset), dataset, port=port, options=StudioOptions(autostart=False)).start()
+    try:
+        assert st.port == port
+        with urllib.request.urlopen(st.url, timeout=10) as resp:
+            assert resp.status == 200
+            assert b"<html" in resp.read(2000).lower()
+    finally:
+        st.stop()
+    assert not any(t.is_alive() for t in st._threads)
+    with pytest.raises(OSError):
+        urllib.request.urlopen(f"http://127.0.0.1:{port}", timeout=2)
+
+
+def test_render_view_matches_the_dataset_camera(dataset):
+    """The novel-view path renders a training camera like the session's own renderer would."""
+    session = make_session(dataset)
+    st = Studio(session, dataset, port=free_port(), options=StudioOptions(autostart=False))
+    pose = dataset.cameras.viser_poses()[2]
+    cam = camera_from_viser(pose["wxyz"], pose["position"], pose["fov"], pose["aspect"], dataset.width)
+    a = st.render_view(cam, "mask")
+    b = session.render(dataset.cameras[2], "mask")
+    assert (a["mask"] != b["mask"]).mean() < 0.01
+    assert a["mask"].mean() > 0.05
