@@ -10,7 +10,9 @@ Goals: IoU >= 0.97 and PSNR >= 25 dB (default preset); 2000 iterations <= 10 min
 
 from __future__ import annotations
 
-import studio  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads OpenMP)
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads OpenMP; see studio/__init__.py
 
 import argparse
 import json

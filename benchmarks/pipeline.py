@@ -11,7 +11,9 @@ on dtu_scan65_400, MLP within 2x of matmul throughput.
 
 from __future__ import annotations
 
-import studio  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads OpenMP)
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads OpenMP; see studio/__init__.py
 
 import argparse
 import statistics

@@ -27,7 +27,9 @@ from recovered cameras within 20 % of the one from true cameras.
 
 from __future__ import annotations
 
-import studio  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads OpenMP)
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads OpenMP; see studio/__init__.py
 
 import argparse
 import json

@@ -11,7 +11,9 @@ the vertex positions. Targets (issue 2, 2-core CPU): 2k faces at 256x256 <= 0.05
 
 from __future__ import annotations
 
-import studio  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads OpenMP)
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads OpenMP; see studio/__init__.py
 
 import argparse
 import statistics

@@ -12,7 +12,9 @@ step uses the matmul units. On a shared machine the numbers move by 10-30 %.
 
 from __future__ import annotations
 
-import studio  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads OpenMP)
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads OpenMP; see studio/__init__.py
 
 import platform
 import statistics
