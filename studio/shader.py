@@ -227,6 +227,7 @@ class NeuralShader(nn.Module):
 # Reduced precision
 
 _BF16_SUPPORT: dict[str, bool] = {}
+_BUCKET = 2048  # bf16 point counts are padded to a multiple of this (see ``shade``)
 _BF16_WARNED: set[str] = set()
 
 
@@ -274,9 +275,18 @@ def shade(
     device = position.device
     if precision == "bf16":
         if bf16_supported(device):
+            # Pad the point count up to a multiple of _BUCKET: oneDNN builds (and caches) bf16
+            # kernels per input shape, and every iteration and every novel view brings a new
+            # count. Unpadded, the primitive cache grew the process by ~35 MB per iteration
+            # (2.3 GB after 60 DTU iterations) and rebuilt kernels each call.
+            P = position.shape[0]
+            Pb = -(-P // _BUCKET) * _BUCKET
+            if Pb != P:
+                pad = lambda x: torch.cat([x, x.new_zeros(Pb - P, x.shape[1])])  # noqa: E731
+                position, normal, view_dir = pad(position), pad(normal), pad(view_dir)
             with torch.autocast(device.type, dtype=torch.bfloat16):
                 rgb = shader(position, normal, view_dir)
-            return rgb.float()
+            return rgb[:P].float()
         if device.type not in _BF16_WARNED:
             _BF16_WARNED.add(device.type)
             warnings.warn(f"bfloat16 autocast unsupported on {device.type}; shading in float32")
