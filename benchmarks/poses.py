@@ -35,16 +35,10 @@ import sys  # noqa: E402
 # the package, not benchmarks/studio.py, must answer `import studio`
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import argparse
-import json
-import sys
-import time
-from pathlib import Path
-
-# benchmarks/studio.py would shadow the studio package for `python benchmarks/poses.py`
-_HERE = Path(__file__).resolve().parent
-sys.path = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-sys.path.insert(0, str(_HERE.parent))
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
