@@ -36,7 +36,7 @@ def load_scene(name: str):
     from studio.data import load_dataset
 
     if name == "satellite":
-        from studio.data.synth import default_scene
+        from studio.data.procedural import default_scene
 
         return load_dataset(default_scene())
     if name == "dtu65":
