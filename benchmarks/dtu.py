@@ -27,8 +27,8 @@ import numpy as np
 import torch
 
 from studio.data import load_dataset
-from studio.evaluation import view_metrics
-from studio.reconstruct import ReconstructionSession, preset
+from studio.evaluation import fit_and_score
+from studio.reconstruct import preset, scale_iterations
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -37,22 +37,9 @@ def run(scan: str, preset_name: str, iterations: int | None, holdout: int, out: 
     ds = load_dataset(DATA / f"dtu_scan{scan}_400", holdout=holdout)
     cfg = preset(preset_name)
     if iterations:
-        s = iterations / cfg.optim.iterations
-        cfg.remesh.iterations = tuple(int(round(i * s)) for i in cfg.remesh.iterations)
-        cfg.optim.iterations = iterations
-    t0 = time.perf_counter()
-    session = ReconstructionSession(ds.images, ds.masks, ds.cameras, ds.bbox, cfg, log=lambda m: None)
-    def progress(r):
-        if r.iteration % 250 == 0:
-            print(f"  [{r.iteration}/{cfg.optim.iterations}] {time.perf_counter() - t0:.0f} s, {session.faces.shape[0]} faces", flush=True)
-
-    session.run(callback=progress)
-    wall = time.perf_counter() - t0
-    ho = ds.heldout
-    snap = session.snapshot()
-    per = [view_metrics(snap.render(ho.cameras[i]), ho.images[i].numpy(), ho.masks[i].numpy()) for i in range(len(ho))]
-    res = {k: float(np.mean([p[k] for p in per])) for k in ("iou", "psnr", "ssim")}
-    res.update(scan=scan, preset=preset_name, seconds=wall, its=cfg.optim.iterations / wall, faces=int(session.faces.shape[0]))
+        scale_iterations(cfg, iterations)
+    session, res = fit_and_score(ds, cfg)
+    res.update(scan=scan, preset=preset_name)
     if out is not None:
         from studio.runio import save_run
 

@@ -32,9 +32,9 @@ import numpy as np
 import trimesh
 
 from studio.data import load_dataset
-from studio.evaluation import view_metrics
+from studio.evaluation import fit_and_score
 from studio.metrics import surface_metrics
-from studio.reconstruct import ReconstructionSession, preset
+from studio.reconstruct import preset, scale_iterations
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -60,25 +60,12 @@ def run(root: Path, preset_name: str, iterations: int | None, holdout: int, save
     ds = load_dataset(root, holdout=holdout)
     cfg = preset(preset_name)
     if iterations:
-        s = iterations / cfg.optim.iterations
-        cfg.remesh.iterations = tuple(int(round(i * s)) for i in cfg.remesh.iterations)
-        cfg.optim.iterations = iterations
-    t0 = time.perf_counter()
-    session = ReconstructionSession(ds.images, ds.masks, ds.cameras, ds.bbox, cfg, log=lambda m: None)
-    def progress(r):
-        if r.iteration % 250 == 0:
-            print(f"  [{r.iteration}/{cfg.optim.iterations}] {time.perf_counter() - t0:.0f} s, {session.faces.shape[0]} faces", flush=True)
-
-    session.run(callback=progress)
-    wall = time.perf_counter() - t0
-    ho = ds.heldout
-    snap = session.snapshot()
-    per = [view_metrics(snap.render(ho.cameras[i]), ho.images[i].numpy(), ho.masks[i].numpy()) for i in range(len(ho))]
-    res = {k: float(np.mean([p[k] for p in per])) for k in ("iou", "psnr", "ssim")}
+        scale_iterations(cfg, iterations)
+    session, res = fit_and_score(ds, cfg)
     V, F = session.mesh_world()
     gt = trimesh.load(ds.gt_mesh, force="mesh", process=False)
     res.update(surface_metrics(V, F, np.asarray(gt.vertices), np.asarray(gt.faces), 100_000))
-    res.update(preset=preset_name, seconds=wall, faces=int(len(F)))
+    res.update(preset=preset_name)
     if save is not None:
         from studio.runio import save_run
 

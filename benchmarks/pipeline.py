@@ -26,7 +26,7 @@ from pathlib import Path
 
 import torch
 
-from studio.reconstruct import ReconstructionSession, preset
+from studio.reconstruct import ReconstructionSession, preset, scale_iterations
 from studio.shader import NeuralShader, shade
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -95,10 +95,7 @@ def main() -> None:
             print(f"{name}: skipped (data not found)")
             continue
         for prec in args.precision:
-            cfg = preset("default")
-            s = args.iterations / cfg.optim.iterations
-            cfg.remesh.iterations = tuple(int(round(i * s)) for i in cfg.remesh.iterations)
-            cfg.optim.iterations = args.iterations
+            cfg = scale_iterations(preset("default"), args.iterations)
             cfg.optim.precision = prec
             session = ReconstructionSession(ds.images, ds.masks, ds.cameras, ds.bbox, cfg, log=lambda m: None)
             session.step()  # warm-up

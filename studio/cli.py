@@ -72,13 +72,11 @@ class Reconstruct:
     """Write profile.json and print the hierarchical timing table at the end."""
 
     def config(self):
-        from studio.reconstruct import preset
+        from studio.reconstruct import preset, scale_iterations
 
         cfg = preset(self.preset)
         if self.iterations is not None:
-            scale = self.iterations / cfg.optim.iterations
-            cfg.remesh.iterations = tuple(int(round(i * scale)) for i in cfg.remesh.iterations)
-            cfg.optim.iterations = self.iterations
+            scale_iterations(cfg, self.iterations)
         if self.init is not None:
             cfg.init.kind = self.init
         if self.init_mesh is not None:

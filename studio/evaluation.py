@@ -37,6 +37,33 @@ def view_metrics(pred: dict, image: np.ndarray, mask: np.ndarray) -> dict:
     }
 
 
+def fit_and_score(ds, cfg, log_every: int = 250):
+    """Reconstruct on ``ds`` (training views) and score its held-out views.
+
+    Returns (session, {"iou", "psnr", "ssim", "seconds", "its", "faces"}); prints progress
+    every ``log_every`` iterations (0: silent).
+    """
+    import time
+
+    from studio.reconstruct import ReconstructionSession
+
+    t0 = time.perf_counter()
+    session = ReconstructionSession(ds.images, ds.masks, ds.cameras, ds.bbox, cfg, log=lambda m: None)
+
+    def progress(r):
+        if log_every and r.iteration % log_every == 0:
+            print(f"  [{r.iteration}/{cfg.optim.iterations}] {time.perf_counter() - t0:.0f} s, {session.faces.shape[0]} faces", flush=True)
+
+    session.run(callback=progress)
+    wall = time.perf_counter() - t0
+    ho = ds.heldout if ds.heldout is not None else ds
+    snap = session.snapshot()
+    per = [view_metrics(snap.render(ho.cameras[i]), ho.images[i].numpy(), ho.masks[i].numpy()) for i in range(len(ho))]
+    res = {k: float(np.mean([p[k] for p in per])) for k in ("iou", "psnr", "ssim")}
+    res.update(seconds=wall, its=cfg.optim.iterations / wall, faces=int(session.faces.shape[0]))
+    return session, res
+
+
 def error_panel(true: np.ndarray, pred: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """[H, 3W, 3] uint8: true | rendered | |error| (x4, inside the true mask)."""
     err = np.abs(pred - true).mean(-1, keepdims=True) * 4 * (mask[..., None] > 0.5)

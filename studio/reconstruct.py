@@ -131,6 +131,14 @@ def preset(name: str) -> ReconConfig:
     return PRESETS[name]()
 
 
+def scale_iterations(cfg: ReconConfig, iterations: int) -> ReconConfig:
+    """Set the iteration count and scale the remesh schedule with it (same mix of mesh sizes)."""
+    s = iterations / cfg.optim.iterations
+    cfg.remesh.iterations = tuple(int(round(i * s)) for i in cfg.remesh.iterations)
+    cfg.optim.iterations = iterations
+    return cfg
+
+
 def config_to_dict(cfg: ReconConfig) -> dict:
     def conv(x):
         if isinstance(x, Path):
