@@ -431,3 +431,35 @@ def test_render_view_matches_the_dataset_camera(dataset):
     b = session.render(dataset.cameras[2], "mask")
     assert (a["mask"] != b["mask"]).mean() < 0.01
     assert a["mask"].mean() > 0.05
+
+
+def test_dataset_upload_is_checked_extracted_and_validated(studio, tmp_path):
+    import io
+    import zipfile
+
+    from scene_utils import make_scene
+    from studio.data import load_dataset
+    from studio.ui.upload import UploadError
+
+    root, _ = make_scene(tmp_path / "scene", n_views=6, size=32)
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as z:
+        for p in sorted(root.rglob("*")):
+            if p.is_file() and p.suffix in (".png", ".txt"):
+                z.write(p, Path("scene") / p.relative_to(root))
+    out = studio.accept_upload("scene.zip", buf.getvalue())
+    assert studio.uploads_root.resolve() in out.parents
+    assert len(load_dataset(out)) == 6
+    # an archive of harmless files that is no dataset is removed again
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as z:
+        z.writestr("notes.txt", "hello")
+    before = set(studio.uploads_root.iterdir())
+    with pytest.raises(UploadError, match="not a usable dataset"):
+        studio.accept_upload("notes.zip", buf.getvalue())
+    assert set(studio.uploads_root.iterdir()) == before
+    with pytest.raises(UploadError, match="escapes"):
+        bad = io.BytesIO()
+        with zipfile.ZipFile(bad, "w") as z:
+            z.writestr("../../evil.png", b"\x89PNG\r\n\x1a\n")
+        studio.accept_upload("evil.zip", bad.getvalue())

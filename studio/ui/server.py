@@ -207,6 +207,8 @@ class Studio:
         self.dataset_path = dataset_path
         self.run_dir = Path(run_dir) if run_dir is not None else Path("runs") / time.strftime("studio-%Y%m%d-%H%M%S")
         self.runs_root = self.run_dir.resolve().parent
+        self.uploads_root = self.runs_root.parent / "uploads"  # the only place uploads are written
+        self.max_upload_bytes = 512 * 1024 * 1024
         self.state: State = "training" if self.options.autostart else "paused"
         self.started = self.options.autostart
         self.server = None
@@ -832,6 +834,19 @@ class Studio:
             out = self.save_run(target)
             self._notify(event.client, "Run saved", f"{out} (mesh.ply, shader.pt, config.json)")
 
+        with gui.add_folder("Data", expand_by_default=False):
+            self.gui_upload = gui.add_upload_button("Upload dataset (.zip)", mime_type="application/zip")
+
+        @self.gui_upload.on_upload
+        def _(event) -> None:
+            f = self.gui_upload.value
+            try:
+                out = self.accept_upload(f.name, f.content)
+            except (UploadError, ValueError) as e:
+                self._notify(event.client, "Upload rejected", " ".join(str(e).split()), color="red")
+                return
+            self._notify(event.client, "Dataset uploaded", f"{out}: open it with `python app.py {out}`")
+
         with gui.add_folder("Log", expand_by_default=False):
             self.gui_log = gui.add_markdown("")
 
@@ -864,6 +879,25 @@ class Studio:
                 raise ValueError(f"{tok!r} is not a non-negative whole iteration number")
             out.append(v)
         return tuple(sorted(set(out)))
+
+    def accept_upload(self, filename: str, content: bytes) -> Path:
+        """Extract an uploaded zip into ``uploads_root`` (checked by ``safe_extract``) and
+        validate it as a dataset; a folder that does not load is removed again."""
+        import shutil
+
+        from studio.data import DatasetError, load_dataset
+        from studio.ui.upload import safe_extract
+
+        stem = Path(filename).stem or "dataset"
+        name = "".join(c if c.isalnum() or c in "-_" else "_" for c in stem)[:64] + time.strftime("-%Y%m%d-%H%M%S")
+        self.uploads_root.mkdir(parents=True, exist_ok=True)
+        out = safe_extract(content, self.uploads_root, name, max_bytes=self.max_upload_bytes)
+        try:
+            load_dataset(out)
+        except (DatasetError, ValueError) as e:
+            shutil.rmtree(out, ignore_errors=True)
+            raise UploadError(f"{filename}: not a usable dataset ({e})") from None
+        return out
 
     def save_run(self, out_dir: str | Path | None = None) -> Path:
         return save_run(self.session, self.dataset_path, out_dir if out_dir else self.run_dir)
