@@ -59,7 +59,7 @@ def default_data() -> Path:
 
 def main(args: AppArgs) -> int:
     from studio.data import DatasetError, load_dataset
-    from studio.reconstruct import ReconstructionError, ReconstructionSession, preset
+    from studio.reconstruct import ReconstructionError, ReconstructionSession, preset, scale_iterations
     from studio.ui import Studio, StudioOptions
 
     data = args.data
@@ -73,7 +73,7 @@ def main(args: AppArgs) -> int:
         return 2
     cfg = preset(args.preset)
     if args.iterations is not None:
-        cfg.optim.iterations = int(args.iterations)
+        scale_iterations(cfg, int(args.iterations))  # the remesh schedule scales along
     print(f"{data}: {len(ds)} training views of {ds.width}x{ds.height} ({ds.format})"
           + (f", {len(ds.heldout)} held out" if ds.heldout is not None else ""), flush=True)
     try:
@@ -86,6 +86,7 @@ def main(args: AppArgs) -> int:
     except ValueError as e:  # e.g. an empty visual hull, with its diagnosis
         print(f"error: {e}", file=sys.stderr)
         return 2
+    session.holdout = args.holdout if ds.heldout is not None else 0  # recorded in saved runs
     opts = StudioOptions(autostart=not args.paused, eval_every=args.eval_every)
     studio = Studio(session, ds, host=args.host, port=args.port, options=opts, dataset_path=data, run_dir=args.run_dir).start()
     print(f"studio running at {studio.url}  (Ctrl+C to stop)", flush=True)

@@ -276,6 +276,7 @@ class ReconstructionSession:
         self.topology_version = 0
         self.rollbacks = 0
         self._last_good = None
+        self.holdout = 0  # every k-th view of the dataset was held out (metadata for run folders)
 
     # ------------------------------------------------------------------ set-up helpers
     def log(self, msg: str) -> None:

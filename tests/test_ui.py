@@ -463,3 +463,20 @@ def test_dataset_upload_is_checked_extracted_and_validated(studio, tmp_path):
         with zipfile.ZipFile(bad, "w") as z:
             z.writestr("../../evil.png", b"\x89PNG\r\n\x1a\n")
         studio.accept_upload("evil.zip", bad.getvalue())
+
+
+def test_a_run_saved_in_the_studio_is_evaluated_and_resumed_by_the_cli(studio, dataset, tmp_path):
+    import torch
+
+    from studio.cli import Evaluate, run_command
+
+    for _ in range(3):
+        studio.step_once()
+    from scene_utils import make_scene
+
+    out = studio.save_run(tmp_path / "saved")
+    data, _ = make_scene(tmp_path / "scene", n_views=4, size=32)  # any dataset on disk will do
+    assert run_command(Evaluate(run_dir=out, data=data)) == 0
+    assert "iou" in json.loads((out / "metrics.json").read_text())
+    state = torch.load(out / "session.pt", weights_only=False)
+    assert state["iteration"] == studio.session.iteration

@@ -56,6 +56,9 @@ def shader_bytes(session: ReconstructionSession, dataset_path: str | os.PathLike
         return path.read_bytes()
 
 
+from studio.runio import atomic_write_bytes  # noqa: E402
+
+
 def save_run(session: ReconstructionSession, dataset_path: str | os.PathLike | None, out_dir: str | os.PathLike) -> Path:
     """Write the session's current state as a run folder; returns the folder.
 
@@ -78,7 +81,17 @@ def save_run(session: ReconstructionSession, dataset_path: str | os.PathLike | N
             running_weights=dataclasses.asdict(session.weights),
             lr_vertices=float(session.lr_vertices),
         )
+        # what `studio evaluate` / `render` read to find the data (as `reconstruct` writes it)
+        cfg["run"] = {"data": cfg["dataset"], "holdout": int(session.holdout)}
         history = {k: list(v) for k, v in session.history.items()}
+        state = session.state_dict()  # for `reconstruct --resume DIR` and the studio's Resume
+    import io
+
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    atomic_write_bytes(out / "session.pt", buf.getvalue())
     _write_text(out / "config.json", json.dumps(cfg, indent=2))
     _write_text(out / "history.json", json.dumps(history))
     return out
