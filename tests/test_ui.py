@@ -480,3 +480,17 @@ def test_a_run_saved_in_the_studio_is_evaluated_and_resumed_by_the_cli(studio, d
     assert "iou" in json.loads((out / "metrics.json").read_text())
     state = torch.load(out / "session.pt", weights_only=False)
     assert state["iteration"] == studio.session.iteration
+
+
+def test_resume_button_restores_a_saved_session(studio, tmp_path):
+    for _ in range(4):
+        studio.step_once()
+    studio.save_run(tmp_path / "ckpt")
+    V_saved = studio.session.vertices.clone()
+    for _ in range(3):
+        studio.step_once()
+    assert studio.session.iteration == 7
+    assert studio.resume_from("ckpt") == 4
+    assert torch.equal(studio.session.vertices, V_saved)
+    with pytest.raises(Exception, match="outside"):
+        studio.resume_from("../../etc")

@@ -816,6 +816,7 @@ class Studio:
             self.gui_dl_shader = gui.add_button("Download shader")
             self.gui_run_dir = gui.add_text("Run folder", self.run_dir.name, hint=f"inside {self.runs_root}")
             self.gui_save = gui.add_button("Save run")
+            self.gui_resume = gui.add_button("Resume from run folder")
         for fmt, h in self.gui_dl.items():
             h.on_click(self._download_handler(fmt))
 
@@ -833,6 +834,15 @@ class Studio:
                 return
             out = self.save_run(target)
             self._notify(event.client, "Run saved", f"{out} (mesh.ply, shader.pt, config.json)")
+
+        @self.gui_resume.on_click
+        def _(event) -> None:
+            try:
+                it = self.resume_from(self.gui_run_dir.value.strip() or self.run_dir.name)
+            except (UploadError, ValueError, FileNotFoundError, KeyError, RuntimeError) as e:
+                self._notify(event.client, "Not resumed", " ".join(str(e).split()), color="red")
+                return
+            self._notify(event.client, "Resumed", f"continuing at iteration {it}")
 
         with gui.add_folder("Data", expand_by_default=False):
             self.gui_upload = gui.add_upload_button("Upload dataset (.zip)", mime_type="application/zip")
@@ -879,6 +889,18 @@ class Studio:
                 raise ValueError(f"{tok!r} is not a non-negative whole iteration number")
             out.append(v)
         return tuple(sorted(set(out)))
+
+    def resume_from(self, folder: str) -> int:
+        """Load ``session.pt`` of a run folder inside ``runs_root`` into the session."""
+        import torch
+
+        path = resolve_inside(self.runs_root, folder) / "session.pt"
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no saved session (save a run or run `studio reconstruct` first)")
+        state = torch.load(path, map_location=self.session.device, weights_only=False)
+        with self.session.lock:
+            self.session.load_state_dict(state)
+            return int(self.session.iteration)
 
     def accept_upload(self, filename: str, content: bytes) -> Path:
         """Extract an uploaded zip into ``uploads_root`` (checked by ``safe_extract``) and
