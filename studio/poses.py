@@ -181,8 +181,8 @@ class RefineConfig:
 
     resolutions: tuple[int, ...] = (64, 128, 256)
     """Image heights of the refinement stages (capped at the images' own)."""
-    steps: int = 120
-    """Adam steps per stage."""
+    steps: int = 150
+    """Adam steps per stage (120 left the satellite's cameras 2x further from the truth)."""
     lr_px: float = 0.5
     """Step size in pixels of silhouette motion at the stage resolution (cosine decay to a tenth)."""
     lr_shape: float = 0.02
@@ -201,7 +201,7 @@ class ModelConfig:
 
     init_shape: Literal["box", "ellipsoid"] = "box"
     """Shape fitted to the silhouettes when no mesh is given."""
-    rounds: int = 2
+    rounds: int = 3
     """Alternations: refit the model (tolerant visual hull) to the cameras, refine the cameras."""
     hull_resolution: int = 96
     """Grid points per axis of the visual hull refit."""
