@@ -85,6 +85,7 @@ from studio.render import antialias, face_neighbors, rasterize
 
 __all__ = [
     "Candidates",
+    "ConstantRate",
     "ImageSequence",
     "ModelConfig",
     "PoseFitConfig",
@@ -98,13 +99,16 @@ __all__ = [
     "box_from_silhouettes",
     "coarse_search",
     "evaluate_poses",
+    "fit_constant_rate",
     "fit_preset",
+    "initial_model",
     "load_views",
     "recover_poses",
     "refine_poses",
     "repair_outliers",
     "select_sequence",
     "soft_visual_hull",
+    "trajectory_stats",
     "write_dataset",
 ]
 

@@ -22,6 +22,7 @@ from torch import Tensor
 __all__ = [
     "Similarity",
     "align_trajectory",
+    "centers",
     "dice_loss",
     "geodesic_deg",
     "hat",
