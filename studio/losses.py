@@ -111,7 +111,7 @@ def laplacian_loss(
     assert V.shape == (N, 3), V.shape
     assert edges.dim() == 2 and edges.shape[1] == 2, edges.shape
     e0, e1 = edges[:, 0], edges[:, 1]
-    nbr_sum = torch.zeros_like(V).index_add_(0, e0, V[e1]).index_add_(0, e1, V[e0])
+    nbr_sum = torch.zeros_like(V).index_add_(0, e0, V.index_select(0, e1)).index_add_(0, e1, V.index_select(0, e0))
     ones = torch.ones(e0.shape[0], device=V.device, dtype=V.dtype)
     deg = torch.zeros(N, device=V.device, dtype=V.dtype).index_add_(0, e0, ones).index_add_(0, e1, ones)
     inv_deg = torch.where(deg > 0, 1.0 / deg.clamp(min=1.0), torch.zeros_like(deg))
@@ -131,5 +131,5 @@ def normal_consistency_loss(
     assert face_normals.dim() == 2 and face_normals.shape[1] == 3, face_normals.shape
     assert face_pairs.dim() == 2 and face_pairs.shape[1] == 2, face_pairs.shape
     n = F.normalize(face_normals, dim=1)
-    cos = (n[face_pairs[:, 0]] * n[face_pairs[:, 1]]).sum(dim=1)
+    cos = (n.index_select(0, face_pairs[:, 0]) * n.index_select(0, face_pairs[:, 1])).sum(dim=1)
     return (1.0 - cos).square().mean()

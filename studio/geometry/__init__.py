@@ -3,6 +3,7 @@
 from studio.geometry.mesh import (
     MeshTopology,
     face_areas,
+    face_cross,
     face_normals,
     mean_edge_length,
     signed_volume,
@@ -17,6 +18,7 @@ __all__ = [
     "VisualHullError",
     "check_remesh",
     "face_areas",
+    "face_cross",
     "face_normals",
     "isotropic_remesh",
     "load_init_mesh",

@@ -15,6 +15,7 @@ from torch import Tensor
 __all__ = [
     "MeshTopology",
     "face_areas",
+    "face_cross",
     "face_normals",
     "mean_edge_length",
     "signed_volume",
@@ -31,8 +32,11 @@ def _check_mesh(V: Tensor, F: Tensor) -> None:
 
 def _face_cross(V: Tensor, F: Tensor) -> Tensor:
     """[F, 3] ``(v1 - v0) x (v2 - v0)``: the face normal scaled by twice the face area."""
-    v0, v1, v2 = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-    return torch.cross(v1 - v0, v2 - v0, dim=-1)
+    # index_select, not V[F]: its backward is an index_add, ~2x faster on CPU than the
+    # accumulating index_put that advanced indexing falls back to.
+    v = V.index_select(0, F.reshape(-1)).reshape(-1, 3, 3)
+    v0 = v[:, 0]
+    return torch.cross(v[:, 1] - v0, v[:, 2] - v0, dim=-1)
 
 
 def face_normals(V: Tensor, F: Tensor) -> Tensor:
@@ -52,16 +56,22 @@ def face_areas(V: Tensor, F: Tensor) -> Tensor:
     return 0.5 * _face_cross(V, F).norm(dim=-1)
 
 
-def vertex_normals(V: Tensor, F: Tensor) -> Tensor:
+def face_cross(V: Tensor, F: Tensor) -> Tensor:
+    """[F, 3] unnormalized face normals ``(v1 - v0) x (v2 - v0)`` (length = twice the area)."""
+    _check_mesh(V, F)
+    return _face_cross(V, F)
+
+
+def vertex_normals(V: Tensor, F: Tensor, cross: Tensor | None = None) -> Tensor:
     """Area-weighted unit vertex normals [V, 3] (zero for vertices in no face).
 
     Each face adds its area-scaled normal (half the edge cross product) to its three vertices;
-    the sum is normalized.
+    the sum is normalized. ``cross`` [F, 3]: :func:`face_cross` of (V, F) if already computed.
     """
     _check_mesh(V, F)
-    fn = _face_cross(V, F)  # [F, 3], |fn| = 2 * area: the weighting is by area
-    n = torch.zeros_like(V)
-    n = n.index_add(0, F[:, 0], fn).index_add(0, F[:, 1], fn).index_add(0, F[:, 2], fn)
+    fn = _face_cross(V, F) if cross is None else cross  # [F, 3], |fn| = 2 * area: area weighting
+    # one index_add over all three corners (same sums as three passes, one kernel)
+    n = torch.zeros_like(V).index_add(0, F.reshape(-1), fn.repeat_interleave(3, dim=0))
     return torch.nn.functional.normalize(n, dim=-1, eps=1e-20)
 
 
@@ -213,7 +223,7 @@ class MeshTopology:
         A vertex without neighbours gets ``-V`` (its row of D^-1 A is zero), as in NDS.
         """
         assert V.dim() == 2 and V.shape[0] == self.num_vertices, (V.shape, self.num_vertices)
-        s = torch.zeros_like(V).index_add(0, self._nbr_src, V[self._nbr_dst])
+        s = torch.zeros_like(V).index_add(0, self._nbr_src, V.index_select(0, self._nbr_dst))
         inv_deg = 1.0 / self.degree.clamp(min=1).to(V.dtype)
         return s * inv_deg[:, None] - V
 

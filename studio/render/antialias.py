@@ -197,7 +197,7 @@ def antialias(
     e, de, _, _ = exit_edge(fs, corners(fs))
     t_star = -(e.gather(1, ks[:, None]) / de.gather(1, ks[:, None]))[:, 0]
     flat = color.reshape(-1, C)
-    cp, cq = flat[p[sel]], flat[q[sel]]
+    cp, cq = flat.index_select(0, p[sel]), flat.index_select(0, q[sel])
     alpha = (t_star - 0.5).to(color.dtype)[:, None]
     into_q = alpha > 0
     # edge inside q's pixel: q gains coverage alpha of p's colour; else p loses -alpha
