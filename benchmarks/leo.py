@@ -6,7 +6,7 @@
 Scenes: the procedural satellite (the embedded default scene) and the Hubble model from
 ../shared/data (skipped when absent), 60 views at 256x256 in a tumble. For each preset the
 script reconstructs on the training views and reports, over the held-out poses, LEO's metrics
-(silhouette IoU, image SSIM) and PSNR, plus Chamfer / F-score against ``gt_mesh.ply``.
+(silhouette IoU, whole-image SSIM) and PSNR, SSIM inside the true mask, plus Chamfer / F-score against ``gt_mesh.ply``.
 ``silhouette-only`` is LEO's baseline: a sphere deformed by a silhouette loss with
 smoothness regularizers only. Goal for ``default`` on the satellite: IoU >= 0.97,
 SSIM >= 0.9, Chamfer <= 0.5% of the bounding-box diagonal.
@@ -82,7 +82,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
-    print(f"{'scene':>10} {'preset':>16} {'IoU':>7} {'SSIM':>6} {'PSNR':>6} {'Chamfer%':>9} {'F@0.5%':>7} {'F@1%':>6} {'NC':>6} {'time s':>7}")
+    print("SSIM: LEO's image SSIM (whole frame, black background); SSIMm: inside the true mask only")
+    print(f"{'scene':>10} {'preset':>16} {'IoU':>7} {'SSIM':>6} {'SSIMm':>6} {'PSNR':>6} {'Chamfer%':>9} {'F@0.5%':>7} {'F@1%':>6} {'NC':>6} {'time s':>7}")
     rows = []
     for name in args.scenes:
         root = scene_dir(name)
@@ -94,7 +95,7 @@ def main() -> None:
             r["scene"] = name
             rows.append(r)
             print(
-                f"{name:>10} {p:>16} {r['iou']:>7.4f} {r['ssim']:>6.3f} {r['psnr']:>6.2f} {100 * r['chamfer_rel']:>9.3f} "
+                f"{name:>10} {p:>16} {r['iou']:>7.4f} {r['ssim_full']:>6.3f} {r['ssim']:>6.3f} {r['psnr']:>6.2f} {100 * r['chamfer_rel']:>9.3f} "
                 f"{r['fscore_0.5']:>7.3f} {r['fscore_1']:>6.3f} {r['normal_consistency']:>6.3f} {r['seconds']:>7.0f}",
                 flush=True,
             )

@@ -28,19 +28,26 @@ def _to_u8(img: np.ndarray) -> np.ndarray:
 
 
 def view_metrics(pred: dict, image: np.ndarray, mask: np.ndarray) -> dict:
-    """IoU of the silhouettes; PSNR and SSIM of the shaded image inside the true mask."""
+    """IoU of the silhouettes; PSNR and SSIM of the shaded image inside the true mask; and
+    ``ssim_full``, LEO's image SSIM: the whole rendering (black background) against the whole
+    true image with its background set to black."""
     m = mask > 0.5
+    true_black = image * m[..., None]
     return {
         "iou": mask_iou(pred["mask"], m),
-        "psnr": psnr(pred["image"], image * m[..., None], m),
-        "ssim": ssim(pred["image"] * m[..., None], image * m[..., None], m),
+        "psnr": psnr(pred["image"], true_black, m),
+        "ssim": ssim(pred["image"] * m[..., None], true_black, m),
+        "ssim_full": ssim(pred["image"], true_black),
     }
+
+
+METRIC_KEYS = ("iou", "psnr", "ssim", "ssim_full")
 
 
 def fit_and_score(ds, cfg, log_every: int = 250):
     """Reconstruct on ``ds`` (training views) and score its held-out views.
 
-    Returns (session, {"iou", "psnr", "ssim", "seconds", "its", "faces"}); prints progress
+    Returns (session, {"iou", "psnr", "ssim", "ssim_full", "seconds", "its", "faces"}); prints progress
     every ``log_every`` iterations (0: silent).
     """
     import time
@@ -59,7 +66,7 @@ def fit_and_score(ds, cfg, log_every: int = 250):
     ho = ds.heldout if ds.heldout is not None else ds
     snap = session.snapshot()
     per = [view_metrics(snap.render(ho.cameras[i]), ho.images[i].numpy(), ho.masks[i].numpy()) for i in range(len(ho))]
-    res = {k: float(np.mean([p[k] for p in per])) for k in ("iou", "psnr", "ssim")}
+    res = {k: float(np.mean([p[k] for p in per])) for k in METRIC_KEYS}
     res.update(seconds=wall, its=cfg.optim.iterations / wall, faces=int(session.faces.shape[0]))
     return session, res
 
@@ -92,7 +99,7 @@ def evaluate_run(
         per_view.append(view_metrics(pred, img, m))
         if len(panels) < 8:
             panels.append(error_panel(img * (m[..., None] > 0.5), pred["image"], m))
-    metrics: dict = {k: float(np.mean([v[k] for v in per_view])) for k in ("iou", "psnr", "ssim")}
+    metrics: dict = {k: float(np.mean([v[k] for v in per_view])) for k in METRIC_KEYS}
     metrics["views"] = len(views)
     metrics["heldout"] = ds.heldout is not None
     metrics["faces"] = int(len(run.faces))

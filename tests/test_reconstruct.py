@@ -123,7 +123,7 @@ def test_cli_reconstruct_evaluate_render(tmp_path):
     r = subprocess.run(env_py + ["evaluate", str(out)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     m = json.loads((out / "metrics.json").read_text())
-    for k in ("iou", "psnr", "ssim", "chamfer", "chamfer_rel", "accuracy", "completeness", "normal_consistency", "fscore_0.5", "fscore_1"):
+    for k in ("iou", "psnr", "ssim", "ssim_full", "chamfer", "chamfer_rel", "accuracy", "completeness", "normal_consistency", "fscore_0.5", "fscore_1"):
         assert k in m, k
     assert m["views"] == 2 and m["iou"] > 0.8
     assert (out / "heldout.png").exists()

@@ -494,3 +494,39 @@ def test_resume_button_restores_a_saved_session(studio, tmp_path):
     assert torch.equal(studio.session.vertices, V_saved)
     with pytest.raises(Exception, match="outside"):
         studio.resume_from("../../etc")
+
+
+def test_render_budget_bounds_the_duty_of_all_threads():
+    """Four threads rendering as fast as the shared budget lets them spend at most duty x time
+    (plus one burst and one reservation each)."""
+    import threading as th
+    import time as tm
+
+    from studio.ui import RenderBudget
+
+    budget = RenderBudget(duty=0.25, burst=0.05)
+    stop = th.Event()
+
+    def worker():
+        while not stop.is_set():
+            wait = budget.acquire(0.01)
+            if wait > 0:
+                tm.sleep(min(wait, 0.02))
+                continue
+            t0 = tm.perf_counter()
+            tm.sleep(0.01)  # "render"
+            budget.settle(0.01, tm.perf_counter() - t0)
+
+    threads = [th.Thread(target=worker) for _ in range(4)]
+    t0 = tm.perf_counter()
+    for t in threads:
+        t.start()
+    tm.sleep(1.0)
+    stop.set()
+    for t in threads:
+        t.join()
+    elapsed = tm.perf_counter() - t0
+    assert budget.spent <= 0.25 * elapsed + 0.05 + 4 * 0.02, (budget.spent, elapsed)
+    assert budget.spent >= 0.1, budget.spent  # and it does let them render
+    with pytest.raises(ValueError):
+        RenderBudget(duty=0.0)

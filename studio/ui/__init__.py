@@ -4,12 +4,13 @@ Nothing in the library imports this package; it imports the library. Entry point
 """
 
 from studio.ui.export import mesh_bytes, save_run, shader_bytes
-from studio.ui.render_thread import RENDER_MODES, ClientRenderer, RenderOptions, camera_from_viser
+from studio.ui.render_thread import RENDER_MODES, ClientRenderer, RenderBudget, RenderOptions, camera_from_viser
 from studio.ui.server import Studio, StudioOptions
 
 __all__ = [
     "RENDER_MODES",
     "ClientRenderer",
+    "RenderBudget",
     "RenderOptions",
     "Studio",
     "StudioOptions",

@@ -24,6 +24,8 @@ import numpy as np
 
 from studio.cameras import Cameras, intrinsics_from_fov, wxyz_to_rotmat
 
+__all__ = ["RENDER_MODES", "ClientRenderer", "RenderBudget", "RenderOptions", "background_depth", "camera_from_viser"]
+
 # viser packs background depth as 24-bit fixed point with 1e-5 steps (``set_background_image``).
 VISER_MAX_DEPTH = (2**24 - 1) / 100_000  # 167.77 scene units
 
@@ -48,6 +50,13 @@ class RenderOptions:
     stays with training): after a render of ``dt`` seconds the next one waits ``dt (1/duty - 1)``."""
     refresh_seconds: float = 2.0
     """Re-render the still view at most this often while the model changes (live preview)."""
+    max_total_duty: float = 0.3
+    """Fraction of the time at most spent rendering by all clients together (a token bucket
+    shared by their threads): one browser never meets it, eight moving cameras share it, and
+    training keeps the rest of the machine."""
+    burst_seconds: float = 0.6
+    """Render time the shared budget lends at once: a full view after a stop starts at once
+    unless many clients have just drained it."""
     jpeg_quality: int = 85
     torch_threads: int = 1
     """Intra-op threads of the render thread (0: torch's default). One keeps the render from
@@ -93,6 +102,47 @@ def background_depth(depth: np.ndarray, mask: np.ndarray) -> np.ndarray | None:
     return out
 
 
+class RenderBudget:
+    """A token bucket of render seconds shared by every client's render thread.
+
+    Tokens accrue at ``duty`` render-seconds per second up to ``burst``. A render may start
+    while the bucket is positive; it reserves its expected cost up front (so that threads
+    waking together cannot all start on one token) and settles the difference afterwards.
+    Over any long window the renders of all clients together then take at most ``duty`` of
+    the time plus one burst.
+    """
+
+    def __init__(self, duty: float = 0.3, burst: float = 0.6) -> None:
+        if not (0 < duty <= 1) or burst <= 0:
+            raise ValueError(f"RenderBudget needs 0 < duty <= 1 and burst > 0, got {duty}, {burst}")
+        self.duty, self.burst = float(duty), float(burst)
+        self._tokens = self.burst
+        self._t = time.monotonic()
+        self._lock = threading.Lock()
+        self.spent = 0.0  # render seconds charged so far (statistics)
+
+    def _refill(self, now: float) -> None:
+        self._tokens = min(self.burst, self._tokens + (now - self._t) * self.duty)
+        self._t = now
+
+    def acquire(self, estimate: float) -> float:
+        """0.0 and ``estimate`` reserved if a render may start now; else the seconds to wait."""
+        with self._lock:
+            now = time.monotonic()
+            self._refill(now)
+            if self._tokens > 0:
+                self._tokens -= estimate
+                return 0.0
+            return -self._tokens / self.duty + 1e-3
+
+    def settle(self, estimate: float, actual: float) -> None:
+        """Charge the render's real cost instead of its reservation."""
+        with self._lock:
+            self._refill(time.monotonic())
+            self._tokens -= actual - estimate
+            self.spent += actual
+
+
 class ClientRenderer:
     """Renders one client's camera in a daemon thread.
 
@@ -105,6 +155,8 @@ class ClientRenderer:
         mode_fn: returns the current GUI render mode label (a key of ``RENDER_MODES``).
         model_version_fn: returns a value that changes whenever the model changes.
         options: resolutions and delays.
+        budget: the :class:`RenderBudget` shared with the other clients' renderers (None: this
+            renderer is bounded by its own ``max_moving_duty`` only).
     """
 
     def __init__(
@@ -114,8 +166,10 @@ class ClientRenderer:
         mode_fn: Callable[[], str],
         model_version_fn: Callable[[], object] = lambda: 0,
         options: RenderOptions | None = None,
+        budget: RenderBudget | None = None,
     ) -> None:
         self.client = client
+        self.budget = budget
         self.render_fn = render_fn
         self.mode_fn = mode_fn
         self.model_version_fn = model_version_fn
@@ -146,6 +200,10 @@ class ClientRenderer:
         self.render_seconds: list[float] = []
         self.log: list[tuple[float, int, int, bool]] = []  # (time, width, height, full) of the last renders
         self.errors: list[str] = []
+        self.budget_waits = 0
+        """Times a render was put off because the shared budget was empty."""
+        self._last_cost = 0.0
+        self._budget_wait = 0.0
         self._thread = threading.Thread(target=self._run, name=f"render-client-{getattr(client, 'client_id', '?')}", daemon=True)
         client.camera.on_update(self._on_camera_update)
 
@@ -221,24 +279,48 @@ class ClientRenderer:
                 wait = self._shown_time + gap - now
                 if wait > 0:
                     return min(wait, max(0.01, opt.still_delay - still_for))
-                self._show(opt.moving_resolution, label, mode, full=False)
+                if not self._show(opt.moving_resolution, label, mode, full=False):
+                    return min(self._budget_wait, 0.25)
             return max(0.01, opt.still_delay - (time.monotonic() - self._last_move))
         model = self.model_version_fn()
         stale_model = model != self._shown_model and now - self._shown_time >= opt.refresh_seconds
         if cam != self._shown_full_cam or label != self._shown_mode or stale_model:
             # someone waits for this view unless it only refreshes a changed model
-            self._show(opt.still_resolution, label, mode, full=True, priority=cam != self._shown_full_cam)
+            if not self._show(opt.still_resolution, label, mode, full=True, priority=cam != self._shown_full_cam):
+                return min(self._budget_wait, 0.25)
         if self.model_version_fn() != self._shown_model:
             return max(0.01, opt.refresh_seconds - (time.monotonic() - self._shown_time))
         return 0.25
 
-    def _show(self, long_side: int, label: str, mode: str, full: bool, priority: bool = False) -> None:
+    def _show(self, long_side: int, label: str, mode: str, full: bool, priority: bool = False) -> bool:
+        """Render and send one view; False when the shared budget says not yet."""
+        estimate = 0.0
+        if self.budget is not None:
+            estimate = self.last_render_seconds if full else self._last_low_seconds
+            estimate = estimate or 0.05
+            wait = self.budget.acquire(estimate)
+            if wait > 0:
+                self.budget_waits += 1
+                self._budget_wait = max(0.005, wait)
+                return False
+        try:
+            self._render_and_send(long_side, label, mode, full, priority)
+        finally:
+            if self.budget is not None:
+                self.budget.settle(estimate, self._last_cost)
+        return True
+
+    def _render_and_send(self, long_side: int, label: str, mode: str, full: bool, priority: bool) -> None:
+        self._last_cost = 0.0
         cam_version = self._cam_version
         camera_state = self.client.camera
         cam = camera_from_viser(camera_state.wxyz, camera_state.position, camera_state.fov, camera_state.aspect, long_side)
         model = self.model_version_fn()
         t0 = time.perf_counter()
-        out = self.render_fn(cam, mode, priority=True) if priority and self._takes_priority else self.render_fn(cam, mode)
+        try:
+            out = self.render_fn(cam, mode, priority=True) if priority and self._takes_priority else self.render_fn(cam, mode)
+        finally:
+            self._last_cost = time.perf_counter() - t0
         img = (np.clip(out["image"], 0, 1) * 255).astype(np.uint8)
         depth = background_depth(out["depth"], out["mask"])
         if self._stop.is_set():  # the client left while we rendered

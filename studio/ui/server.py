@@ -37,7 +37,7 @@ from studio.data import Dataset
 from studio.metrics import mask_iou, psnr
 from studio.reconstruct import ReconstructionSession, RenderSnapshot
 from studio.ui.export import mesh_bytes, save_run, shader_bytes
-from studio.ui.render_thread import RENDER_MODES, ClientRenderer, RenderOptions
+from studio.ui.render_thread import RENDER_MODES, ClientRenderer, RenderBudget, RenderOptions
 from studio.ui.upload import UploadError, resolve_inside
 
 State = Literal["training", "paused", "completed"]
@@ -214,6 +214,8 @@ class Studio:
         self.server = None
         self.renderers: dict[int, ClientRenderer] = {}  # connected clients
         self._all_renderers: list[ClientRenderer] = []  # every renderer started, joined in stop()
+        ro = self.options.render
+        self.render_budget = RenderBudget(ro.max_total_duty, ro.burst_seconds)  # shared by all clients
         self.errors: list[str] = []
         self.save_errors: list[str] = []  # refused "Save run" folders (outside runs_root)
         self.eval_history: dict[str, list[float]] = {"iteration": [], "iou": [], "psnr": []}
@@ -577,7 +579,7 @@ class Studio:
             client.camera.fov = float(ds.cameras.fov_y[0])
             client.camera.near = max(1e-3, 0.01 * self.extent)
             client.camera.far = 200.0 * self.extent
-        r = ClientRenderer(client, self.render_view, self.render_mode, self._model_version, self.options.render)
+        r = ClientRenderer(client, self.render_view, self.render_mode, self._model_version, self.options.render, self.render_budget)
         self._all_renderers = [x for x in self._all_renderers if x.alive] + [r]
         self.renderers[client.client_id] = r.start()
 
