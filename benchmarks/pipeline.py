@@ -107,7 +107,17 @@ def main() -> None:
                 n_pts.append(int(session.masks[session.last_views].sum() * session.weights.shading_fraction))
             wall = time.perf_counter() - t0
             its = (args.iterations - 1) / wall
-            print(f"\n== {name} ({ds.width}x{ds.height}, {len(ds)} views), precision {prec}: {its:.2f} it/s, final faces {session.faces.shape[0]}")
+            t_remesh = session.profiler.totals.get("remeshing", 0.0)
+            t_iter = (wall - t_remesh) / (args.iterations - 1)
+            n_remesh = len(cfg.remesh.iterations)
+            # the full schedule remeshes as often (same mesh sizes) but over 2000 iterations
+            projected = 1.0 / (t_iter + t_remesh / 2000) if args.iterations < 2000 else its
+            print(
+                f"\n== {name} ({ds.width}x{ds.height}, {len(ds)} views), precision {prec}: {its:.2f} it/s measured "
+                f"over {args.iterations} iterations incl. {n_remesh} remeshes ({t_remesh:.1f} s); "
+                f"{1 / t_iter:.2f} it/s without them; {projected:.2f} it/s projected for 2000 iterations; "
+                f"final faces {session.faces.shape[0]}"
+            )
             print(session.profiler.table())
             pts = int(statistics.median(n_pts))
             dt = torch.bfloat16 if prec == "bf16" else torch.float32
@@ -117,10 +127,10 @@ def main() -> None:
                 f"shading MLP at {pts} points: {mt * 1e3:.1f} ms fwd+bwd+step = {mg:.0f} GFLOP/s; "
                 f"{prec} matmul {mm:.0f} GFLOP/s; ratio matmul/MLP = {mm / mg:.2f}x (goal <= 2)"
             )
-            summary.append((name, prec, its, mm / mg))
-    print(f"\n{'scene':>10} {'precision':>9} {'it/s':>7} {'matmul/MLP':>11}")
-    for n, p, i, r in summary:
-        print(f"{n:>10} {p:>9} {i:>7.2f} {r:>11.2f}")
+            summary.append((name, prec, its, 1 / t_iter, projected, mm / mg))
+    print(f"\n{'scene':>10} {'precision':>9} {'it/s':>7} {'no remesh':>9} {'@2000':>7} {'matmul/MLP':>11}")
+    for n, p, i, i2, i3, r in summary:
+        print(f"{n:>10} {p:>9} {i:>7.2f} {i2:>9.2f} {i3:>7.2f} {r:>11.2f}")
 
 
 if __name__ == "__main__":

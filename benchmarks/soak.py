@@ -197,6 +197,7 @@ def server_main(args) -> int:
     print(f"solo before: {solo_before:.2f} it/s", flush=True)
     rss_start = rss_mb()
     threads_before = threading.active_count()
+    threads_names_before = {t.name for t in threading.enumerate()}
 
     radius = 0.75 * float(np.median(np.linalg.norm(ds.cameras.centers.double().numpy() - studio.center, axis=1)))
     cmd = [
@@ -235,7 +236,9 @@ def server_main(args) -> int:
     render_errors = [e for r in studio._all_renderers for e in r.errors]
     budget = studio.render_budget
     studio.stop()
+    time.sleep(0.5)
     threads_after = threading.active_count()
+    extra_threads = sorted({t.name for t in threading.enumerate()} - threads_names_before)
 
     # ---------------------------------------------------------------- figures
     solo_rate = 0.5 * (solo_before + solo_after)
@@ -262,7 +265,8 @@ def server_main(args) -> int:
         ("training rate solo (before / after)", f"{solo_before:.2f} / {solo_after:.2f} it/s", "", True),
         ("training rate during the soak", f"{soak_rate:.2f} it/s ({100 * soak_rate / solo_rate:.0f}% of solo)", ">= 50%",
          soak_rate >= 0.5 * solo_rate),
-        ("renderers left after the clients went", f"{left_renderers}; threads {threads_before} before, {threads_after} after stop",
+        ("renderers left after the clients went", f"{left_renderers}; threads {threads_before} before, {threads_after} after stop"
+         + (f" ({', '.join(extra_threads)})" if extra_threads else ""),
          "0", left_renderers == 0),
     ]  # fmt: skip
     w0 = max(len(r[0]) for r in rows)

@@ -228,6 +228,7 @@ class NeuralShader(nn.Module):
 
 _BF16_SUPPORT: dict[str, bool] = {}
 _BUCKET = 2048  # bf16 point counts are padded to a multiple of this (see ``shade``)
+_CHUNK = 16384  # and shaded in chunks of at most this many points
 _BF16_WARNED: set[str] = set()
 
 
@@ -275,18 +276,26 @@ def shade(
     device = position.device
     if precision == "bf16":
         if bf16_supported(device):
-            # Pad the point count up to a multiple of _BUCKET: oneDNN builds (and caches) bf16
-            # kernels per input shape, and every iteration and every novel view brings a new
-            # count. Unpadded, the primitive cache grew the process by ~35 MB per iteration
-            # (2.3 GB after 60 DTU iterations) and rebuilt kernels each call.
+            # oneDNN builds (and caches, ~40 MB each) bf16 kernels per input shape, and every
+            # iteration and every novel view brings a new point count: unpadded, the process
+            # grew by ~35 MB per iteration (2.3 GB after 60 DTU iterations). So the points go
+            # through in chunks of _CHUNK rows, the last one padded up to a multiple of _BUCKET:
+            # at most _CHUNK / _BUCKET + 1 = 9 shapes ever, whatever the image size.
             P = position.shape[0]
-            Pb = -(-P // _BUCKET) * _BUCKET
-            if Pb != P:
-                pad = lambda x: torch.cat([x, x.new_zeros(Pb - P, x.shape[1])])  # noqa: E731
-                position, normal, view_dir = pad(position), pad(normal), pad(view_dir)
+            if P == 0:
+                with torch.autocast(device.type, dtype=torch.bfloat16):
+                    return shader(position, normal, view_dir).float()
+            outs = []
             with torch.autocast(device.type, dtype=torch.bfloat16):
-                rgb = shader(position, normal, view_dir)
-            return rgb[:P].float()
+                for s in range(0, P, _CHUNK):
+                    x, n, v = position[s : s + _CHUNK], normal[s : s + _CHUNK], view_dir[s : s + _CHUNK]
+                    k = x.shape[0]
+                    kb = -(-k // _BUCKET) * _BUCKET
+                    if kb != k:
+                        pad = lambda t: torch.cat([t, t.new_zeros(kb - k, t.shape[1])])  # noqa: E731
+                        x, n, v = pad(x), pad(n), pad(v)
+                    outs.append(shader(x, n, v)[:k])
+            return (outs[0] if len(outs) == 1 else torch.cat(outs)).float()
         if device.type not in _BF16_WARNED:
             _BF16_WARNED.add(device.type)
             warnings.warn(f"bfloat16 autocast unsupported on {device.type}; shading in float32")

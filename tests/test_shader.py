@@ -314,3 +314,31 @@ def test_foreign_files_are_value_errors_naming_the_file(tmp_path):
 def test_missing_checkpoint_is_file_not_found(tmp_path):
     with pytest.raises(FileNotFoundError, match="absent.pt"):
         load_shader(tmp_path / "absent.pt")
+
+
+def test_bf16_shading_sees_few_shapes_and_matches_per_point_results():
+    """Any point count goes through at most 9 distinct row counts (oneDNN caches kernels per
+    shape: unbounded shapes meant unbounded memory), and chunking/padding changes no row."""
+    from studio.shader import _BUCKET, _CHUNK, bf16_supported
+
+    if not bf16_supported("cpu"):
+        pytest.skip("no bfloat16 autocast on this CPU")
+    torch.manual_seed(0)
+    sh = NeuralShader().eval()
+    seen: set[int] = set()
+    first = next(m for m in sh.modules() if isinstance(m, torch.nn.Linear))
+    first.register_forward_hook(lambda m, i, o: seen.add(i[0].shape[0]))
+    x = torch.rand(70_000, 3) * 2 - 1
+    n = torch.nn.functional.normalize(torch.randn(70_000, 3), dim=-1)
+    v = torch.nn.functional.normalize(torch.randn(70_000, 3), dim=-1)
+    with torch.no_grad():
+        for P in [1, 777, 2048, 2049, 16_383, 16_385, 40_000, 70_000]:
+            out = shade(sh, x[:P], n[:P], v[:P], "bf16")
+            assert out.shape == (P, 3) and out.dtype == torch.float32
+        ref = shade(sh, x[:2048], n[:2048], v[:2048], "bf16")  # one exact bucket, no padding
+        big = shade(sh, x[:40_000], n[:40_000], v[:40_000], "bf16")[:2048]
+        assert torch.allclose(ref, big, atol=2e-2), (ref - big).abs().max()
+        full = shade(sh, x[:2048], n[:2048], v[:2048], "fp32")
+        assert (ref - full).abs().mean() < 1e-2
+    assert seen <= {_CHUNK} | {_BUCKET * k for k in range(1, _CHUNK // _BUCKET + 1)}, sorted(seen)
+    assert len(seen) <= _CHUNK // _BUCKET + 1

@@ -309,15 +309,6 @@ def test_studio_snapshot_does_not_wait_for_training(studio):
     studio.pause()
 
 
-def test_shader_buckets_cover_every_count_with_little_padding():
-    from studio.ui.server import _BucketedShader
-
-    for n in [1, 1023, 1024, 1025, 8192, 8193, 50_000, 262_144]:
-        q = _BucketedShader.bucket(n)
-        assert n <= q and (q - n < 1024 if n <= 8192 else q <= 1.151 * n), (n, q)
-    assert len({_BucketedShader.bucket(n) for n in range(1, 262_145, 97)}) < 60
-
-
 def test_priority_render_holds_training_back(studio, dataset):
     s = studio.session
     studio.options.priority_wait = 5.0
@@ -506,18 +497,20 @@ def test_render_budget_bounds_the_duty_of_all_threads():
 
     budget = RenderBudget(duty=0.25, burst=0.05)
     stop = th.Event()
+    renders = [0] * 4
 
-    def worker():
+    def worker(k):
         while not stop.is_set():
-            wait = budget.acquire(0.01)
+            wait = budget.acquire(0.01, k)
             if wait > 0:
-                tm.sleep(min(wait, 0.02))
+                tm.sleep(min(wait, 0.02 * (k + 1)))  # the clients poll at different rates
                 continue
             t0 = tm.perf_counter()
             tm.sleep(0.01)  # "render"
             budget.settle(0.01, tm.perf_counter() - t0)
+            renders[k] += 1
 
-    threads = [th.Thread(target=worker) for _ in range(4)]
+    threads = [th.Thread(target=worker, args=(k,)) for k in range(4)]
     t0 = tm.perf_counter()
     for t in threads:
         t.start()
@@ -528,5 +521,6 @@ def test_render_budget_bounds_the_duty_of_all_threads():
     elapsed = tm.perf_counter() - t0
     assert budget.spent <= 0.25 * elapsed + 0.05 + 4 * 0.02, (budget.spent, elapsed)
     assert budget.spent >= 0.1, budget.spent  # and it does let them render
+    assert min(renders) >= 0.6 * max(renders), renders  # in turn: the slow pollers are not starved
     with pytest.raises(ValueError):
         RenderBudget(duty=0.0)

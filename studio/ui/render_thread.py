@@ -103,36 +103,46 @@ def background_depth(depth: np.ndarray, mask: np.ndarray) -> np.ndarray | None:
 
 
 class RenderBudget:
-    """A token bucket of render seconds shared by every client's render thread.
+    """A token bucket of render seconds shared by every client's render thread, served in turn.
 
     Tokens accrue at ``duty`` render-seconds per second up to ``burst``. A render may start
-    while the bucket is positive; it reserves its expected cost up front (so that threads
-    waking together cannot all start on one token) and settles the difference afterwards.
-    Over any long window the renders of all clients together then take at most ``duty`` of
-    the time plus one burst.
+    while the bucket is positive and no other client has been waiting longer; it reserves its
+    expected cost up front (so that threads waking together cannot all start on one token) and
+    settles the difference afterwards. Over any long window the renders of all clients
+    together take at most ``duty`` of the time plus one burst, and clients are served first
+    come, first served, so none starves (a waiting client that stops asking for ``patience``
+    seconds loses its place).
     """
 
-    def __init__(self, duty: float = 0.3, burst: float = 0.6) -> None:
+    def __init__(self, duty: float = 0.3, burst: float = 0.6, patience: float = 0.6) -> None:
         if not (0 < duty <= 1) or burst <= 0:
             raise ValueError(f"RenderBudget needs 0 < duty <= 1 and burst > 0, got {duty}, {burst}")
-        self.duty, self.burst = float(duty), float(burst)
+        self.duty, self.burst, self.patience = float(duty), float(burst), float(patience)
         self._tokens = self.burst
         self._t = time.monotonic()
         self._lock = threading.Lock()
+        self._queue: dict[object, float] = {}  # waiting client -> last time it asked (insertion order = turn)
         self.spent = 0.0  # render seconds charged so far (statistics)
 
     def _refill(self, now: float) -> None:
         self._tokens = min(self.burst, self._tokens + (now - self._t) * self.duty)
         self._t = now
 
-    def acquire(self, estimate: float) -> float:
-        """0.0 and ``estimate`` reserved if a render may start now; else the seconds to wait."""
+    def acquire(self, estimate: float, who: object = None) -> float:
+        """0.0 (and ``estimate`` reserved) if ``who`` may render now; else seconds to wait."""
         with self._lock:
             now = time.monotonic()
             self._refill(now)
-            if self._tokens > 0:
+            for k in [k for k, t in self._queue.items() if now - t > self.patience]:
+                del self._queue[k]  # gave up waiting (camera went still and its view was shown)
+            first = next(iter(self._queue), who)
+            if self._tokens > 0 and first is who:
+                self._queue.pop(who, None)
                 self._tokens -= estimate
                 return 0.0
+            self._queue[who] = now
+            if self._tokens > 0:  # tokens there, but another client's turn: look again soon
+                return 0.01
             return -self._tokens / self.duty + 1e-3
 
     def settle(self, estimate: float, actual: float) -> None:
@@ -298,7 +308,7 @@ class ClientRenderer:
         if self.budget is not None:
             estimate = self.last_render_seconds if full else self._last_low_seconds
             estimate = estimate or 0.05
-            wait = self.budget.acquire(estimate)
+            wait = self.budget.acquire(estimate, self)
             if wait > 0:
                 self.budget_waits += 1
                 self._budget_wait = max(0.005, wait)

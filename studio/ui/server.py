@@ -130,34 +130,6 @@ def _error_image(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([np.clip(2 * e, 0, 1), np.clip(2 * e - 0.5, 0, 1), np.clip(2 * e - 1, 0, 1) * 0.3], -1)
 
 
-class _BucketedShader(torch.nn.Module):
-    """A shader that runs on point counts rounded up to a few sizes (preview renders only).
-
-    Under bfloat16 autocast oneDNN builds its matrix kernels per input shape, and a moving
-    camera brings a new covered-pixel count every frame: 128 px views took ~36 ms instead of
-    ~26 ms. Counts are rounded up to multiples of 1024 up to 8192, then in 15% steps (at most
-    15% extra work), so the kernels are built once per bucket. The padding rows are discarded.
-    """
-
-    def __init__(self, shader: torch.nn.Module) -> None:
-        super().__init__()
-        self.shader = shader
-
-    @staticmethod
-    def bucket(n: int) -> int:
-        if n <= 8192:
-            return max(1024, 1024 * math.ceil(n / 1024))
-        return int(math.ceil(8192 * 1.15 ** math.ceil(math.log(n / 8192) / math.log(1.15) - 1e-9)))
-
-    def forward(self, position: torch.Tensor, normal: torch.Tensor, view_dir: torch.Tensor) -> torch.Tensor:
-        P = position.shape[0]
-        Q = self.bucket(P)
-        if Q > P:
-            pad = position.new_zeros(Q - P, 3)
-            position, normal, view_dir = (torch.cat([x, pad]) for x in (position, normal, view_dir))
-        return self.shader(position, normal, view_dir)[:P]
-
-
 def _init_pymeshlab() -> None:
     """Create pymeshlab's plugin manager on this (the main) thread.
 
@@ -440,7 +412,7 @@ class Studio:
                     buf["users"] = 1  # reserved for writing: readers only take the published one
             if buf is None:
                 shader = copy.deepcopy(s.shader).eval()
-                buf = {"shader": shader, "module": _BucketedShader(shader), "users": 1}
+                buf = {"shader": shader, "module": shader, "users": 1}
                 with self._snap_lock:
                     self._shader_pool.append(buf)
             else:
