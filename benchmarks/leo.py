@@ -16,11 +16,15 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads OpenMP; see studio/__init__.py
 import sys  # noqa: E402
 
 # the package, not benchmarks/studio.py, must answer `import studio`
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import studio  # noqa: E402
+
+# spinning OpenMP threads when the machine is idle, as `python -m studio reconstruct` does
+WAIT_POLICY = studio.spin_if_idle()
 
 import argparse
 import json
@@ -82,6 +86,9 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
+    import torch
+
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, OMP_WAIT_POLICY={WAIT_POLICY}")
     print("SSIM: LEO's image SSIM (whole frame, black background); SSIMm: inside the true mask only")
     print(f"{'scene':>10} {'preset':>16} {'IoU':>7} {'SSIM':>6} {'SSIMm':>6} {'PSNR':>6} {'Chamfer%':>9} {'F@0.5%':>7} {'F@1%':>6} {'NC':>6} {'time s':>7}")
     rows = []

@@ -13,11 +13,15 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads OpenMP; see studio/__init__.py
 import sys  # noqa: E402
 
 # the package, not benchmarks/studio.py, must answer `import studio`
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import studio  # noqa: E402
+
+# spinning OpenMP threads when the machine is idle, as `python -m studio reconstruct` does
+WAIT_POLICY = studio.spin_if_idle()
 
 import argparse
 import statistics
@@ -87,7 +91,7 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=200)
     ap.add_argument("--precision", nargs="+", default=["bf16"])
     args = ap.parse_args()
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, OMP_WAIT_POLICY={WAIT_POLICY}")
     summary = []
     for name in args.scenes:
         ds = load_scene(name)

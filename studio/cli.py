@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -130,7 +131,9 @@ class Reconstruct:
         print(
             f"{ds.format} dataset {self.data}: {len(ds)} training views"
             + (f", {len(ds.heldout)} held out" if ds.heldout is not None else "")
-            + f", {ds.width}x{ds.height}; initial mesh {session.faces.shape[0]} faces"
+            + f", {ds.width}x{ds.height}; initial mesh {session.faces.shape[0]} faces; "
+            + f"{torch.get_num_threads()} threads, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}"
+            + (" (machine idle: spinning threads)" if os.environ.get("OMP_WAIT_POLICY") == "ACTIVE" else "")
         )
         n = cfg.optim.iterations
         import signal
