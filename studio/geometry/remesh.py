@@ -14,7 +14,22 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["check_remesh", "isotropic_remesh", "safe_remesh"]
+__all__ = ["check_remesh", "init_pymeshlab", "isotropic_remesh", "safe_remesh"]
+
+
+def init_pymeshlab() -> None:
+    """Create pymeshlab's global plugin manager on the calling (main) thread.
+
+    Call it once from the main thread of a program that remeshes on another thread (the
+    studio): when the plugin manager is first built on a worker thread, its destructor corrupts
+    the heap at interpreter exit ("malloc_consolidate(): unaligned fastbin chunk detected",
+    exit status 134). Building it on the main thread first avoids that.
+    """
+    try:
+        import pymeshlab
+    except ImportError:
+        return
+    pymeshlab.MeshSet()
 
 
 def _to_numpy(V, F) -> tuple[np.ndarray, np.ndarray]:

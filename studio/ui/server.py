@@ -34,6 +34,7 @@ import torch
 
 from studio.cameras import Cameras
 from studio.data import Dataset
+from studio.geometry.remesh import init_pymeshlab
 from studio.metrics import mask_iou, psnr
 from studio.reconstruct import ReconstructionSession, RenderSnapshot
 from studio.ui.export import mesh_bytes, save_run, shader_bytes
@@ -130,20 +131,6 @@ def _error_image(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([np.clip(2 * e, 0, 1), np.clip(2 * e - 0.5, 0, 1), np.clip(2 * e - 1, 0, 1) * 0.3], -1)
 
 
-def _init_pymeshlab() -> None:
-    """Create pymeshlab's plugin manager on this (the main) thread.
-
-    Remeshing runs on the training thread; when pymeshlab's global plugin manager is first built
-    there, its destructor corrupts the heap at interpreter exit ("malloc_consolidate(): unaligned
-    fastbin chunk detected", exit status 134). Building it here first avoids that.
-    """
-    try:
-        import pymeshlab
-    except ImportError:
-        return
-    pymeshlab.MeshSet()
-
-
 class Studio:
     """The browser-based reconstruction studio.
 
@@ -227,7 +214,7 @@ class Studio:
     def start(self) -> "Studio":
         import viser
 
-        _init_pymeshlab()
+        init_pymeshlab()
         self._torch_threads = torch.get_num_threads()  # this thread's; render threads set their own
         self.server = viser.ViserServer(host=self.host, port=self.port, verbose=False)
         self.port = self.server.get_port()
