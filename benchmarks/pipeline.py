@@ -85,6 +85,35 @@ def mlp_gflops(points: int, precision: str, reps: int = 5) -> tuple[float, float
     return 6 * n_params * points / t / 1e9, t
 
 
+def gemm_floor_gflops(points: int, precision: str, reps: int = 15) -> tuple[float, float]:
+    """GFLOP/s of only the shader's matrix products (forward, input and weight gradients, the
+    exact layer shapes, no padding, no activations, bias, encoding or Adam): the best any
+    implementation of this MLP could reach with this machine's GEMM library."""
+    sh = NeuralShader()
+    dt = torch.bfloat16 if precision == "bf16" else torch.float32
+    lins = [m for m in sh.modules() if isinstance(m, torch.nn.Linear)]
+    Ws = [m.weight.detach().to(dt) for m in lins]
+    Xs = [torch.randn(points, m.in_features, dtype=dt) for m in lins]
+    Gs = [torch.randn(points, m.out_features, dtype=dt) for m in lins]
+
+    def gemms() -> None:
+        for W, X, G in zip(Ws, Xs, Gs):
+            X @ W.t()
+            G @ W
+            G.t() @ X
+
+    for _ in range(3):
+        gemms()
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        gemms()
+        ts.append(time.perf_counter() - t0)
+    t = statistics.median(ts)
+    flops = 6 * sum(m.in_features * m.out_features for m in lins) * points
+    return flops / t / 1e9, t
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenes", nargs="+", default=["satellite", "dtu65"])
@@ -127,9 +156,13 @@ def main() -> None:
             dt = torch.bfloat16 if prec == "bf16" else torch.float32
             mm = matmul_gflops(dt)
             mg, mt = mlp_gflops(pts, prec)
+            gg, gt = gemm_floor_gflops(pts, prec)
             print(
                 f"shading MLP at {pts} points: {mt * 1e3:.1f} ms fwd+bwd+step = {mg:.0f} GFLOP/s; "
-                f"{prec} matmul {mm:.0f} GFLOP/s; ratio matmul/MLP = {mm / mg:.2f}x (goal <= 2)"
+                f"{prec} matmul {mm:.0f} GFLOP/s; ratio matmul/MLP = {mm / mg:.2f}x (goal <= 2)\n"
+                f"  floor: the MLP's own GEMMs alone (exact shapes) {gt * 1e3:.1f} ms = {gg:.0f} GFLOP/s, "
+                f"ratio {mm / gg:.2f}x; everything else (activations, bias, encoding, padding, casts, Adam) "
+                f"{(mt - gt) * 1e3:.1f} ms"
             )
             summary.append((name, prec, its, 1 / t_iter, projected, mm / mg))
     print(f"\n{'scene':>10} {'precision':>9} {'it/s':>7} {'no remesh':>9} {'@2000':>7} {'matmul/MLP':>11}")
