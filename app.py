@@ -2,7 +2,9 @@
 
 Loads a multi-view dataset (the embedded satellite scene when DATA is not given), starts the
 NDS optimization in a background thread and serves the viser studio: the live mesh, the
-cameras, neural novel views, the controls, plots and exports. Open the printed URL.
+cameras, neural novel views, the controls, plots and exports. Open the printed URL. Images with
+masks but no cameras (``views/*.png`` RGBA or ``images/`` + ``masks/``) first go through pose
+recovery from the silhouettes, with the frusta converging live in the browser.
 """
 
 from __future__ import annotations
@@ -46,6 +48,10 @@ class AppArgs:
     """Default folder of "Save run" (runs/studio-<time> when omitted)."""
     eval_every: int = 100
     """Evaluate the held-out views every this many iterations."""
+    fov: float | None = None
+    """For images without cameras: vertical field of view guess in degrees (default: 25)."""
+    poses_preset: Literal["default", "fast"] = "default"
+    """For images without cameras: settings of the pose recovery (see `studio poses`)."""
 
 
 def default_data() -> Path:
@@ -66,9 +72,32 @@ def main(args: AppArgs) -> int:
     if data is None:
         print("no dataset given: using the embedded satellite scene (rendered on first use) ...", flush=True)
         data = default_data()
+    server = None
     try:
         ds = load_dataset(data, downscale=args.downscale, holdout=args.holdout)
-    except (DatasetError, ValueError, FileNotFoundError) as e:
+    except DatasetError as e:
+        from studio.ui.poses_live import PoseStage, readable_without_cameras
+
+        if not readable_without_cameras(data):
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        # images and masks but no cameras: recover them first, live in the browser
+        import viser
+
+        server = viser.ViserServer(host=args.host, port=args.port, verbose=False)
+        out = (args.run_dir / "poses") if args.run_dir else Path("runs") / f"{Path(data).name}-poses-{time.strftime('%Y%m%d-%H%M%S')}"
+        print(f"{data}: no cameras ({' '.join(str(e).split())})\nrecovering them from the silhouettes into {out}; "
+              f"watch at http://{args.host}:{server.get_port()}", flush=True)
+        stage = PoseStage(server, data, out, args.fov, args.poses_preset).start()
+        try:
+            data = stage.wait()
+            ds = load_dataset(data, downscale=args.downscale, holdout=args.holdout)
+        except (RuntimeError, DatasetError, ValueError) as e2:
+            print(f"error: {e2}", file=sys.stderr)
+            server.stop()
+            return 2
+        stage.clear()
+    except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     cfg = preset(args.preset)
@@ -88,7 +117,7 @@ def main(args: AppArgs) -> int:
         return 2
     session.holdout = args.holdout if ds.heldout is not None else 0  # recorded in saved runs
     opts = StudioOptions(autostart=not args.paused, eval_every=args.eval_every)
-    studio = Studio(session, ds, host=args.host, port=args.port, options=opts, dataset_path=data, run_dir=args.run_dir).start()
+    studio = Studio(session, ds, host=args.host, port=args.port, options=opts, dataset_path=data, run_dir=args.run_dir).start(server)
     print(f"studio running at {studio.url}  (Ctrl+C to stop)", flush=True)
     try:
         while True:

@@ -949,8 +949,11 @@ def refine_poses(
     fp_weight: float = 0.5,
     seed: int = 0,
     log: Callable[[str], None] = lambda m: None,
+    progress: Callable[[Tensor, Tensor], None] | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
     """All cameras at once: silhouette loss + constant-velocity prior, coarse to fine.
+
+    ``progress(R, t)``, when given, sees the current cameras (model frame) a few times per stage.
 
     Args:
         renderer: the model.
@@ -1018,6 +1021,8 @@ def refine_poses(
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            if progress is not None and (k + 1) % max(1, cfg.steps // 5) == 0:
+                progress(Rk.detach(), tk.detach())
         with torch.no_grad():
             R, t = _pose(R, t, u, w, rho, s_xy, s_z)
             # re-orthonormalize (exp keeps R a rotation up to round-off that accumulates over stages)
@@ -1192,6 +1197,7 @@ def recover_poses(
     init_mesh: tuple[Tensor, Tensor] | None = None,
     init_cameras: tuple[Tensor, Tensor] | None = None,
     log: Callable[[str], None] = print,
+    progress: Callable[[np.ndarray, np.ndarray, str], None] | None = None,
 ) -> PoseResult:
     """Cameras of every view from silhouettes alone (see the module docstring).
 
@@ -1201,6 +1207,9 @@ def recover_poses(
         cfg: settings (``fit_preset("default")`` when None).
         init_mesh: (V, F) model in its own frame; None fits a box (or ellipsoid) to the masks.
         init_cameras: (R, t) noisy cameras in the frame of ``init_mesh`` (skips the search).
+        progress: ``progress(R [N, 3, 3], t [N, 3], stage)``, the current estimate in the output
+            frame, called after the search and a few times per refinement stage (the studio
+            shows the frusta converging with it).
 
     Returns:
         PoseResult in the frame of ``init_mesh`` (its units), or of the fitted box (bounding
@@ -1235,6 +1244,18 @@ def recover_poses(
     renderer = SilhouetteRenderer(Vn, Fm)
     res_all = _stage_resolutions(cfg.refine, H)
 
+    def emit(label: str):
+        """A refine_poses progress hook reporting in the output frame (see the end)."""
+        if progress is None:
+            return None
+        c = center.double().numpy()
+
+        def hook(R_: Tensor, t_: Tensor) -> None:
+            Rn_ = R_.detach().double().numpy()
+            progress(Rn_, scale * t_.detach().double().numpy() - np.einsum("nij,j->ni", Rn_, c), label)
+
+        return hook
+
     first = res_all[: max(1, len(res_all) - 1)] if cfg.model.rounds > 0 else res_all
     if init_cameras is not None:
         R = torch.as_tensor(init_cameras[0], dtype=torch.float32)
@@ -1246,6 +1267,8 @@ def recover_poses(
         cands = coarse_search(renderer, masks, K, cfg.search, log, cfg.seed)
         hyps = _initial_trajectories(renderer, masks, K, cands, cfg, log)
         stage("coarse search + selection", t0, None, hypotheses=[h[2] for h in hyps])
+        if progress is not None:
+            emit(f"coarse search: {hyps[0][2]}")(hyps[0][0], hyps[0][1])
 
     # refine the hypotheses on the initial model (a box's three side lengths too), stage by
     # stage, dropping those whose loss is more than 20 % above the best
@@ -1258,7 +1281,8 @@ def recover_poses(
                 log(f"hypothesis {how}:")
             r_h = renderer if Vh is None else SilhouetteRenderer(Vh, Fm)
             Rh, th, dh, Vn_ = refine_poses(r_h, masks, K, R, t, cfg.refine, cfg.smooth, [res],
-                                           "scale" if fit_box else "fixed", seed=cfg.seed, log=log)
+                                           "scale" if fit_box else "fixed", seed=cfg.seed, log=log,
+                                           progress=emit(f"refining {how} at {res} px"))
             done.append((Rh, th, dh, Vn_ if Vn_ is not None else Vh, how, miss))
         best_loss = min(float(d[2].mean()) for d in done)
         live = sorted((d for d in done if float(d[2].mean()) <= 1.2 * best_loss), key=lambda d: float(d[2].mean()))
@@ -1296,7 +1320,8 @@ def recover_poses(
             for r_e, R_e, t_e, how, miss, mir in entrants:
                 if len(entrants) > 1:
                     log(f"round 1 entrant: {how}{', depth-reversed' if mir else ''} ({len(r_e.F)} faces):")
-                fit = refine_poses(r_e, masks, K, R_e, t_e, rc, cfg.smooth, res[:1], shape, rc.fp_weight, cfg.seed, log)
+                fit = refine_poses(r_e, masks, K, R_e, t_e, rc, cfg.smooth, res[:1], shape, rc.fp_weight, cfg.seed, log,
+                                   emit(f"round 1: {how}{', depth-reversed' if mir else ''} on its hull"))
                 results.append((fit, r_e, how, miss, mir))
             (R, t, dice, Vd), r_best, selection, replaced, mirrored = min(results, key=lambda r: float(r[0][2].mean()))
             if len(results) > 1:
@@ -1309,7 +1334,8 @@ def recover_poses(
             log(f"round {rnd + 1}: refitted the model as a visual hull ({len(renderer.F)} faces; "
                 f"tolerance {dil:g} px, {100 * outl:g} % of the views)")
         if res:
-            R, t, dice, Vd = refine_poses(renderer, masks, K, R, t, rc, cfg.smooth, res, shape, rc.fp_weight, cfg.seed, log)
+            R, t, dice, Vd = refine_poses(renderer, masks, K, R, t, rc, cfg.smooth, res, shape, rc.fp_weight, cfg.seed, log,
+                                          emit(f"round {rnd + 1}: refining on the hull"))
             if Vd is not None:
                 renderer = SilhouetteRenderer(Vd, renderer.F)
         stage(f"round {rnd + 1}: hull refit + refine", t0, dice, faces=int(len(renderer.F)), chosen=selection,
@@ -1320,6 +1346,8 @@ def recover_poses(
     tn = scale * t.double().numpy() - np.einsum("nij,j->ni", Rn, center.double().numpy())
     Vout = (renderer.V.double() * scale + center.double()).numpy()
     log(f"recovered {N} cameras in {time.perf_counter() - t_start:.1f} s; final Dice loss {float(dice.mean()):.4f}")
+    if progress is not None:
+        progress(Rn, tn, "done")
     kind_out = kind if cfg.model.rounds == 0 else f"visual hull refit ({cfg.model.rounds} rounds) from {kind}"
     return PoseResult(Rn, tn, K.double().numpy(), dice.double().numpy(), Vout, renderer.F.numpy(), kind_out,
                       stages, replaced, mirrored)
@@ -1439,7 +1467,9 @@ class PosesConfig:
         cfg.seed = self.seed
         return cfg
 
-    def run(self) -> int:
+    def run(self, progress: Callable[[np.ndarray, np.ndarray, str], None] | None = None) -> int:
+        """Recover, write the dataset and the report; ``progress`` as in :func:`recover_poses`
+        (its cameras are in the model frame, i.e. before ``--align-output``)."""
         from studio.geometry.visual_hull import load_init_mesh
 
         if self.threads:
@@ -1467,7 +1497,8 @@ class PosesConfig:
                 mesh = _hull_from_cameras(seq, K)
         cfg = self.fit_config()
         print(f"{N} views {W}x{H} ({seq.layout}) from {self.data}; intrinsics: {k_src}")
-        result = recover_poses(seq.masks, torch.tensor(K, dtype=torch.float32), cfg, mesh, init_cams, log=print)
+        result = recover_poses(seq.masks, torch.tensor(K, dtype=torch.float32), cfg, mesh, init_cams, log=print,
+                               progress=progress)
 
         report: dict = {
             "data": str(Path(self.data).resolve()),

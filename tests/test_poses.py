@@ -382,3 +382,56 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert run_command(PosesConfig(tmp_path)) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and "views: no .png images" in err and "\n" not in err
+
+
+# -------------------------------------------------------------------------------- studio stage
+def test_studio_pose_stage_shows_the_frusta_converging(scene, tmp_path):
+    """Views without cameras: the studio's pose stage moves one frustum per view as the
+    estimates come in, then leaves a dataset that loads with cameras."""
+    import shutil
+    import socket
+
+    import viser
+
+    from studio.data import DatasetError
+    from studio.ui.poses_live import PoseStage, readable_without_cameras
+
+    src = scene / "scene" / "views"
+    views = tmp_path / "nocams" / "views"
+    views.mkdir(parents=True)
+    for f in sorted(src.glob("*.png")):
+        shutil.copyfile(f, views / f.name)
+    with pytest.raises(DatasetError):
+        load_dataset(tmp_path / "nocams")
+    assert readable_without_cameras(tmp_path / "nocams")
+    assert not readable_without_cameras(tmp_path)  # nothing to read there
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
+    try:
+        stage = PoseStage(server, tmp_path / "nocams", tmp_path / "out", fov=FOV, preset="fast", min_interval=0.0)
+        cfg = stage.config
+        cfg.starts, cfg.search_steps, cfg.steps, cfg.rounds, cfg.threads = 8, 6, 10, 0, 1
+        seen: list[tuple[str, np.ndarray]] = []
+        show = stage.show
+
+        def recording_show(R, t, label):
+            show(R, t, label)
+            seen.append((label, np.array([h.position for h in stage.frusta])))
+
+        stage.show = recording_show  # type: ignore[method-assign]
+        out = stage.start().wait(log=lambda m: None)
+        assert stage.error is None
+        assert len(stage.frusta) == N_VIEWS and stage.updates >= 3
+        assert seen[0][0].startswith("coarse search") and seen[-1][0] == "done"
+        assert not np.allclose(seen[0][1], seen[-1][1])  # they moved
+        ds = load_dataset(out)
+        assert len(ds) == N_VIEWS and (out / "pose_report.json").exists()
+        C = ds.cameras.centers.double().numpy()
+        np.testing.assert_allclose(C, seen[-1][1], atol=1e-4)  # the frusta end where the cameras are
+        stage.clear()
+        assert stage.frusta == []
+    finally:
+        server.stop()

@@ -211,12 +211,14 @@ class Studio:
         host = "127.0.0.1" if self.host in ("0.0.0.0", "") else self.host
         return f"http://{host}:{self.port}"
 
-    def start(self) -> "Studio":
+    def start(self, server=None) -> "Studio":
+        """Serve (on ``server``, an existing ``viser.ViserServer``, e.g. the pose-recovery view's,
+        so that open browsers stay connected; a new one on host:port otherwise) and train."""
         import viser
 
         init_pymeshlab()
         self._torch_threads = torch.get_num_threads()  # this thread's; render threads set their own
-        self.server = viser.ViserServer(host=self.host, port=self.port, verbose=False)
+        self.server = server if server is not None else viser.ViserServer(host=self.host, port=self.port, verbose=False)
         self.port = self.server.get_port()
         self._build_scene()
         self._build_gui()

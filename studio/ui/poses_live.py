@@ -1,0 +1,142 @@
+"""The studio's pose stage: cameras recovered from silhouettes, shown converging live.
+
+A dataset without cameras (``views/*.png`` RGBA, or ``images/`` + ``masks/``, as ``studio
+poses`` reads) opens with this stage: :func:`studio.poses.recover_poses` runs in a thread, and
+every estimate it reports moves the views' frusta (each with its image as thumbnail) in the
+browser, with the stage and the silhouette fit in a status panel. When it is done the recovered
+dataset is written (the ``studio poses`` output: NDS layout, ``model.ply``,
+``pose_report.json``) and the studio's mesh stage starts on it, on the same server, so an open
+browser stays connected.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from studio.cameras import rotmat_to_wxyz
+
+__all__ = ["PoseStage", "readable_without_cameras"]
+
+
+def readable_without_cameras(data: Path) -> bool:
+    """Whether ``studio.poses.load_views`` reads ``data`` (images and masks, cameras or not):
+    the studio's fallback when ``load_dataset`` finds no cameras."""
+    from studio.data import DatasetError
+    from studio.poses import load_views
+
+    try:
+        load_views(data)
+        return True
+    except (DatasetError, ValueError, OSError):
+        return False
+
+
+class PoseStage:
+    """Runs ``studio poses`` on ``data`` and shows its camera estimates on ``server``.
+
+    Args:
+        server: a ``viser.ViserServer``.
+        data: the views folder (no cameras).
+        out: where the recovered dataset is written.
+        fov: vertical field of view guess in degrees (None: views/*_k.txt, else 25).
+        preset: the pose-fit preset ("default" or "fast").
+        min_interval: seconds between two frusta updates (throttle).
+    """
+
+    def __init__(
+        self, server, data: Path, out: Path, fov: float | None = None, preset: str = "default", min_interval: float = 0.2
+    ) -> None:
+        from studio.poses import PosesConfig, load_views
+
+        self.server, self.data, self.out = server, Path(data), Path(out)
+        self.config = PosesConfig(data=self.data, out=self.out, fov=fov, preset=preset)  # type: ignore[arg-type]
+        self.seq = load_views(self.data)
+        self.min_interval = float(min_interval)
+        self.updates = 0  # estimates shown (tests)
+        self.stage = "starting"
+        self.error: str | None = None
+        self.frusta: list = []
+        self._last = 0.0
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="studio-poses", daemon=True)
+        self._status = server.gui.add_markdown(f"**recovering camera poses** from {len(self.seq)} silhouettes ...")
+        self._scale: float | None = None
+
+    # ---------------------------------------------------------------------------- display
+    def _thumbnail(self, i: int) -> np.ndarray:
+        import imageio.v3 as iio
+
+        img = iio.imread(self.seq.image_files[i])
+        img = img[..., :3] if img.ndim == 3 else np.repeat(img[..., None], 3, -1)
+        step = max(1, max(img.shape[:2]) // 96)
+        return np.ascontiguousarray(img[::step, ::step]).astype(np.uint8)
+
+    def show(self, R: np.ndarray, t: np.ndarray, stage: str) -> None:
+        """Move the frusta to cameras ``R`` [N, 3, 3], ``t`` [N, 3] (x_cam = R X + t)."""
+        now = time.monotonic()
+        if stage != "done" and now - self._last < self.min_interval:
+            return
+        self._last = now
+        self.stage = stage
+        R = np.asarray(R, np.float64)
+        C = -np.einsum("nji,nj->ni", R, np.asarray(t, np.float64))  # centres: -R^T t
+        if self._scale is None:
+            self._scale = 0.08 * float(np.median(np.linalg.norm(C - C.mean(0), axis=1)) or 1.0)
+        H, W = self.seq.height, self.seq.width
+        fy = float(self.config_K()[0, 1, 1])
+        fov = 2 * np.arctan(H / (2 * fy))
+        with self.server.atomic():
+            for i in range(len(R)):
+                wxyz, pos = rotmat_to_wxyz(R[i].T), C[i]
+                if i < len(self.frusta):
+                    self.frusta[i].wxyz, self.frusta[i].position = wxyz, pos
+                else:
+                    self.frusta.append(self.server.scene.add_camera_frustum(
+                        f"/poses/cameras/{i:03d}", fov=fov, aspect=W / H, scale=self._scale, color=(90, 170, 255),
+                        image=self._thumbnail(i), format="jpeg", wxyz=wxyz, position=pos,
+                    ))  # fmt: skip
+        self._status.content = f"**recovering camera poses** ({len(R)} views): {stage}"
+        self.updates += 1
+
+    def config_K(self) -> np.ndarray:
+        from studio.cameras import intrinsics_from_fov
+
+        if self.config.fov is not None:
+            return intrinsics_from_fov(self.config.fov, self.seq.width, self.seq.height).double().numpy()[None]
+        if self.seq.K is not None:
+            return self.seq.K
+        return intrinsics_from_fov(25.0, self.seq.width, self.seq.height).double().numpy()[None]
+
+    # ---------------------------------------------------------------------------- running
+    def _run(self) -> None:
+        try:
+            self.config.run(progress=self.show)
+        except Exception as e:  # noqa: BLE001 - shown in the browser and returned by wait()
+            self.error = f"{type(e).__name__}: {e}"
+            self._status.content = f"**pose recovery failed:** {self.error}"
+        finally:
+            self._done.set()
+
+    def start(self) -> "PoseStage":
+        self._thread.start()
+        return self
+
+    def wait(self, log: Callable[[str], None] = print) -> Path:
+        """Block until done; the recovered dataset's folder. Raises RuntimeError on failure."""
+        self._done.wait()
+        if self.error is not None:
+            raise RuntimeError(f"{self.data}: pose recovery failed ({self.error})")
+        log(f"poses recovered: {self.out} ({self.updates} live updates shown)")
+        return self.out
+
+    def clear(self) -> None:
+        """Remove the pose stage's frusta and status (the mesh stage draws its own)."""
+        for h in self.frusta:
+            h.remove()
+        self.frusta = []
+        self._status.remove()
