@@ -21,6 +21,7 @@ __all__ = [
     "sample_pixels",
     "laplacian_loss",
     "normal_consistency_loss",
+    "edge_length_loss",
 ]
 
 
@@ -36,6 +37,9 @@ class LossWeights:
     """Weight of the uniform Laplacian smoothness term (x4 after each remeshing)."""
     normal: float = 0.1
     """Weight of the normal-consistency term (x4 after each remeshing)."""
+    edge: float = 0.0
+    """Weight of the edge-length term (mean squared edge length, normalized units; not in NDS,
+    0 there; LEO's sphere baseline used it, as PyTorch3D's mesh-fitting recipe does)."""
     shading_fraction: float = 0.75
     """Fraction of the valid pixels (inside both masks) shaded per iteration, drawn at random."""
 
@@ -133,3 +137,15 @@ def normal_consistency_loss(
     n = F.normalize(face_normals, dim=1)
     cos = (n.index_select(0, face_pairs[:, 0]) * n.index_select(0, face_pairs[:, 1])).sum(dim=1)
     return (1.0 - cos).square().mean()
+
+
+def edge_length_loss(
+    V: Tensor,  # [V, 3] vertices
+    edges: Tensor,  # [E, 2] int64 unique undirected edges
+) -> Tensor:
+    """Mean squared edge length (PyTorch3D's ``mesh_edge_loss`` with target length 0): keeps
+    the vertices of a deforming mesh spread evenly instead of bunching up."""
+    assert V.dim() == 2 and V.shape[1] == 3, V.shape
+    assert edges.dim() == 2 and edges.shape[1] == 2, edges.shape
+    d = V.index_select(0, edges[:, 0]) - V.index_select(0, edges[:, 1])
+    return d.square().sum(dim=1).mean()

@@ -29,7 +29,7 @@ from torch import Tensor
 from studio.cameras import Cameras
 from studio.geometry import MeshTopology, face_cross, mean_edge_length, safe_remesh, vertex_normals
 from studio.geometry.visual_hull import load_init_mesh, sphere_mesh, visual_hull
-from studio.losses import LossWeights, mask_loss, normal_consistency_loss, sample_pixels, shading_loss
+from studio.losses import LossWeights, edge_length_loss, mask_loss, normal_consistency_loss, sample_pixels, shading_loss
 from studio.profiling import Profiler
 from studio.render import antialias, face_neighbors, interpolate_packed, rasterize
 from studio.shader import NeuralShader, ShaderConfig, shade
@@ -116,10 +116,15 @@ def _preset_fast() -> ReconConfig:
 
 
 def _preset_silhouette_only() -> ReconConfig:
-    # LEO's baseline: a sphere deformed by a silhouette loss with smoothness regularizers only.
+    # LEO's baseline: one sphere (no remeshing) deformed by a silhouette loss with smoothness and
+    # edge-length regularizers only (LEO Sec. 3.3; PyTorch3D's mesh-fitting recipe, edge weight 1).
+    # Kept from NDS: Adam and 2000 iterations (LEO: SGD lr 1.2, 15,000 iterations).
     c = ReconConfig(preset="silhouette-only")
     c.init.kind = "sphere"
+    c.init.sphere_subdivisions = 4
     c.weights.shading = 0.0
+    c.weights.edge = 1.0
+    c.remesh.iterations = ()
     return c
 
 
@@ -174,6 +179,10 @@ def config_from_dict(d: dict) -> ReconConfig:
 
 
 # ------------------------------------------------------------------------------ normalization
+LOSS_TERMS = ("total", "mask", "shading", "laplacian", "normal", "edge")
+"""Objective terms recorded per iteration in ``ReconstructionSession.history``."""
+
+
 @dataclass
 class Normalization:
     """World <-> normalized space: ``X_world = scale * X_norm + center``."""
@@ -285,7 +294,7 @@ class ReconstructionSession:
         self.weights = copy.deepcopy(self.config.weights)  # running weights (x4 after remeshing)
         self.lr_vertices = self.config.optim.lr_vertices
         self._new_vertex_optimizer()
-        self.history: dict[str, list[float]] = {k: [] for k in ("iteration", "total", "mask", "shading", "laplacian", "normal")}
+        self.history: dict[str, list[float]] = {k: [] for k in ("iteration",) + LOSS_TERMS}
         self.last_views: list[int] = []
         self.last_step_seconds = 0.0
         self.remesh_count = 0
@@ -444,9 +453,15 @@ class ReconstructionSession:
             with prof("normal consistency"):
                 fc = face_cross(V, F) if fc is None else fc
                 out["normal"] = normal_consistency_loss(fc, self.topology.face_pairs)
+            if w.edge > 0:
+                with prof("edge length"):
+                    out["edge"] = edge_length_loss(V, self.topology.edges)
+            else:
+                out["edge"] = V.new_zeros(())
             with prof("aggregating terms"):
                 out["total"] = (
                     w.mask * out["mask"] + w.shading * out["shading"] + w.laplacian * out["laplacian"] + w.normal * out["normal"]
+                    + w.edge * out["edge"]
                 )
         return out
 
@@ -474,8 +489,8 @@ class ReconstructionSession:
             self.iteration += 1
             losses = {k: float(v.detach()) for k, v in terms.items()}
             self.history["iteration"].append(self.iteration)
-            for k in ("total", "mask", "shading", "laplacian", "normal"):
-                self.history[k].append(losses[k])
+            for k in LOSS_TERMS:
+                self.history.setdefault(k, [0.0] * (len(self.history["iteration"]) - 1)).append(losses[k])
             self.last_views = views
             self.last_step_seconds = time.perf_counter() - t0
             if not ok:
@@ -567,6 +582,9 @@ class ReconstructionSession:
             self.iteration = int(s["iteration"])
             self.remesh_count = int(s["remesh_count"])
             self.history = {k: list(v) for k, v in s["history"].items()}
+            n_hist = len(self.history.get("iteration", []))
+            for k in ("iteration",) + LOSS_TERMS:  # sessions saved before a term existed
+                self.history.setdefault(k, [0.0] * n_hist)
             self.generator.set_state(s["generator"])
             torch.set_rng_state(s["torch_rng"])
 

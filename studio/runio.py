@@ -54,8 +54,9 @@ def save_mesh(path: Path, V: np.ndarray, F: np.ndarray) -> None:
 
 
 def write_losses_csv(path: Path, history: dict[str, list[float]]) -> None:
-    keys = ["iteration", "total", "mask", "shading", "laplacian", "normal"]
-    rows = zip(*[history[k] for k in keys])
+    keys = ["iteration", "total", "mask", "shading", "laplacian", "normal", "edge"]
+    n = len(history["iteration"])
+    rows = zip(*[history.get(k, [0.0] * n) for k in keys])
     import io
 
     buf = io.StringIO()

@@ -229,3 +229,13 @@ def test_sample_pixels_edge_cases():
 def test_loss_weights_defaults():
     w = LossWeights()
     assert (w.mask, w.shading, w.laplacian, w.normal, w.shading_fraction) == (2.0, 1.0, 40.0, 0.1, 0.75)
+
+
+def test_edge_length_loss_by_hand():
+    from studio.losses import edge_length_loss
+
+    V = torch.tensor([[0.0, 0, 0], [3.0, 0, 0], [0, 4.0, 0]], dtype=torch.float64, requires_grad=True)
+    E = torch.tensor([[0, 1], [1, 2], [0, 2]])
+    loss = edge_length_loss(V, E)
+    assert float(loss) == pytest.approx((9 + 25 + 16) / 3)
+    assert torch.autograd.gradcheck(lambda v: edge_length_loss(v, E), (V,))

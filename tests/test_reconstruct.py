@@ -162,5 +162,5 @@ def test_kill_9_mid_run_then_resume_matches_an_uninterrupted_run(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     a = np.loadtxt(ref / "losses.csv", delimiter=",", skiprows=1)
     b = np.loadtxt(out / "losses.csv", delimiter=",", skiprows=1)
-    assert a.shape == b.shape == (30, 6)
+    assert a.shape == b.shape == (30, 7)  # iteration + total + 5 terms
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)

@@ -49,8 +49,8 @@ FRUSTUM_COLOR = (130, 130, 140)
 HELDOUT_COLOR = (70, 140, 255)
 ACTIVE_COLOR = (255, 120, 20)
 BBOX_COLOR = (255, 200, 60)
-LOSS_TERMS = ("total", "mask", "shading", "laplacian", "normal")
-LOSS_STROKES = ("#e8e8e8", "#4dabf7", "#ff922b", "#69db7c", "#da77f2")
+LOSS_TERMS = ("total", "mask", "shading", "laplacian", "normal", "edge")
+LOSS_STROKES = ("#e8e8e8", "#4dabf7", "#ff922b", "#69db7c", "#da77f2", "#ffd43b")
 
 
 @dataclasses.dataclass
@@ -721,6 +721,7 @@ class Studio:
                 "shading": gui.add_number("Shading", w.shading, min=0.0, step=0.01),
                 "laplacian": gui.add_number("Laplacian", w.laplacian, min=0.0, step=0.01),
                 "normal": gui.add_number("Normal consistency", w.normal, min=0.0, step=0.001),
+                "edge": gui.add_number("Edge length", w.edge, min=0.0, step=0.01),
                 "shading_fraction": gui.add_slider("Shading pixel fraction", 0.01, 1.0, 0.01, w.shading_fraction),
             }
         for key, h in self.gui_weights.items():
