@@ -87,6 +87,7 @@ class PoseStage:
         C = -np.einsum("nji,nj->ni", R, np.asarray(t, np.float64))  # centres: -R^T t
         if self._scale is None:
             self._scale = 0.08 * float(np.median(np.linalg.norm(C - C.mean(0), axis=1)) or 1.0)
+            self._frame_view(R, C)
         H, W = self.seq.height, self.seq.width
         fy = float(self.config_K()[0, 1, 1])
         fov = 2 * np.arctan(H / (2 * fy))
@@ -102,6 +103,25 @@ class PoseStage:
                     ))  # fmt: skip
         self._status.content = f"**recovering camera poses** ({len(R)} views): {stage}"
         self.updates += 1
+
+    def _frame_view(self, R: np.ndarray, C: np.ndarray) -> None:
+        """Point the browsers' cameras at the object (the model frame's origin) from outside the
+        ring of cameras, with the cameras' mean image-up as up, once, on the first estimate."""
+        up = -R[:, 1, :].mean(0)
+        up = up / max(np.linalg.norm(up), 1e-12)
+        dist = float(np.median(np.linalg.norm(C, axis=1)))
+        d = C.mean(0)
+        d = d if np.linalg.norm(d) > 0.2 * dist else C[0]
+        d = d / max(np.linalg.norm(d), 1e-12) + 0.5 * up
+        eye = 2.0 * dist * d / max(np.linalg.norm(d), 1e-12)
+        try:
+            self.server.scene.set_up_direction(tuple(float(u) for u in up))
+            cam = self.server.initial_camera
+            cam.position, cam.look_at, cam.up = tuple(eye), (0.0, 0.0, 0.0), tuple(up)
+            for client in self.server.get_clients().values():
+                client.camera.position, client.camera.look_at = tuple(eye), (0.0, 0.0, 0.0)
+        except (AttributeError, TypeError):  # an older viser without initial_camera
+            pass
 
     def config_K(self) -> np.ndarray:
         from studio.cameras import intrinsics_from_fov
