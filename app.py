@@ -76,9 +76,10 @@ def main(args: AppArgs) -> int:
     try:
         ds = load_dataset(data, downscale=args.downscale, holdout=args.holdout)
     except DatasetError as e:
-        from studio.ui.poses_live import PoseStage, readable_without_cameras
+        from studio.ui.poses_live import PoseStage, read_without_cameras
 
-        if not readable_without_cameras(data):
+        seq = read_without_cameras(data)
+        if seq is None:
             print(f"error: {e}", file=sys.stderr)
             return 2
         # images and masks but no cameras: recover them first, live in the browser
@@ -88,7 +89,7 @@ def main(args: AppArgs) -> int:
         out = (args.run_dir / "poses") if args.run_dir else Path("runs") / f"{Path(data).name}-poses-{time.strftime('%Y%m%d-%H%M%S')}"
         print(f"{data}: no cameras ({' '.join(str(e).split())})\nrecovering them from the silhouettes into {out}; "
               f"watch at http://{args.host}:{server.get_port()}", flush=True)
-        stage = PoseStage(server, data, out, args.fov, args.poses_preset).start()
+        stage = PoseStage(server, data, out, args.fov, args.poses_preset, seq=seq).start()
         try:
             data = stage.wait()
             ds = load_dataset(data, downscale=args.downscale, holdout=args.holdout)

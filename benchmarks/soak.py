@@ -45,16 +45,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 # ----------------------------------------------------------------------------- the clients
 def look_at_wxyz(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> tuple[float, float, float, float]:
-    """Quaternion (w, x, y, z) of R_world_camera for an OpenCV camera (+z forward, +y down)."""
-    z = target - eye
-    z = z / np.linalg.norm(z)
-    y = -(up - (up @ z) * z)
-    y = y / np.linalg.norm(y)
-    x = np.cross(y, z)
-    R = np.stack([x, y, z], axis=1)
-    from viser import transforms
+    """Quaternion (w, x, y, z) of R_world_camera for an OpenCV camera at ``eye`` looking at
+    ``target`` with image-up ``up``: the project's own look-at (as benchmarks/studio.py)."""
+    from studio.cameras import Cameras, intrinsics_from_fov, rotmat_to_wxyz
 
-    return tuple(float(v) for v in transforms.SO3.from_matrix(R).wxyz)
+    K = intrinsics_from_fov(30.0, 64, 64)
+    cam = Cameras.look_at(eye[None].astype(np.float32), target.astype(np.float32), up.astype(np.float32), K, 64, 64)
+    return tuple(float(v) for v in rotmat_to_wxyz(cam.R[0].double().numpy().T))
 
 
 async def one_client(k: int, args, stats: dict, t_end: float) -> None:

@@ -1467,25 +1467,31 @@ class PosesConfig:
         cfg.seed = self.seed
         return cfg
 
-    def run(self, progress: Callable[[np.ndarray, np.ndarray, str], None] | None = None) -> int:
+    def intrinsics(self, seq: ImageSequence) -> tuple[np.ndarray, str]:
+        """[N, 3, 3] intrinsics of ``seq`` and where they came from: ``--fov``, else
+        views/*_k.txt, else a 25 degree vertical field of view."""
+        N, H, W = len(seq), seq.height, seq.width
+        if self.fov is not None:
+            if not 0 < self.fov < 170:
+                raise ValueError(f"--fov must be in (0, 170) degrees, got {self.fov}")
+            return intrinsics_from_fov(self.fov, W, H).double().numpy()[None].repeat(N, 0), f"--fov {self.fov:g}"
+        if seq.K is not None:
+            return seq.K, "views/*_k.txt"
+        return intrinsics_from_fov(25.0, W, H).double().numpy()[None].repeat(N, 0), "default fov 25 deg (no --fov)"
+
+    def run(self, progress: Callable[[np.ndarray, np.ndarray, str], None] | None = None, seq: ImageSequence | None = None) -> int:
         """Recover, write the dataset and the report; ``progress`` as in :func:`recover_poses`
-        (its cameras are in the model frame, i.e. before ``--align-output``)."""
+        (its cameras are in the model frame, i.e. before ``--align-output``). ``seq``: the views
+        if the caller has read them already (``load_views(self.data, self.truth)``)."""
         from studio.geometry.visual_hull import load_init_mesh
 
         if self.threads:
             torch.set_num_threads(int(self.threads))
         t_start = time.perf_counter()
-        seq = load_views(self.data, self.truth)
+        seq = load_views(self.data, self.truth) if seq is None else seq
         N, H, W = len(seq), seq.height, seq.width
-        if self.fov is not None:
-            if not 0 < self.fov < 170:
-                raise ValueError(f"--fov must be in (0, 170) degrees, got {self.fov}")
-            K = intrinsics_from_fov(self.fov, W, H).double().numpy()[None].repeat(N, 0)
-            k_src = f"--fov {self.fov:g}"
-        elif seq.K is not None:
-            K, k_src = seq.K, "views/*_k.txt"
-        else:
-            K, k_src = intrinsics_from_fov(25.0, W, H).double().numpy()[None].repeat(N, 0), "default fov 25 deg (no --fov)"
+        K, k_src = self.intrinsics(seq)
+        if self.fov is None and seq.K is None:
             print("warning: no --fov and no views/*_k.txt: assuming a 25 degree vertical field of view", file=sys.stderr)
         mesh = load_init_mesh(self.init_mesh) if self.init_mesh is not None else None
         init_cams = None

@@ -489,8 +489,8 @@ class ReconstructionSession:
             self.iteration += 1
             losses = {k: float(v.detach()) for k, v in terms.items()}
             self.history["iteration"].append(self.iteration)
-            for k in LOSS_TERMS:
-                self.history.setdefault(k, [0.0] * (len(self.history["iteration"]) - 1)).append(losses[k])
+            for k in LOSS_TERMS:  # every term has a list: __init__ and load_state_dict make them
+                self.history[k].append(losses[k])
             self.last_views = views
             self.last_step_seconds = time.perf_counter() - t0
             if not ok:

@@ -11,32 +11,23 @@ from __future__ import annotations
 import io
 import os
 import re
-import socket
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from net_utils import free_port
+from net_utils import wait_until as _wait_until
 from studio.ui.browser import browser_missing
 
 REASON = browser_missing()
 pytestmark = pytest.mark.skipif(REASON is not None, reason=f"no headless browser: {REASON}")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def wait_until(cond, timeout: float = 15.0, every: float = 0.05) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(every)
-    return bool(cond())
+    """The shared poll, with the browser's longer defaults (page loads, WebGL frames)."""
+    return _wait_until(cond, timeout, every)
 
 
 def canvas_pixels(page) -> np.ndarray:

@@ -389,12 +389,12 @@ def test_studio_pose_stage_shows_the_frusta_converging(scene, tmp_path):
     """Views without cameras: the studio's pose stage moves one frustum per view as the
     estimates come in, then leaves a dataset that loads with cameras."""
     import shutil
-    import socket
 
     import viser
+    from net_utils import free_port
 
     from studio.data import DatasetError
-    from studio.ui.poses_live import PoseStage, readable_without_cameras
+    from studio.ui.poses_live import PoseStage, read_without_cameras
 
     src = scene / "scene" / "views"
     views = tmp_path / "nocams" / "views"
@@ -403,15 +403,13 @@ def test_studio_pose_stage_shows_the_frusta_converging(scene, tmp_path):
         shutil.copyfile(f, views / f.name)
     with pytest.raises(DatasetError):
         load_dataset(tmp_path / "nocams")
-    assert readable_without_cameras(tmp_path / "nocams")
-    assert not readable_without_cameras(tmp_path)  # nothing to read there
+    seq = read_without_cameras(tmp_path / "nocams")
+    assert seq is not None and len(seq) == N_VIEWS
+    assert read_without_cameras(tmp_path) is None  # nothing to read there
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
     try:
-        stage = PoseStage(server, tmp_path / "nocams", tmp_path / "out", fov=FOV, preset="fast", min_interval=0.0)
+        stage = PoseStage(server, tmp_path / "nocams", tmp_path / "out", fov=FOV, preset="fast", min_interval=0.0, seq=seq)
         cfg = stage.config
         cfg.starts, cfg.search_steps, cfg.steps, cfg.rounds, cfg.threads = 8, 6, 10, 0, 1
         seen: list[tuple[str, np.ndarray]] = []

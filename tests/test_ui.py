@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import socket
 import threading
 import time
 import urllib.request
@@ -23,19 +22,7 @@ from studio.ui.demo import sphere_dataset  # noqa: E402
 from studio.ui.render_thread import VISER_MAX_DEPTH, ClientRenderer, background_depth  # noqa: E402
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_until(cond, timeout: float = 10.0, every: float = 0.02) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(every)
-    return bool(cond())
+from net_utils import free_port, wait_until  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -20,20 +20,20 @@ import numpy as np
 
 from studio.cameras import rotmat_to_wxyz
 
-__all__ = ["PoseStage", "readable_without_cameras"]
+__all__ = ["PoseStage", "read_without_cameras"]
 
 
-def readable_without_cameras(data: Path) -> bool:
-    """Whether ``studio.poses.load_views`` reads ``data`` (images and masks, cameras or not):
-    the studio's fallback when ``load_dataset`` finds no cameras."""
+def read_without_cameras(data: Path):
+    """The views of ``data`` as ``studio.poses.load_views`` reads them (images and masks,
+    cameras or not), or None when it cannot: the studio's fallback when ``load_dataset``
+    finds no cameras. Pass the result to :class:`PoseStage` so the images are read once."""
     from studio.data import DatasetError
     from studio.poses import load_views
 
     try:
-        load_views(data)
-        return True
+        return load_views(data)
     except (DatasetError, ValueError, OSError):
-        return False
+        return None
 
 
 class PoseStage:
@@ -46,16 +46,24 @@ class PoseStage:
         fov: vertical field of view guess in degrees (None: views/*_k.txt, else 25).
         preset: the pose-fit preset ("default" or "fast").
         min_interval: seconds between two frusta updates (throttle).
+        seq: the views, if already read (:func:`read_without_cameras`).
     """
 
     def __init__(
-        self, server, data: Path, out: Path, fov: float | None = None, preset: str = "default", min_interval: float = 0.2
+        self,
+        server,
+        data: Path,
+        out: Path,
+        fov: float | None = None,
+        preset: str = "default",
+        min_interval: float = 0.2,
+        seq=None,
     ) -> None:
         from studio.poses import PosesConfig, load_views
 
         self.server, self.data, self.out = server, Path(data), Path(out)
         self.config = PosesConfig(data=self.data, out=self.out, fov=fov, preset=preset)  # type: ignore[arg-type]
-        self.seq = load_views(self.data)
+        self.seq = load_views(self.data) if seq is None else seq
         self.min_interval = float(min_interval)
         self.updates = 0  # estimates shown (tests)
         self.stage = "starting"
@@ -66,15 +74,17 @@ class PoseStage:
         self._thread = threading.Thread(target=self._run, name="studio-poses", daemon=True)
         self._status = server.gui.add_markdown(f"**recovering camera poses** from {len(self.seq)} silhouettes ...")
         self._scale: float | None = None
+        self._fov: float | None = None
 
     # ---------------------------------------------------------------------------- display
     def _thumbnail(self, i: int) -> np.ndarray:
         import imageio.v3 as iio
 
+        from studio.ui.server import StudioOptions, _thumbnail
+
         img = iio.imread(self.seq.image_files[i])
         img = img[..., :3] if img.ndim == 3 else np.repeat(img[..., None], 3, -1)
-        step = max(1, max(img.shape[:2]) // 96)
-        return np.ascontiguousarray(img[::step, ::step]).astype(np.uint8)
+        return _thumbnail(img / float(np.iinfo(img.dtype).max if img.dtype.kind in "ui" else 1.0), StudioOptions().thumbnail)
 
     def show(self, R: np.ndarray, t: np.ndarray, stage: str) -> None:
         """Move the frusta to cameras ``R`` [N, 3, 3], ``t`` [N, 3] (x_cam = R X + t)."""
@@ -89,8 +99,9 @@ class PoseStage:
             self._scale = 0.08 * float(np.median(np.linalg.norm(C - C.mean(0), axis=1)) or 1.0)
             self._frame_view(R, C)
         H, W = self.seq.height, self.seq.width
-        fy = float(self.config_K()[0, 1, 1])
-        fov = 2 * np.arctan(H / (2 * fy))
+        if self._fov is None:  # the intrinsics the recovery uses (the same rule, once)
+            self._fov = float(2 * np.arctan(H / (2 * self.config.intrinsics(self.seq)[0][0, 1, 1])))
+        fov = self._fov
         with self.server.atomic():
             for i in range(len(R)):
                 wxyz, pos = rotmat_to_wxyz(R[i].T), C[i]
@@ -123,19 +134,10 @@ class PoseStage:
         except (AttributeError, TypeError):  # an older viser without initial_camera
             pass
 
-    def config_K(self) -> np.ndarray:
-        from studio.cameras import intrinsics_from_fov
-
-        if self.config.fov is not None:
-            return intrinsics_from_fov(self.config.fov, self.seq.width, self.seq.height).double().numpy()[None]
-        if self.seq.K is not None:
-            return self.seq.K
-        return intrinsics_from_fov(25.0, self.seq.width, self.seq.height).double().numpy()[None]
-
     # ---------------------------------------------------------------------------- running
     def _run(self) -> None:
         try:
-            self.config.run(progress=self.show)
+            self.config.run(progress=self.show, seq=self.seq)
         except Exception as e:  # noqa: BLE001 - shown in the browser and returned by wait()
             self.error = f"{type(e).__name__}: {e}"
             self._status.content = f"**pose recovery failed:** {self.error}"
