@@ -107,9 +107,7 @@ def main(args: AppArgs) -> int:
     print(f"{data}: {len(ds)} training views of {ds.width}x{ds.height} ({ds.format})"
           + (f", {len(ds.heldout)} held out" if ds.heldout is not None else ""), flush=True)
     try:
-        session = ReconstructionSession(
-            ds.images, ds.masks, ds.cameras, ds.bbox, cfg, device=args.device, log=lambda m: print(m, flush=True)
-        )
+        session = ReconstructionSession.from_dataset(ds, cfg, device=args.device, log=lambda m: print(m, flush=True))
     except ReconstructionError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -8,7 +8,8 @@ Scenes: the procedural satellite (the embedded default scene) and the Hubble mod
 script reconstructs on the training views and reports, over the held-out poses, LEO's metrics
 (silhouette IoU, whole-image SSIM) and PSNR, SSIM inside the true mask, plus Chamfer / F-score against ``gt_mesh.ply``.
 ``silhouette-only`` is LEO's baseline: a sphere deformed by a silhouette loss with
-smoothness regularizers only. Goal for ``default`` on the satellite: IoU >= 0.97,
+smoothness regularizers only. ``--lighting auto`` (the default) gives the shader each view's
+sun direction, which ``synth`` records (rows "+sun"); ``object`` is NDS's object-fixed lighting. Goal for ``default`` on the satellite: IoU >= 0.97,
 SSIM >= 0.9, Chamfer <= 0.5% of the bounding-box diagonal.
 """
 
@@ -60,20 +61,21 @@ def scene_dir(name: str) -> Path | None:
     return Path(name)
 
 
-def run(root: Path, preset_name: str, iterations: int | None, holdout: int, save: Path | None) -> dict:
+def run(root: Path, preset_name: str, iterations: int | None, holdout: int, save: Path | None, lighting: str = "auto") -> dict:
     ds = load_dataset(root, holdout=holdout)
     cfg = preset(preset_name)
+    cfg.lighting = lighting
     if iterations:
         scale_iterations(cfg, iterations)
     session, res = fit_and_score(ds, cfg)
     V, F = session.mesh_world()
     gt = trimesh.load(ds.gt_mesh, force="mesh", process=False)
     res.update(surface_metrics(V, F, np.asarray(gt.vertices), np.asarray(gt.faces), 100_000))
-    res.update(preset=preset_name)
+    res.update(preset=preset_name, lighting=lighting, light_input=cfg.shader.light_input)
     if save is not None:
         from studio.runio import save_run
 
-        save_run(session, save / f"{root.name}_{preset_name}", {"data": str(root), "holdout": holdout})
+        save_run(session, save / f"{root.name}_{preset_name}_{lighting}", {"data": str(root), "holdout": holdout})
     return res
 
 
@@ -81,6 +83,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenes", nargs="+", default=["satellite", "hubble"])
     ap.add_argument("--presets", nargs="+", default=["default", "silhouette-only"])
+    ap.add_argument("--lighting", nargs="+", default=["auto", "object"], choices=["auto", "object"],
+                    help="auto: the shader sees each view's sun direction (recorded by synth); object: NDS's object-fixed lighting")
     ap.add_argument("--iterations", type=int, default=None)
     ap.add_argument("--holdout", type=int, default=6, help="every k-th pose held out (60 views: 10 held out)")
     ap.add_argument("--out", type=Path, default=None)
@@ -97,12 +101,13 @@ def main() -> None:
         if root is None:
             print(f"{name:>10}: skipped ({DATA / 'hubble'} not found)")
             continue
-        for p in args.presets:
-            r = run(root, p, args.iterations, args.holdout, args.out)
+        for p, lighting in [(p, li) for p in args.presets for li in (args.lighting if p != "silhouette-only" else ["auto"])]:
+            r = run(root, p, args.iterations, args.holdout, args.out, lighting)
             r["scene"] = name
             rows.append(r)
+            label = p + ("+sun" if r["light_input"] else "")
             print(
-                f"{name:>10} {p:>16} {r['iou']:>7.4f} {r['ssim_full']:>6.3f} {r['ssim']:>6.3f} {r['psnr']:>6.2f} {100 * r['chamfer_rel']:>9.3f} "
+                f"{name:>10} {label:>16} {r['iou']:>7.4f} {r['ssim_full']:>6.3f} {r['ssim']:>6.3f} {r['psnr']:>6.2f} {100 * r['chamfer_rel']:>9.3f} "
                 f"{r['fscore_0.5']:>7.3f} {r['fscore_1']:>6.3f} {r['normal_consistency']:>6.3f} {r['seconds']:>7.0f}",
                 flush=True,
             )

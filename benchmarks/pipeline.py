@@ -130,7 +130,7 @@ def main() -> None:
         for prec in args.precision:
             cfg = scale_iterations(preset("default"), args.iterations)
             cfg.optim.precision = prec
-            session = ReconstructionSession(ds.images, ds.masks, ds.cameras, ds.bbox, cfg, log=lambda m: None)
+            session = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
             session.step()  # warm-up
             session.profiler.reset()
             n_pts = []

@@ -113,7 +113,7 @@ def reconstruct(data: Path, gt_path: Path, args, sim: dict | None) -> tuple[floa
         cfg.remesh.iterations = tuple(int(round(i * s)) for i in cfg.remesh.iterations)
         cfg.optim.iterations = args.recon_iterations
     t0 = time.perf_counter()
-    session = ReconstructionSession(ds.images, ds.masks, ds.cameras, ds.bbox, cfg, log=lambda m: None)
+    session = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
     session.run()
     V, F = session.mesh_world()
     V = V.astype(np.float64)

@@ -170,7 +170,7 @@ def server_main(args) -> int:
     cfg = preset(args.preset)
     cfg.optim.iterations = 1_000_000
     cfg.remesh.iterations = ()
-    session = ReconstructionSession(ds.images, ds.masks, ds.cameras, ds.bbox, cfg, log=lambda m: None)
+    session = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
     for _ in range(args.remesh):
         session.remesh()
     studio = Studio(session, ds, port=free_port(), options=StudioOptions(autostart=False, eval_every=0)).start()

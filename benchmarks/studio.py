@@ -113,7 +113,7 @@ def run(args) -> int:
     cfg = preset(args.preset)
     cfg.optim.iterations = 1_000_000
     cfg.remesh.iterations = ()
-    session = ReconstructionSession(ds.images, ds.masks, ds.cameras, ds.bbox, cfg)
+    session = ReconstructionSession.from_dataset(ds, cfg)
     for _ in range(args.remesh):
         session.remesh()
     opts = StudioOptions(autostart=False, eval_every=0)

@@ -65,6 +65,9 @@ class Reconstruct:
     """Shader arithmetic (default bf16 where supported)."""
     seed: int = 0
     """Random seed."""
+    lighting: Literal["auto", "object"] = "auto"
+    """auto: when the dataset records each view's sun direction (poses.json from synth, or
+    light_dirs.txt), the shader takes it as an input; object: NDS's object-fixed lighting."""
     snapshot_every: int = 500
     """Write snapshots/mesh_NNNNN.ply and session.pt every N iterations (0: never)."""
     resume: bool = False
@@ -88,6 +91,7 @@ class Reconstruct:
         if self.precision is not None:
             cfg.optim.precision = self.precision
         cfg.seed = self.seed
+        cfg.lighting = self.lighting
         return cfg
 
     def run(self) -> int:
@@ -110,7 +114,9 @@ class Reconstruct:
             logs.append(msg)
             (bar.write if bar is not None else print)(msg)
 
-        session = ReconstructionSession(ds.images, ds.masks, ds.cameras, ds.bbox, cfg, device=self.device, log=log)
+        session = ReconstructionSession.from_dataset(ds, cfg, device=self.device, log=log)
+        if session.light_dirs is not None:
+            log(f"lighting: each view's sun direction (from {ds.light_source}) is a shader input")
         session.profiler.totals["reading data"] = t_read
         session.profiler.counts["reading data"] = 1
         out = Path(self.out)

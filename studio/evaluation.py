@@ -20,7 +20,7 @@ def snapshot_of(run: Run, device: str = "cpu", precision: str = "fp32") -> Rende
     V = run.norm.to_norm(torch.tensor(run.vertices, dtype=torch.float32)).to(device)
     F = torch.tensor(run.faces, dtype=torch.int64, device=device)
     shader = run.shader.to(device).eval() if run.shader is not None else None
-    return RenderSnapshot(V, F, shader, run.norm, precision)
+    return RenderSnapshot(V, F, shader, run.norm, precision, run.light_camera)
 
 
 def _to_u8(img: np.ndarray) -> np.ndarray:
@@ -55,7 +55,7 @@ def fit_and_score(ds, cfg, log_every: int = 250):
     from studio.reconstruct import ReconstructionSession
 
     t0 = time.perf_counter()
-    session = ReconstructionSession(ds.images, ds.masks, ds.cameras, ds.bbox, cfg, log=lambda m: None)
+    session = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
 
     def progress(r):
         if log_every and r.iteration % log_every == 0:
@@ -65,7 +65,8 @@ def fit_and_score(ds, cfg, log_every: int = 250):
     wall = time.perf_counter() - t0
     ho = ds.heldout if ds.heldout is not None else ds
     snap = session.snapshot()
-    per = [view_metrics(snap.render(ho.cameras[i]), ho.images[i].numpy(), ho.masks[i].numpy()) for i in range(len(ho))]
+    per = [view_metrics(snap.render(ho.cameras[i], light_dir=ho.light_dir(i)), ho.images[i].numpy(), ho.masks[i].numpy())
+           for i in range(len(ho))]
     res = {k: float(np.mean([p[k] for p in per])) for k in METRIC_KEYS}
     res.update(seconds=wall, its=cfg.optim.iterations / wall, faces=int(session.faces.shape[0]))
     return session, res
@@ -94,7 +95,7 @@ def evaluate_run(
     snap = snapshot_of(run, device)
     per_view, panels = [], []
     for i in range(len(views)):
-        pred = snap.render(views.cameras[i], "shaded")
+        pred = snap.render(views.cameras[i], "shaded", light_dir=views.light_dir(i))
         img, m = views.images[i].numpy(), views.masks[i].numpy()
         per_view.append(view_metrics(pred, img, m))
         if len(panels) < 8:

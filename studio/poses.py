@@ -70,6 +70,7 @@ from torch import Tensor
 
 from studio.cameras import Cameras, intrinsics_from_fov
 from studio.data.dataset import DatasetError
+from studio.data.loaders import camera_lights
 from studio.poses_math import (
     Similarity,
     align_trajectory,
@@ -1401,6 +1402,9 @@ def write_dataset(out: Path, seq: ImageSequence, result: PoseResult, R: np.ndarr
         np.savetxt(vdir / f"{name}_k.txt", result.K[i])
         np.savetxt(vdir / f"{name}_r.txt", R[i])
         np.savetxt(vdir / f"{name}_t.txt", t[i])
+    lights, _ = camera_lights(seq.root, seq.names)  # the sun as the observer saw it: camera axes
+    if lights is not None:
+        np.savetxt(Path(out) / "light_dirs.txt", lights)
     V = result.vertices
     lo, hi = V.min(0), V.max(0)
     pad = 0.05 * float((hi - lo).max())  # as studio synth pads its bbox.txt

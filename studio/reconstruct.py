@@ -99,6 +99,11 @@ class ReconConfig:
     remesh: RemeshConfig = field(default_factory=RemeshConfig)
     weights: LossWeights = field(default_factory=LossWeights)
     shader: ShaderConfig = field(default_factory=ShaderConfig)
+    lighting: Literal["auto", "object"] = "auto"
+    """"auto": when the dataset records each view's light direction (a sunlit satellite from
+    ``studio synth``, or a ``light_dirs.txt``), the shader takes it as an input
+    (``shader.light_input``), so that a light moving relative to the object is not mistaken
+    for geometry; otherwise, and always with "object", NDS's lighting fixed to the object."""
     seed: int = 0
     """Seed of the view sampling, the pixel subsets and the shader initialization."""
 
@@ -175,6 +180,7 @@ def config_from_dict(d: dict) -> ReconConfig:
         setattr(cfg, section, cls(**vals))
     cfg.preset = d.get("preset", "default")
     cfg.seed = int(d.get("seed", 0))
+    cfg.lighting = d.get("lighting", "auto")
     return cfg
 
 
@@ -248,6 +254,8 @@ class ReconstructionSession:
         device: where to optimize ("cpu", "cuda").
         log: where messages go (remeshing, guards).
         profile: record a hierarchical timing table.
+        light_dirs: [N, 3] unit directions towards each training view's light (world axes), when
+            known; used by the shader when ``config.lighting`` is "auto" (see :class:`ReconConfig`).
     """
 
     def __init__(
@@ -260,6 +268,7 @@ class ReconstructionSession:
         device: str | torch.device = "cpu",
         log: Callable[[str], None] | None = None,
         profile: bool = True,
+        light_dirs: Tensor | None = None,
     ) -> None:
         self.config = config if config is not None else ReconConfig()
         self.device = torch.device(device)
@@ -281,6 +290,7 @@ class ReconstructionSession:
             nb = torch.tensor([[-1.0] * 3, [1.0] * 3], device=self.device) * 1.25  # room for growth
             self.near, self.far = self.cameras.near_far(nb)
             self.centers = self.cameras.centers
+            self.light_dirs = self._lights(light_dirs)
 
         with prof("visual hull"):
             V0, F0 = self._initial_mesh()
@@ -303,7 +313,41 @@ class ReconstructionSession:
         self._last_good = None
         self.holdout = 0  # every k-th view of the dataset was held out (metadata for run folders)
 
+    @classmethod
+    def from_dataset(cls, ds, config: ReconConfig | None = None, **kwargs) -> "ReconstructionSession":
+        """A session on the training views of a :class:`~studio.data.Dataset` (its lights included)."""
+        return cls(ds.images, ds.masks, ds.cameras, ds.bbox, config, light_dirs=ds.light_dirs, **kwargs)
+
     # ------------------------------------------------------------------ set-up helpers
+    def _lights(self, light_dirs: Tensor | None) -> Tensor | None:
+        """Validate the per-view lights and switch the shader's light input on or off."""
+        cfg = self.config
+        if cfg.lighting not in ("auto", "object"):
+            raise ReconstructionError(f"lighting must be 'auto' or 'object', got {cfg.lighting!r}")
+        if light_dirs is None or cfg.lighting == "object":
+            if cfg.shader.light_input:
+                raise ReconstructionError(
+                    "shader.light_input needs each view's light direction, and "
+                    + ("lighting is 'object'" if light_dirs is not None else "this dataset records none (poses.json light_dir or light_dirs.txt)")
+                )
+            return None
+        L = torch.as_tensor(light_dirs, dtype=torch.float32, device=self.device)
+        if L.shape != (self.n_views, 3) or not bool(torch.isfinite(L).all()):
+            raise ReconstructionError(f"light_dirs must be finite, [{self.n_views}, 3]; got {tuple(L.shape)}")
+        cfg.shader.light_input = True
+        return torch.nn.functional.normalize(L, dim=-1)
+
+    @property
+    def light_camera(self) -> Tensor | None:
+        """[3] the training views' mean light direction in camera axes (unit), the light novel
+        views get by default (the sun-observer geometry of the capture); None without lights."""
+        if self.light_dirs is None:
+            return None
+        lc = torch.nn.functional.normalize((self.cameras.R @ self.light_dirs[:, :, None])[..., 0].mean(0), dim=0)
+        if not bool(torch.isfinite(lc).all()) or float(lc.norm()) < 0.5:
+            lc = lc.new_tensor([0.0, 0.0, -1.0])  # lights all around: a headlight
+        return lc
+
     def log(self, msg: str) -> None:
         self.messages.append(msg)
         if self._log_fn is not None:
@@ -352,7 +396,8 @@ class ReconstructionSession:
         """A consistent copy of mesh and shader that renders without holding the lock."""
         with self.lock:
             return RenderSnapshot(
-                self.vertices.clone(), self.faces.clone(), copy.deepcopy(self.shader).eval(), self.norm, self.config.optim.precision
+                self.vertices.clone(), self.faces.clone(), copy.deepcopy(self.shader).eval(), self.norm, self.config.optim.precision,
+                self.light_camera,
             )
 
     def set_lr(self, vertices: float | None = None, shader: float | None = None) -> None:
@@ -443,7 +488,8 @@ class ReconstructionSession:
             if need_shading and len(cand):
                 with prof("shading"):
                     view_dir = torch.nn.functional.normalize(self.centers[idx][sub.pix_batch] - p_px, dim=-1)
-                    rgb = shade(self.shader, p_px, n_px, view_dir, self.config.optim.precision)
+                    l_px = None if self.light_dirs is None else self.light_dirs[idx][sub.pix_batch]
+                    rgb = shade(self.shader, p_px, n_px, view_dir, self.config.optim.precision, light_dir=l_px)
                     gt_rgb = self.images[idx].reshape(-1, 3)[sub.pix]
                     out["shading"] = shading_loss(rgb, gt_rgb)
             else:
@@ -540,9 +586,9 @@ class ReconstructionSession:
                 callback(r)
 
     # ------------------------------------------------------------------ rendering
-    def render(self, camera: Cameras, mode: str = "shaded") -> dict[str, np.ndarray]:
+    def render(self, camera: Cameras, mode: str = "shaded", light_dir: Tensor | None = None) -> dict[str, np.ndarray]:
         """Render world-unit cameras with the current mesh and shader (see ``RenderSnapshot.render``)."""
-        return self.snapshot().render(camera, mode)
+        return self.snapshot().render(camera, mode, light_dir=light_dir)
 
     # ------------------------------------------------------------------ persistence
     def state_dict(self) -> dict:
@@ -606,15 +652,23 @@ class RenderSnapshot:
     shader: NeuralShader
     norm: Normalization
     precision: str = "bf16"
+    light_camera: Tensor | None = None
+    """[3] light direction in camera axes for views without one of their own (shaders with
+    ``light_input``; see ``ReconstructionSession.light_camera``)."""
 
     @torch.no_grad()
-    def render(self, camera: Cameras, mode: str = "shaded", background: float = 0.0) -> dict[str, np.ndarray]:
+    def render(
+        self, camera: Cameras, mode: str = "shaded", background: float = 0.0, light_dir: Tensor | None = None
+    ) -> dict[str, np.ndarray]:
         """Render one world-unit camera.
 
         Args:
             camera: 1 camera (world units); its width/height set the resolution.
             mode: "shaded" (neural shader), "normals" (world normals as colours), "mask", or
                 "depth" (camera z, world units, 0 on background).
+            light_dir: [3] unit direction towards the light, world axes, for a shader with
+                ``light_input`` (a held-out view's own light); default: ``light_camera`` turned
+                with this camera (the light keeps its place relative to the viewer).
 
         Returns:
             {"image": [H, W, 3] float32 in [0, 1], "mask": [H, W] bool, "depth": [H, W] float32
@@ -634,7 +688,13 @@ class RenderSnapshot:
             if mode == "shaded":
                 g = interpolate_packed(torch.cat([V, vn], -1), frags, F)
                 vd = torch.nn.functional.normalize(cam.centers[0] - g[:, :3], dim=-1)
-                img[frags.pix] = shade(self.shader, g[:, :3], g[:, 3:], vd, self.precision).clamp(0, 1)
+                ld = None
+                if self.shader.config.light_input:
+                    if light_dir is None:
+                        lc = self.light_camera if self.light_camera is not None else torch.tensor([0.0, 0.0, -1.0])
+                        light_dir = cam.R[0].T @ lc.to(cam.R)
+                    ld = torch.nn.functional.normalize(torch.as_tensor(light_dir).to(vd).reshape(1, 3), dim=-1).expand_as(vd)
+                img[frags.pix] = shade(self.shader, g[:, :3], g[:, 3:], vd, self.precision, light_dir=ld).clamp(0, 1)
             elif mode == "normals":
                 n = torch.nn.functional.normalize(interpolate_packed(vn, frags, F), dim=-1)
                 img[frags.pix] = n * 0.5 + 0.5

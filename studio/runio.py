@@ -67,15 +67,33 @@ def write_losses_csv(path: Path, history: dict[str, list[float]]) -> None:
     atomic_write_bytes(Path(path), buf.getvalue().encode())
 
 
+def normalization_dict(session: ReconstructionSession) -> dict:
+    """``{"center": [x, y, z], "scale": s}`` with ``X_world = scale * X_norm + center``."""
+    return {"center": [float(c) for c in session.norm.center.cpu().tolist()], "scale": float(session.norm.scale)}
+
+
+def shader_extra(session: ReconstructionSession, dataset_path: str | os.PathLike | None = None) -> dict:
+    """The ``extra`` of a run's shader checkpoint: the scene normalization, the iteration, the
+    dataset, and for light-aware shaders the default light of novel views (camera axes)."""
+    extra = {
+        "normalization": normalization_dict(session),
+        "iteration": int(session.iteration),
+        "dataset": None if dataset_path is None else str(dataset_path),
+    }
+    if session.light_camera is not None:
+        extra["light_camera"] = [float(x) for x in session.light_camera.cpu().tolist()]
+    return extra
+
+
 def save_run(session: ReconstructionSession, out: Path, run_info: dict | None = None, state: bool = True) -> None:
     """Write mesh.ply, shader.pt, config.json, losses.csv (and session.pt) for ``session``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     with session.lock:
         V, F = session.mesh_world()
-        norm = {"center": session.norm.center.tolist(), "scale": session.norm.scale}
+        norm = normalization_dict(session)
         save_mesh(out / "mesh.ply", V, F)
-        save_shader(session.shader, out / "shader.pt", extra={"normalization": norm, "iteration": session.iteration})
+        save_shader(session.shader, out / "shader.pt", extra=shader_extra(session, (run_info or {}).get("data")))
         cfg = {"run": run_info or {}, "iteration": session.iteration, "normalization": norm, "recon": config_to_dict(session.config)}
         atomic_write_bytes(out / "config.json", json.dumps(cfg, indent=2).encode())
         write_losses_csv(out / "losses.csv", session.history)
@@ -99,6 +117,7 @@ class Run:
     shader: NeuralShader | None
     norm: Normalization
     config: dict
+    light_camera: torch.Tensor | None = None  # [3] default light of novel views (light-aware shaders)
 
     @property
     def data(self) -> str | None:
@@ -127,7 +146,7 @@ def load_run(root: Path, need_shader: bool = True) -> Run:
             config = json.loads(cfg_path.read_text())
         except json.JSONDecodeError as e:
             raise RunError(f"{cfg_path}: not valid JSON ({e})") from None
-    shader, norm = None, None
+    shader, norm, light_camera = None, None, None
     sp = root / "shader.pt"
     if sp.exists():
         try:
@@ -135,6 +154,8 @@ def load_run(root: Path, need_shader: bool = True) -> Run:
             extra = read_shader_checkpoint(sp).get("extra") or {}
         except ValueError as e:
             raise RunError(str(e)) from None
+        if extra.get("light_camera") is not None:
+            light_camera = torch.tensor(extra["light_camera"], dtype=torch.float32)
         n = extra.get("normalization") or config.get("normalization")
         if n:
             norm = Normalization(torch.tensor(n["center"], dtype=torch.float32), float(n["scale"]))
@@ -144,4 +165,4 @@ def load_run(root: Path, need_shader: bool = True) -> Run:
         V = np.asarray(m.vertices)
         bb = torch.tensor(np.stack([V.min(0), V.max(0)]), dtype=torch.float32)
         norm = Normalization.from_bbox(bb)
-    return Run(root, np.asarray(m.vertices, dtype=np.float32), np.asarray(m.faces, dtype=np.int64), shader, norm, config)
+    return Run(root, np.asarray(m.vertices, dtype=np.float32), np.asarray(m.faces, dtype=np.int64), shader, norm, config, light_camera)

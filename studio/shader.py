@@ -9,6 +9,13 @@ architecture follows the paper and its public implementation (``nds/modules/neur
     [h, normal, view_dir]            262 dims
     -> 128 ReLU -> 128 ReLU -> 3 sigmoid
 
+NDS's shader bakes the lighting into the object: right for a lab capture, wrong for a
+satellite whose sun stays fixed in inertial space while the satellite tumbles (in the object's
+frame the light moves from view to view). With ``ShaderConfig.light_input`` the colour head also
+sees the light: ``[h, normal, view_dir, light_dir]`` (265 dims), ``light_dir`` the unit vector
+towards the (directional) light. Optionally (``light_cosines``) also ``n.l``, the cosine of the
+unit normal with it (Lambert), and ``r.l``, that of the mirrored view direction (Phong).
+
 Positions are in the normalized scene cube [-1, 1]^3 (the caller normalizes them); ``normal``
 is the interpolated vertex normal (not renormalized, as in NDS) and ``view_dir`` the unit vector
 from the surface point to the camera centre, both in world axes.
@@ -38,6 +45,7 @@ __all__ = [
     "PositionalEncoding",
     "GaussianFourierFeatures",
     "Sine",
+    "light_features",
     "bf16_supported",
     "shade",
     "save_shader",
@@ -76,6 +84,14 @@ class ShaderConfig:
     the SIREN init; NDS supplementary Sec. 5: needs a shader lr of 1e-4 instead of 1e-3)."""
     siren_omega: float = 30.0
     """SIREN frequency w0 (30 as in Sitzmann et al. 2020 and NDS)."""
+    light_input: bool = False
+    """Condition the colour head on each view's light direction (not in NDS; for scenes lit by
+    a directional light that moves relative to the object, e.g. a tumbling satellite in
+    sunlight). Then every call needs ``light_dir``."""
+    light_cosines: bool = False
+    """With ``light_input``: also give the head the Lambert and Phong cosines ``n.l`` and ``r.l``.
+    Off by default: on the procedural satellite they made the shading gradient bend the thin
+    solar arrays into crumpled slabs (held-out IoU 0.949 with, 0.975 without)."""
 
     def __post_init__(self) -> None:
         if self.encoding not in ("positional", "gaussian", "none"):
@@ -206,21 +222,44 @@ class NeuralShader(nn.Module):
         w = config.hidden_features
         self.positional = _mlp([enc_dims] + [w] * (config.hidden_layers + 2), config, None)
         hw = config.head_features
-        self.head = _mlp([w + 6] + [hw] * config.head_layers + [3], config, nn.Sigmoid())
+        n_light = (3 + 2 * config.light_cosines) if config.light_input else 0
+        self.head = _mlp([w + 6 + n_light] + [hw] * config.head_layers + [3], config, nn.Sigmoid())
 
     def forward(
         self,
         position: Tensor,  # [P, 3] in the normalized cube [-1, 1]^3
         normal: Tensor,  # [P, 3] world axes
         view_dir: Tensor,  # [P, 3] unit, surface -> camera centre
+        light_dir: Tensor | None = None,  # [P, 3] unit, surface -> light; needed with light_input
     ) -> Tensor:  # [P, 3] rgb in (0, 1)
         P = position.shape[0]
         assert position.shape == (P, 3), position.shape
         assert normal.shape == (P, 3), normal.shape
         assert view_dir.shape == (P, 3), view_dir.shape
         h = self.positional(self.encoding(position))
-        h = torch.cat([h, normal.to(h.dtype), view_dir.to(h.dtype)], dim=-1)
-        return self.head(h)
+        parts = [h, normal.to(h.dtype), view_dir.to(h.dtype)]
+        if self.config.light_input:
+            if light_dir is None:
+                raise ValueError("this shader was trained with the light direction as an input (light_input=True); pass light_dir")
+            assert light_dir.shape == (P, 3), light_dir.shape
+            parts.append(light_dir.to(h.dtype))
+            if self.config.light_cosines:
+                parts.append(light_features(normal.detach(), view_dir, light_dir).to(h.dtype))
+        return self.head(torch.cat(parts, dim=-1))
+
+
+def light_features(
+    normal: Tensor,  # [P, 3], any length
+    view_dir: Tensor,  # [P, 3] unit, surface -> camera
+    light_dir: Tensor,  # [P, 3] unit, surface -> light
+) -> Tensor:  # [P, 2]: (n.l, r.l)
+    """Lambert and Phong cosines: ``n.l`` with the unit normal, and ``r.l`` with ``r`` the view
+    direction mirrored about the normal (``r = 2 (n.v) n - v``), in float32 whatever the autocast."""
+    with torch.autocast(normal.device.type, enabled=False):
+        n = torch.nn.functional.normalize(normal.float(), dim=-1)
+        v, l = view_dir.float(), light_dir.float()
+        r = 2 * (n * v).sum(-1, keepdim=True) * n - v
+        return torch.stack([(n * l).sum(-1), (r * l).sum(-1)], dim=-1)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -263,6 +302,8 @@ def shade(
     normal: Tensor,  # [P, 3]
     view_dir: Tensor,  # [P, 3]
     precision: Literal["bf16", "fp32"] = "fp32",
+    *,
+    light_dir: Tensor | None = None,  # [P, 3] for shaders with light_input
 ) -> Tensor:  # [P, 3] float32
     """Run ``shader`` in the requested precision; the result is always float32.
 
@@ -284,22 +325,24 @@ def shade(
             P = position.shape[0]
             if P == 0:
                 with torch.autocast(device.type, dtype=torch.bfloat16):
-                    return shader(position, normal, view_dir).float()
+                    return shader(position, normal, view_dir, light_dir).float()
             outs = []
             with torch.autocast(device.type, dtype=torch.bfloat16):
                 for s in range(0, P, _CHUNK):
                     x, n, v = position[s : s + _CHUNK], normal[s : s + _CHUNK], view_dir[s : s + _CHUNK]
+                    l = None if light_dir is None else light_dir[s : s + _CHUNK]
                     k = x.shape[0]
                     kb = -(-k // _BUCKET) * _BUCKET
                     if kb != k:
                         pad = lambda t: torch.cat([t, t.new_zeros(kb - k, t.shape[1])])  # noqa: E731
                         x, n, v = pad(x), pad(n), pad(v)
-                    outs.append(shader(x, n, v)[:k])
+                        l = None if l is None else pad(l)
+                    outs.append(shader(x, n, v, l)[:k])
             return (outs[0] if len(outs) == 1 else torch.cat(outs)).float()
         if device.type not in _BF16_WARNED:
             _BF16_WARNED.add(device.type)
             warnings.warn(f"bfloat16 autocast unsupported on {device.type}; shading in float32")
-    return shader(position, normal, view_dir).float()
+    return shader(position, normal, view_dir, light_dir).float()
 
 
 # ----------------------------------------------------------------------------------------------

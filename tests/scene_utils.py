@@ -37,8 +37,11 @@ def ring_cameras(n: int, size: int, distance: float = 2.6, fov: float = 40.0) ->
     return Cameras.look_at(torch.tensor(eyes), torch.zeros(3), torch.tensor([0.0, 0.0, 1.0]), K, size, size)
 
 
-def render_truth(mesh: trimesh.Trimesh, cams: Cameras) -> tuple[torch.Tensor, torch.Tensor]:
-    """Images [N, H, W, 3] (Lambert x a positional albedo pattern) and antialiased masks [N, H, W]."""
+def render_truth(mesh: trimesh.Trimesh, cams: Cameras, lights: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Images [N, H, W, 3] (Lambert x a positional albedo pattern) and antialiased masks [N, H, W].
+
+    ``lights``: [N, 3] unit directions towards each view's light (world axes); default one
+    fixed light for all views."""
     V = torch.tensor(mesh.vertices, dtype=torch.float32)
     F = torch.tensor(mesh.faces, dtype=torch.int64)
     near, far = cams.near_far(torch.tensor([[-1.0] * 3, [1.0] * 3]))
@@ -46,9 +49,10 @@ def render_truth(mesh: trimesh.Trimesh, cams: Cameras) -> tuple[torch.Tensor, to
     frags = rasterize(pos, F, (cams.height, cams.width))
     n = vertex_normals(V, F)
     albedo = 0.55 + 0.35 * torch.sin(4 * V)  # [V, 3]
-    light = torch.nn.functional.normalize(torch.tensor([0.3, -0.5, 0.8]), dim=0)
-    shade = 0.25 + 0.75 * (n @ light).clamp(min=0)[:, None]
-    img = interpolate(albedo * shade, frags, F)
+    if lights is None:
+        lights = torch.nn.functional.normalize(torch.tensor([0.3, -0.5, 0.8]), dim=0).expand(len(cams), 3)
+    shade = 0.25 + 0.75 * (n @ lights.T).clamp(min=0)  # [V, N]
+    img = interpolate(albedo[None] * shade.T[:, :, None], frags, F)  # per-view attributes [N, V, 3]
     mask = antialias(frags.mask.float()[..., None], frags, pos, F, face_neighbors(F))[..., 0]
     return img.clamp(0, 1), mask.clamp(0, 1)
 

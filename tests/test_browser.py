@@ -52,7 +52,7 @@ def test_studio_in_headless_chromium(tmp_path):
     cfg.init.kind = "sphere"
     cfg.init.sphere_subdivisions = 2
     cfg.optim.iterations = 100_000
-    session = ReconstructionSession(ds.images, ds.masks, ds.cameras, ds.bbox, cfg)
+    session = ReconstructionSession.from_dataset(ds, cfg)
     # Training starts from the page (step 3) so that the browser's software WebGL has the CPU
     # to itself while it loads.
     opts = StudioOptions(autostart=False, initial_mode="mesh only", eval_every=25, mesh_hz=2.0)

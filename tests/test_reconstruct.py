@@ -27,7 +27,7 @@ def _session(tmp_path, iterations=300, **kw):
     for k, v in kw.items():
         setattr(cfg.optim, k, v)
     logs = []
-    s = ReconstructionSession(ds.images, ds.masks, ds.cameras, ds.bbox, cfg, log=logs.append)
+    s = ReconstructionSession.from_dataset(ds, cfg, log=logs.append)
     return s, gt, logs
 
 

@@ -35,7 +35,7 @@ def make_session(ds) -> ReconstructionSession:
     cfg.init.kind = "sphere"
     cfg.init.sphere_subdivisions = 2
     cfg.optim.iterations = 10_000
-    return ReconstructionSession(ds.images, ds.masks, ds.cameras, ds.bbox, cfg, profile=True)
+    return ReconstructionSession.from_dataset(ds, cfg, profile=True)
 
 
 @pytest.fixture

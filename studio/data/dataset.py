@@ -44,6 +44,10 @@ class Dataset:
         gt_mesh: ground-truth mesh file in the folder (``gt_mesh.ply`` etc.), if any.
         poses_json: ``poses.json`` in the folder, if any.
         heldout: views held out for evaluation by ``load_dataset(..., holdout=k)``; None otherwise.
+        light_dirs: [N, 3] unit vectors towards each view's directional light (the sun), world
+            axes, when the capture records them (``poses.json`` of ``studio synth``, or a
+            ``light_dirs.txt``); None otherwise.
+        light_source: where ``light_dirs`` came from ("" when None).
     """
 
     images: Tensor
@@ -58,6 +62,8 @@ class Dataset:
     gt_mesh: Path | None = None
     poses_json: Path | None = None
     heldout: "Dataset | None" = None
+    light_dirs: Tensor | None = None
+    light_source: str = ""
 
     def __post_init__(self) -> None:
         n, h, w = self.images.shape[:3]
@@ -69,6 +75,7 @@ class Dataset:
         if not self.view_ids:
             self.view_ids = list(range(n))
         assert len(self.view_ids) == n
+        assert self.light_dirs is None or self.light_dirs.shape == (n, 3), self.light_dirs.shape
         self.root = Path(self.root)
 
     def __len__(self) -> int:
@@ -85,6 +92,10 @@ class Dataset:
     @property
     def device(self) -> torch.device:
         return self.images.device
+
+    def light_dir(self, i: int) -> Tensor | None:
+        """[3] view ``i``'s light direction (world axes), or None when the capture records none."""
+        return None if self.light_dirs is None else self.light_dirs[i]
 
     def subset(self, indices: Sequence[int]) -> "Dataset":
         """The views at ``indices`` (positions in this dataset), same bbox; ``heldout`` dropped."""
@@ -104,6 +115,7 @@ class Dataset:
             names=[self.names[i] for i in idx],
             view_ids=[self.view_ids[i] for i in idx],
             heldout=None,
+            light_dirs=None if self.light_dirs is None else self.light_dirs[it],
         )
 
     def split_holdout(self, k: int) -> tuple["Dataset", "Dataset"]:
@@ -124,5 +136,6 @@ class Dataset:
             masks=self.masks.to(device),
             cameras=self.cameras.to(device),
             bbox=self.bbox.to(device),
+            light_dirs=None if self.light_dirs is None else self.light_dirs.to(device),
             heldout=None if self.heldout is None else self.heldout.to(device),
         )

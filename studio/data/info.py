@@ -54,6 +54,7 @@ def run_info(path: Path) -> int:
         f"camera distance to bbox centre: {float(dist.min()):.4g} .. {float(dist.max()):.4g}",
         f"ground truth mesh: {ds.gt_mesh.name if ds.gt_mesh else 'none'}",
         f"poses.json: {ds.poses_json.name if ds.poses_json else 'none'}",
+        f"lighting: {'per-view sun direction from ' + ds.light_source + ' (a shader input)' if ds.light_dirs is not None else 'not recorded (object-fixed, as NDS)'}",
     ]
     if nonempty < len(ds):
         empty = [n for n, e in zip(ds.names, fg.flatten(1).any(1).tolist()) if not e]

@@ -24,6 +24,13 @@ Supported layouts (checked in this order; the first that matches wins):
     coefficients 0. COLMAP puts the centre of the top-left pixel at (0.5, 0.5), so 0.5 is
     subtracted from its principal point to reach our convention (centre at (0, 0)).
 
+Lighting (optional, any layout): each view's direction towards a directional light (the sun),
+from a top-level ``light_dirs.txt`` (one row "x y z" per view in the views' sorted order, in
+that view's camera frame: x right, y down, z forward) or else from the ``light_dir`` entries
+(mesh frame) of the cameras in ``poses.json`` (``studio synth``). Either way it is held per view
+in the camera frame and turned into world axes with the loaded rotation, so the light stays
+right when the cameras are replaced by recovered ones (``studio poses``).
+
 In every layout a top-level ``bbox.txt`` (2 rows: min corner, max corner) overrides the box;
 without one (and without an IDR ``scale_mat_0``) the box is estimated from the masks
 (:func:`studio.data.bbox.estimate_bbox`). NeRF-synthetic and alpha-masked COLMAP images are
@@ -540,6 +547,38 @@ def _find_extras(root: Path) -> tuple[Path | None, Path | None]:
     return gt, poses if poses.is_file() else None
 
 
+def camera_lights(root: Path, names: list[str]) -> tuple[np.ndarray | None, str]:
+    """Per-view unit light directions in each view's camera axes [N, 3] and their source
+    (see the module doc), or (None, "") when the folder records none."""
+    root = Path(root)
+    txt = root / "light_dirs.txt"
+    if txt.is_file():
+        l_cam = _loadtxt(txt, (len(names), 3), f"light directions (one row x y z per view, {len(names)} views)")
+        source = "light_dirs.txt"
+    else:
+        pj = root / "poses.json"
+        if not pj.is_file():
+            return None, ""
+        try:
+            meta = json.loads(pj.read_text())
+            cams = meta.get("cameras", []) if isinstance(meta, dict) else meta
+            by_name = {str(c["name"]): c for c in cams if isinstance(c, dict) and "light_dir" in c and "name" in c}
+        except (json.JSONDecodeError, TypeError, KeyError, AttributeError) as e:
+            raise DatasetError(f"{pj}: unreadable ({type(e).__name__}: {e})") from None
+        if not by_name or any(n not in by_name for n in names):
+            return None, ""  # no lights recorded (or not for every view): NDS's object-fixed lighting
+        try:
+            l_cam = np.stack([np.asarray(by_name[n]["R"], np.float64) @ np.asarray(by_name[n]["light_dir"], np.float64) for n in names])
+        except (KeyError, ValueError) as e:
+            raise DatasetError(f"{pj}: camera entries with light_dir need a 3x3 R and a 3-vector light_dir ({e})") from None
+        source, txt = "poses.json", pj
+    norms = np.linalg.norm(l_cam, axis=1)
+    if not np.isfinite(l_cam).all() or (norms < 1e-6).any():
+        bad = [names[i] for i in np.nonzero(~np.isfinite(norms) | (norms < 1e-6))[0][:5]]
+        raise DatasetError(f"{txt}: light directions must be finite and non-zero (views {bad})")
+    return l_cam / norms[:, None], source
+
+
 def _read_bbox_txt(path: Path) -> np.ndarray:
     b = _loadtxt(path, (2, 3), "bounding box (2 rows: min corner, max corner)")
     if not np.isfinite(b).all() or not (b[1] > b[0]).all():
@@ -602,9 +641,13 @@ def load_dataset(
         images, masks, cameras = resize_views(images, masks, cameras, w2, h2, binary_masks=binary)
 
     gt_mesh, poses_json = _find_extras(root)
+    lights, light_source = camera_lights(root, v.names)
+    if lights is not None:
+        lights = np.einsum("nji,nj->ni", np.asarray(v.R, np.float64), lights)  # world = R^T camera
     ds = Dataset(
         images=images, masks=masks, cameras=cameras, bbox=torch.zeros(2, 3), names=[v.names[i] for i in ids],
         format=fmt, root=root, view_ids=ids, gt_mesh=gt_mesh, poses_json=poses_json,
+        light_dirs=None if lights is None else torch.as_tensor(lights[ids], dtype=torch.float32), light_source=light_source,
     )
     train, held = ds.split_holdout(holdout) if holdout else (ds, None)
 

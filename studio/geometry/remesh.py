@@ -120,7 +120,7 @@ def check_remesh(
     ``max_bad_fraction`` of its faces degenerate (zero area); area below ``min_area_ratio`` or
     above ``max_area_ratio`` of the old one (collapsed or crumpled); more than
     ``max_bad_fraction`` of its faces flipped (normal opposite to all of the 4 nearest old
-    faces' normals, which tolerates thin sheets). For a closed (watertight, consistently
+    faces' normals and to that of the closest old triangle, which tolerates thin sheets). For a closed (watertight, consistently
     oriented) input also: signed volume changed sign or by more than 2x, or the result is no
     longer closed.
 
@@ -166,7 +166,17 @@ def check_remesh(
         _, idx = cKDTree(c_o).query(c_n, k=k)
         idx = idx.reshape(len(c_n), k)
         dots = np.einsum("fkj,fj->fk", n_o[idx], n_n)
-        flipped = (dots.max(1) < 0).sum()
+        suspect = np.nonzero(dots.max(1) < 0)[0]
+        if len(suspect) > max_bad_fraction * len(Fn):
+            # Near a sheet thinner than the old faces (a solar array at the coarse stages) the
+            # nearest old centroids can all lie on the far side; confirm each suspect against
+            # the old triangle closest to it, which lies on its own side (a real fold fails both).
+            import trimesh
+
+            old = trimesh.Trimesh(Vo[Fo[good_o]].reshape(-1, 3), np.arange(3 * int(good_o.sum())).reshape(-1, 3), process=False)
+            _, _, tri = trimesh.proximity.closest_point(old, c_n[suspect])
+            suspect = suspect[(n_o[tri] * n_n[suspect]).sum(1) < 0]
+        flipped = len(suspect)
         if flipped > max_bad_fraction * len(Fn):
             return f"{int(flipped)} of {len(Fn)} faces flipped against the old surface"
 

@@ -103,7 +103,7 @@ def screenshot_studio(out: Path, data: str | None, iterations: int, preset: str,
             from studio.data.procedural import default_scene
         data = str(default_scene())
     ds = load_dataset(data, holdout=8)
-    session = ReconstructionSession(ds.images, ds.masks, ds.cameras, ds.bbox, make_preset(preset))
+    session = ReconstructionSession.from_dataset(ds, make_preset(preset))
     studio = Studio(session, ds, port=8097, options=StudioOptions(eval_every=50), dataset_path=data).start()
     try:
         while session.iteration < iterations:

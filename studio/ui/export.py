@@ -18,6 +18,7 @@ from typing import Literal
 import numpy as np
 
 from studio.reconstruct import ReconstructionSession, config_to_dict
+from studio.runio import normalization_dict, shader_extra
 from studio.shader import save_shader
 
 MeshFormat = Literal["ply", "obj", "glb"]
@@ -36,17 +37,6 @@ def mesh_bytes(V: np.ndarray, F: np.ndarray, fmt: MeshFormat) -> bytes:
     return data.encode() if isinstance(data, str) else bytes(data)
 
 
-def normalization_dict(session: ReconstructionSession) -> dict:
-    """``{"center": [x, y, z], "scale": s}`` with ``X_world = scale * X_norm + center``."""
-    return {"center": [float(c) for c in session.norm.center.cpu().tolist()], "scale": float(session.norm.scale)}
-
-
-def shader_extra(session: ReconstructionSession, dataset_path: str | os.PathLike | None) -> dict:
-    return {
-        "normalization": normalization_dict(session),
-        "iteration": int(session.iteration),
-        "dataset": None if dataset_path is None else str(dataset_path),
-    }
 
 
 def shader_bytes(session: ReconstructionSession, dataset_path: str | os.PathLike | None = None) -> bytes:

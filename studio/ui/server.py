@@ -53,6 +53,20 @@ LOSS_TERMS = ("total", "mask", "shading", "laplacian", "normal", "edge")
 LOSS_STROKES = ("#e8e8e8", "#4dabf7", "#ff922b", "#69db7c", "#da77f2", "#ffd43b")
 
 
+def sun_vector(azimuth: float, elevation: float) -> np.ndarray:
+    """[3] unit direction towards the sun in camera axes (x right, y down, z forward) from
+    degrees: azimuth about the image's up axis, 0 = straight behind the viewer (full phase),
+    90 = to the right; elevation above the image's horizontal plane."""
+    a, e = math.radians(azimuth), math.radians(elevation)
+    return np.array([math.sin(a) * math.cos(e), -math.sin(e), -math.cos(a) * math.cos(e)])
+
+
+def sun_angles(l_cam: np.ndarray) -> tuple[float, float]:
+    """(azimuth, elevation) in degrees of a camera-axes sun direction: the inverse of :func:`sun_vector`."""
+    x, y, z = np.asarray(l_cam, np.float64) / np.linalg.norm(l_cam)
+    return math.degrees(math.atan2(x, -z)), math.degrees(math.asin(max(-1.0, min(1.0, -y))))
+
+
 @dataclasses.dataclass
 class StudioOptions:
     """How often the studio refreshes what and how much it shows."""
@@ -193,6 +207,7 @@ class Studio:
         self._pushed_topology = -1
         self._pushed_iteration = -1
         self._highlighted: set[int] = set()
+        self.gui_sun = None  # (azimuth, elevation) sliders when the shader takes the light
         self._snap: tuple[tuple, float, RenderSnapshot] | None = None
         self._snap_buf: dict | None = None  # the pooled shader of the published snapshot
         self._shader_pool: list[dict] = []  # {"shader": NeuralShader, "users": renders using it}
@@ -409,7 +424,7 @@ class Studio:
                     for dst, src in zip(buf["shader"].state_dict().values(), s.shader.state_dict().values()):
                         dst.copy_(src)
             # session.vertices is a new tensor every call and faces are replaced, never edited
-            snap = RenderSnapshot(s.vertices, s.faces, buf["module"], s.norm, s.config.optim.precision)
+            snap = RenderSnapshot(s.vertices, s.faces, buf["module"], s.norm, s.config.optim.precision, s.light_camera)
             key = self._model_version()
         with self._snap_lock:
             self._snap = (key, time.monotonic(), snap)
@@ -456,12 +471,24 @@ class Studio:
                 self._priority_renders += 1
         try:
             with self.render_snapshot() as snap:
-                return snap.render(camera, mode)
+                return snap.render(camera, mode, light_dir=self.novel_light(camera))
         finally:
             if priority:
                 with self._priority_cv:
                     self._priority_renders -= 1
                     self._priority_cv.notify_all()
+
+    def novel_light(self, camera: Cameras) -> torch.Tensor | None:
+        """The light of a novel view (world axes) for a light-aware shader: the GUI's sun, which
+        is set relative to the viewer (so it follows the camera, as the capture's sun followed
+        the observer); None for NDS's object-fixed lighting."""
+        if self.session.light_dirs is None:
+            return None
+        if self.gui_sun is None:
+            l_cam = self.session.light_camera.cpu()
+        else:
+            l_cam = torch.as_tensor(sun_vector(float(self.gui_sun[0].value), float(self.gui_sun[1].value)), dtype=torch.float32)
+        return camera.R[0].cpu().float().T @ l_cam
 
     # ================================================================== scene
     def _build_scene(self) -> None:
@@ -593,7 +620,7 @@ class Studio:
         d = self.dataset if kind == "train" else self.dataset.heldout
         img, msk, cam = _resize_views(d.images[i : i + 1], d.masks[i : i + 1], d.cameras[i], self.options.compare_resolution)
         with self.render_snapshot() as snap:
-            out = snap.render(cam, "shaded")
+            out = snap.render(cam, "shaded", light_dir=d.light_dir(i))
         photo = img[0].cpu().numpy()
         render = out["image"]
         gt_mask = msk[0].cpu().numpy()
@@ -643,6 +670,13 @@ class Studio:
             self.gui_gt = gui.add_checkbox("Ground-truth mesh", False, disabled=self.gt_handle is None,
                                            hint=None if self.gt_handle is not None else "the dataset has no ground-truth mesh")
             self.gui_resolution = gui.add_slider("Still resolution", 128, 1024, 64, self.options.render.still_resolution)
+            self.gui_sun = None
+            if self.session.light_camera is not None:  # a light-aware shader: the sun is the user's
+                az, el = sun_angles(self.session.light_camera.cpu().numpy())
+                self.gui_sun = (
+                    gui.add_slider("Sun azimuth", -180.0, 180.0, 1.0, round(az), hint="degrees around the view's up axis; 0: behind the viewer"),
+                    gui.add_slider("Sun elevation", -90.0, 90.0, 1.0, round(el), hint="degrees above the view's horizon"),
+                )
             self.gui_compare_text = gui.add_markdown("Click a camera to compare its photo with the neural rendering.")
             self.gui_compare = gui.add_image(np.zeros((8, 24, 3), np.uint8), visible=False)
         self.mesh_handle.visible = self._mesh_visible()
@@ -679,6 +713,12 @@ class Studio:
             self.options.render.still_resolution = int(self.gui_resolution.value)
             for r in list(self.renderers.values()):
                 r.invalidate()
+
+        for h in self.gui_sun or ():
+            @h.on_update
+            def _(_e) -> None:
+                for r in list(self.renderers.values()):
+                    r.invalidate()
 
         import viser
 
@@ -1120,7 +1160,7 @@ class Studio:
         self._last_eval_iteration = it
         ious, psnrs = [], []
         for i in range(len(cameras)):
-            out = snap.render(cameras[i], "shaded")
+            out = snap.render(cameras[i], "shaded", light_dir=held.light_dir(i))
             ious.append(mask_iou(out["mask"], masks[i]))
             p = psnr(out["image"], images[i], mask=masks[i])
             if math.isfinite(p):
