@@ -101,7 +101,7 @@ def main() -> None:
         if root is None:
             print(f"{name:>10}: skipped ({DATA / 'hubble'} not found)")
             continue
-        for p, lighting in [(p, li) for p in args.presets for li in (args.lighting if p != "silhouette-only" else ["auto"])]:
+        for p, lighting in [(p, li) for p in args.presets for li in (args.lighting if p != "silhouette-only" else ["object"])]:
             r = run(root, p, args.iterations, args.holdout, args.out, lighting)
             r["scene"] = name
             rows.append(r)

@@ -1,6 +1,6 @@
 """Camera recovery from silhouettes (issue 6): pose errors and the reconstruction they allow.
 
-    python benchmarks/poses.py [--scenes satellite hubble] [--models box hand] [--views 60]
+    python benchmarks/poses.py [--scenes satellite hubble] [--models auto box hand] [--views 60]
                                [--resolution 256] [--seed 0] [--preset default]
                                [--max-resolution N] [--rounds N] [--steps N] [--starts N]
                                [--recon-preset fast] [--recon-iterations N] [--no-recon]
@@ -10,7 +10,9 @@ For each scene (the procedural satellite; Hubble from ../shared/data, skipped wh
 tumbling sequence is rendered by ``studio synth`` (truth in ``poses.json``). The cameras are
 then recovered from the silhouettes alone (``python -m studio poses``) starting from
 
-- ``box``: a box fitted to the silhouettes automatically (no user input), or
+- ``auto``: the model measured from the silhouettes automatically (no user input; a bus box
+  plus a slab for the wings when the silhouettes show wings, ``init_shape=auto``),
+- ``box``: a box fitted to the silhouettes' second moments (``init_shape=box``), or
 - ``hand``: a hand-built, box-like model, as the LEO study made in Blender "based on the
   structure observed in the images": a bus box plus one thin slab for the solar wings (sizes
   eyeballed from the renders, 5-25 % off), in a frame of its own (randomly rotated).
@@ -91,7 +93,8 @@ def recover(root: Path, name: str, model: str, args, out: Path) -> dict:
 
     out.parent.mkdir(parents=True, exist_ok=True)
     init = hand_model(name, out.parent / f"{out.name}_hand.ply") if model == "hand" else None
-    cfg = PosesConfig(root, out=out, init_mesh=init, fov=25.0, preset=args.preset, starts=args.starts,
+    cfg = PosesConfig(root, out=out, init_mesh=init, init_shape="box" if model == "box" else None, fov=25.0,
+                      preset=args.preset, starts=args.starts,
                       steps=args.steps, rounds=args.rounds, max_resolution=args.max_resolution, threads=args.threads)
     t0 = time.perf_counter()
     cfg.run()
@@ -127,7 +130,7 @@ def reconstruct(data: Path, gt_path: Path, args, sim: dict | None) -> tuple[floa
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenes", nargs="+", default=["satellite", "hubble"])
-    ap.add_argument("--models", nargs="+", default=["box", "hand"], choices=["box", "hand"])
+    ap.add_argument("--models", nargs="+", default=["auto", "hand"], choices=["auto", "box", "hand"])
     ap.add_argument("--views", type=int, default=60)
     ap.add_argument("--resolution", type=int, default=256)
     ap.add_argument("--seed", type=int, default=0, help="trajectory seed of the synthetic sequence")

@@ -204,8 +204,11 @@ class RefineConfig:
 class ModelConfig:
     """The object model and its refits."""
 
-    init_shape: Literal["box", "ellipsoid"] = "box"
-    """Shape fitted to the silhouettes when no mesh is given."""
+    init_shape: Literal["auto", "parts", "box", "ellipsoid"] = "auto"
+    """Model measured from the silhouettes when no mesh is given: ``parts``, a bus box plus one
+    thin slab for the wings (:func:`parts_from_silhouettes`, LEO's hand-built model made
+    automatically); ``box`` or ``ellipsoid`` from the silhouettes' second moments; ``auto``:
+    parts when the silhouettes show wings, else a box."""
     rounds: int = 3
     """Alternations: refit the model (tolerant visual hull) to the cameras, refine the cameras."""
     hull_resolution: int = 96
@@ -554,6 +557,77 @@ def box_from_silhouettes(masks: Tensor, K: Tensor) -> np.ndarray:
     B2 = math.sqrt(lo * hi) if lo <= hi else 0.5 * (lo + hi)
     B2 = min(max(B2, C2), A2)
     return np.sqrt(np.array([A2, B2, C2]))
+
+
+def _profiles(masks: Tensor, K: Tensor, bins: int = 48) -> list[tuple[float, np.ndarray]]:
+    """Per view: the half length ``h`` of the silhouette along its major axis and its width
+    profile across that axis ([bins] widths over ``s`` in [-h, h]), in units of the depth."""
+    out = []
+    for i in range(masks.shape[0]):
+        m = masks[i].double().numpy() > 0.5
+        v, u = np.nonzero(m)
+        if len(u) < 4:
+            out.append((0.0, np.zeros(bins)))
+            continue
+        x = (u - float(K[i, 0, 2])) / float(K[i, 0, 0])
+        y = (v - float(K[i, 1, 2])) / float(K[i, 1, 1])
+        p = np.stack([x, y], 1)
+        p = p - p.mean(0)
+        e1 = np.linalg.eigh(p.T @ p)[1][:, -1]
+        sv = p @ e1
+        lo, hi = np.percentile(sv, [0.5, 99.5])
+        c = 0.5 * (lo + hi)
+        h = 0.5 * (hi - lo)
+        if h <= 0:
+            out.append((0.0, np.zeros(bins)))
+            continue
+        counts, _ = np.histogram(sv, bins=bins, range=(c - h, c + h))
+        px_area = 1.0 / (float(K[i, 0, 0]) * float(K[i, 1, 1]))
+        out.append((h, counts * px_area / (2 * h / bins)))
+    return out
+
+
+def parts_from_silhouettes(masks: Tensor, K: Tensor) -> tuple[np.ndarray, np.ndarray, str] | None:
+    """A LEO-style two-part model (a bus box and one thin slab for the wings) measured from the
+    silhouettes, or None when they show no wings.
+
+    Per view the width profile across the silhouette's major axis is measured at the centre
+    (bus) and on the outer parts (wings). Over the sequence: the half span is the largest half
+    length; the wing width the largest outer width (wings face-on); the bus size the central
+    width in the view where the outer width is smallest (wings edge-on) and its length the run
+    of that view's profile above the wings' edge-on width. "Wings" means: edge-on they are
+    under 60% of the bus's width and face-on more than 2.5x their edge-on width.
+
+    Returns:
+        (V [V, 3], F [F, 3], description) in units of the mean depth, long axis along y, slab
+        normal along x; or None.
+    """
+    import trimesh
+
+    prof = _profiles(masks, K)
+    hs = np.array([p[0] for p in prof])
+    if hs.max() <= 0:
+        return None
+    L = float(hs.max())
+    long_views = np.nonzero(hs >= 0.85 * L)[0]
+    n = len(prof[0][1])
+    s = (np.arange(n) + 0.5) / n * 2 - 1  # bin centres in [-1, 1]
+    outer = (np.abs(s) > 0.4) & (np.abs(s) < 0.85)
+    centre = np.abs(s) < 0.12
+    O = np.array([np.median(prof[i][1][outer]) for i in range(len(prof))])
+    C = np.array([np.median(prof[i][1][centre]) for i in range(len(prof))])
+    j = long_views[np.argmin(O[long_views])]  # wings most nearly edge-on, long axis across the view
+    wing_w, wing_t, bus_w = float(O[long_views].max()), float(O[j]), float(C[j])
+    if not (wing_t < 0.6 * bus_w and wing_w > 2.5 * max(wing_t, 1e-9)):
+        return None
+    above = prof[j][1] > 0.5 * (bus_w + wing_t)
+    bus_l = float(np.clip(above.sum() / n * 2 * hs[j], 0.5 * bus_w, L))
+    t = max(wing_t, 0.02 * L)
+    parts = [trimesh.creation.box((bus_w, bus_l, bus_w)), trimesh.creation.box((t, 2 * L, wing_w))]
+    m = trimesh.util.concatenate(parts)
+    desc = (f"bus {bus_w:.3g} x {bus_l:.3g} x {bus_w:.3g} + wings {t:.2g} x {2 * L:.3g} x {wing_w:.3g} "
+            "(units of the mean depth)")
+    return np.asarray(m.vertices), np.asarray(m.faces), desc
 
 
 def _box_mesh(half: np.ndarray, shape: str) -> tuple[Tensor, Tensor]:
@@ -1239,9 +1313,23 @@ def recover_poses(
         Vn, Fm = (V0 - center) / scale, F0
         kind, fit_box = "mesh", False
     else:
-        center, scale = torch.zeros(3), 1.0
-        Vn, Fm, half = initial_model(masks, K, cfg.model.init_shape)
-        kind, fit_box = f"{cfg.model.init_shape} (half sides {np.round(half, 3).tolist()})", True
+        shape = cfg.model.init_shape
+        parts = parts_from_silhouettes(masks, K) if shape in ("auto", "parts") else None
+        if shape == "parts" and parts is None:
+            log("the silhouettes show no wings (edge-on thin, face-on wide) for a parts model; using a box")
+        if parts is not None:
+            V0 = torch.as_tensor(parts[0], dtype=torch.float32)
+            center = 0.5 * (V0.min(0).values + V0.max(0).values)
+            scale = float((V0 - center).norm(dim=-1).max())
+            Vn, Fm = (V0 - center) / scale, torch.as_tensor(parts[1], dtype=torch.int64)
+            kind, fit_box = f"parts: {parts[2]}", False
+            center, scale = torch.zeros(3), 1.0  # a model of our own: its frame is the output's
+        else:
+            center, scale = torch.zeros(3), 1.0
+            box = "box" if shape in ("auto", "parts") else shape
+            Vn, Fm, half = initial_model(masks, K, box)
+            kind, fit_box = f"{box} (half sides {np.round(half, 3).tolist()})", True
+        log(f"initial model: {kind}")
     renderer = SilhouetteRenderer(Vn, Fm)
     res_all = _stage_resolutions(cfg.refine, H)
 
@@ -1428,7 +1516,7 @@ class PosesConfig:
     """Vertical field of view guess, degrees (default: views/*_k.txt when present, else 25)."""
     preset: Literal["default", "fast"] = "default"
     """Settings: default (benchmark) or fast (a few times cheaper)."""
-    init_shape: Optional[Literal["box", "ellipsoid"]] = None
+    init_shape: Optional[Literal["auto", "parts", "box", "ellipsoid"]] = None
     """Shape fitted to the silhouettes without --init-mesh (default: box)."""
     cameras: Literal["ignore", "init"] = "ignore"
     """Cameras in views/*_r.txt, _t.txt: ignore them, or refine them (noisy cameras; skips the search)."""
@@ -1519,7 +1607,7 @@ class PosesConfig:
             "initial_model": str(self.init_mesh) if self.init_mesh is not None else (cfg.model.init_shape + " fitted to the silhouettes"),
             "model": result.model_kind,
             "frame": ("model frame (the init mesh's units)" if self.init_mesh is not None
-                      else "fitted box frame: centred at 0, bounding radius 1")
+                      else "fitted model frame: centred at 0, bounding radius 1")
             + ("; mirrored (z -> -z): the depth-reversed twin fitted better, see model.ply" if result.mirrored else ""),
             "dice_loss": {"mean": float(result.dice.mean()), "max": float(result.dice.max()),
                           "per_view": [round(float(d), 5) for d in result.dice]},

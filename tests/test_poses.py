@@ -226,6 +226,40 @@ def test_box_from_silhouettes_recovers_an_ellipsoids_axes():
     np.testing.assert_allclose(axes, semi, rtol=0.1)
 
 
+def _silhouettes(mesh: trimesh.Trimesh, n: int = 40, seed: int = 3):
+    from studio.poses import SilhouetteRenderer
+
+    r = SilhouetteRenderer(torch.tensor(mesh.vertices, dtype=torch.float32), torch.tensor(mesh.faces))
+    R = torch.tensor(Rotation.random(n, random_state=seed).as_matrix(), dtype=torch.float32)
+    t = torch.tensor([0.0, 0.0, 30.0]).expand(n, 3)
+    K = intrinsics_from_fov(12.0, 128, 128).expand(n, 3, 3)
+    with torch.no_grad():
+        return (r(R, t, K, (128, 128)) > 0.5).float(), K
+
+
+def test_parts_model_measures_bus_and_wings_from_silhouettes():
+    """LEO's hand-built model (a bus box and a slab for the wings), measured automatically."""
+    from studio.poses import parts_from_silhouettes
+
+    bus = trimesh.creation.box((1.2, 1.6, 1.2))
+    wings = trimesh.creation.box((0.05, 6.4, 1.1))  # thin, long, through the bus
+    masks, K = _silhouettes(trimesh.util.concatenate([bus, wings]))
+    V, F, desc = parts_from_silhouettes(masks, K)
+    V = V * 30.0  # units of the depth -> model units
+    ext = V.max(0) - V.min(0)
+    np.testing.assert_allclose(ext[1], 6.4, rtol=0.05)  # span along y
+    # 40 random views see the wings only nearly edge-on, so the bus comes out 10-25% large
+    # (measured 1.49 x 1.96; LEO's hand-made model was rougher still, and suffices)
+    bus_part = V[:8]  # the first box of the concatenation is the bus
+    np.testing.assert_allclose(bus_part.max(0) - bus_part.min(0), [1.2, 1.6, 1.2], rtol=0.3)
+    wing_part = V[8:]
+    np.testing.assert_allclose((wing_part.max(0) - wing_part.min(0))[[1, 2]], [6.4, 1.1], rtol=0.05)
+    assert (wing_part.max(0) - wing_part.min(0))[0] < 0.4  # a thin slab (measured 0.34)
+    assert "bus" in desc
+    # a plain box has no wings: the caller falls back to the moments' box
+    assert parts_from_silhouettes(*_silhouettes(trimesh.creation.box((2.0, 1.0, 0.6)))) is None
+
+
 # ------------------------------------------------------------------------ smooth selection
 def _distracted_candidates(n: int = 20, C: int = 4, seed: int = 0):
     """A constant-rate trajectory hidden among random candidates, not always ranked first."""
