@@ -400,6 +400,11 @@ def test_cli_writes_a_loadable_nds_dataset(scene, recovered):
     e = evaluate_poses(_result_of(R, t), seq.truth)
     assert e["rotation_error_deg"]["mean_geodesic"] == pytest.approx(report["errors"]["rotation_error_deg"]["mean_geodesic"], abs=1e-3)
     assert e["translation_error_pct"]["mean"] == pytest.approx(report["errors"]["translation_error_pct"]["mean"], abs=1e-3)
+    # the sun as each camera saw it travels with the recovered cameras (camera axes)
+    truth = json.loads((scene / "scene" / "poses.json").read_text())["cameras"]
+    l_cam = np.stack([np.asarray(c["R"]) @ np.asarray(c["light_dir"]) for c in truth])
+    assert ds.light_source == "light_dirs.txt"
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", R, ds.light_dirs.double().numpy()), l_cam, atol=1e-5)
 
 
 def _result_of(R, t):
