@@ -1,7 +1,8 @@
 """The LEO study, reproduced and surpassed (issue 4).
 
     python benchmarks/leo.py [--scenes satellite hubble] [--presets default silhouette-only]
-                             [--iterations N] [--holdout 6]
+                             [--lighting auto object] [--iterations N] [--holdout 6]
+                             [--set KEY=VALUE ...]   # e.g. seed=1 shader.light_cosines=True
 
 Scenes: the procedural satellite (the embedded default scene) and the Hubble model from
 ../shared/data (skipped when absent), 60 views at 256x256 in a tumble. For each preset the
@@ -61,10 +62,27 @@ def scene_dir(name: str) -> Path | None:
     return Path(name)
 
 
-def run(root: Path, preset_name: str, iterations: int | None, holdout: int, save: Path | None, lighting: str = "auto") -> dict:
+def override(cfg, assignments: list[str]) -> None:
+    """``section.field=value`` or ``field=value`` (e.g. ``shader.light_cosines=True``, ``seed=1``)."""
+    import ast
+
+    for a in assignments:
+        key, _, value = a.partition("=")
+        *path, name = key.split(".")
+        obj = cfg
+        for p in path:
+            obj = getattr(obj, p)
+        if not hasattr(obj, name) or not value:
+            raise SystemExit(f"--set {a!r}: no such setting (use section.field=value, e.g. shader.light_cosines=True)")
+        setattr(obj, name, ast.literal_eval(value) if value not in ("auto", "object") else value)
+
+
+def run(root: Path, preset_name: str, iterations: int | None, holdout: int, save: Path | None, lighting: str = "auto",
+        assignments: list[str] | None = None) -> dict:
     ds = load_dataset(root, holdout=holdout)
     cfg = preset(preset_name)
     cfg.lighting = lighting
+    override(cfg, assignments or [])
     if iterations:
         scale_iterations(cfg, iterations)
     session, res = fit_and_score(ds, cfg)
@@ -86,6 +104,8 @@ def main() -> None:
     ap.add_argument("--lighting", nargs="+", default=["auto", "object"], choices=["auto", "object"],
                     help="auto: the shader sees each view's sun direction (recorded by synth); object: NDS's object-fixed lighting")
     ap.add_argument("--iterations", type=int, default=None)
+    ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
+                    help="override config fields of every run, e.g. shader.light_cosines=True seed=1")
     ap.add_argument("--holdout", type=int, default=6, help="every k-th pose held out (60 views: 10 held out)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--json", type=Path, default=None)
@@ -102,7 +122,7 @@ def main() -> None:
             print(f"{name:>10}: skipped ({DATA / 'hubble'} not found)")
             continue
         for p, lighting in [(p, li) for p in args.presets for li in (args.lighting if p != "silhouette-only" else ["object"])]:
-            r = run(root, p, args.iterations, args.holdout, args.out, lighting)
+            r = run(root, p, args.iterations, args.holdout, args.out, lighting, args.set)
             r["scene"] = name
             rows.append(r)
             label = p + ("+sun" if r["light_input"] else "")
