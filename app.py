@@ -114,9 +114,6 @@ def main(args: AppArgs) -> int:
     except ValueError as e:  # e.g. an empty visual hull, with its diagnosis
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if session.light_dirs is not None:
-        print(f"lighting: each view's sun direction (from {ds.light_source}) is a shader input; "
-              "novel views: the Sun sliders (relative to the viewer)", flush=True)
     session.holdout = args.holdout if ds.heldout is not None else 0  # recorded in saved runs
     opts = StudioOptions(autostart=not args.paused, eval_every=args.eval_every)
     studio = Studio(session, ds, host=args.host, port=args.port, options=opts, dataset_path=data, run_dir=args.run_dir).start(server)

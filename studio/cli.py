@@ -115,8 +115,6 @@ class Reconstruct:
             (bar.write if bar is not None else print)(msg)
 
         session = ReconstructionSession.from_dataset(ds, cfg, device=self.device, log=log)
-        if session.light_dirs is not None:
-            log(f"lighting: each view's sun direction (from {ds.light_source}) is a shader input")
         session.profiler.totals["reading data"] = t_read
         session.profiler.counts["reading data"] = 1
         out = Path(self.out)

@@ -1317,15 +1317,13 @@ def recover_poses(
         parts = parts_from_silhouettes(masks, K) if shape in ("auto", "parts") else None
         if shape == "parts" and parts is None:
             log("the silhouettes show no wings (edge-on thin, face-on wide) for a parts model; using a box")
+        center, scale = torch.zeros(3), 1.0  # a model of our own: its frame is the output's
         if parts is not None:
-            V0 = torch.as_tensor(parts[0], dtype=torch.float32)
-            center = 0.5 * (V0.min(0).values + V0.max(0).values)
-            scale = float((V0 - center).norm(dim=-1).max())
-            Vn, Fm = (V0 - center) / scale, torch.as_tensor(parts[1], dtype=torch.int64)
-            kind, fit_box = f"parts: {parts[2]}", False
-            center, scale = torch.zeros(3), 1.0  # a model of our own: its frame is the output's
+            Vp = torch.as_tensor(parts[0], dtype=torch.float32)
+            mid = 0.5 * (Vp.min(0).values + Vp.max(0).values)
+            Vn = (Vp - mid) / float((Vp - mid).norm(dim=-1).max())  # bounding radius 1, like the box
+            Fm, kind, fit_box = torch.as_tensor(parts[1], dtype=torch.int64), f"parts: {parts[2]}", False
         else:
-            center, scale = torch.zeros(3), 1.0
             box = "box" if shape in ("auto", "parts") else shape
             Vn, Fm, half = initial_model(masks, K, box)
             kind, fit_box = f"{box} (half sides {np.round(half, 3).tolist()})", True
@@ -1517,7 +1515,7 @@ class PosesConfig:
     preset: Literal["default", "fast"] = "default"
     """Settings: default (benchmark) or fast (a few times cheaper)."""
     init_shape: Optional[Literal["auto", "parts", "box", "ellipsoid"]] = None
-    """Shape fitted to the silhouettes without --init-mesh (default: box)."""
+    """Model measured from the silhouettes without --init-mesh (default: auto, see ModelConfig.init_shape)."""
     cameras: Literal["ignore", "init"] = "ignore"
     """Cameras in views/*_r.txt, _t.txt: ignore them, or refine them (noisy cameras; skips the search)."""
     starts: Optional[int] = None

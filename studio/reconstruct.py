@@ -214,6 +214,9 @@ class Normalization:
         return Cameras(cams.K, cams.R, t, cams.width, cams.height)
 
 
+HEADLIGHT = (0.0, 0.0, -1.0)
+"""Camera-axes light direction towards the viewer (the fallback of light-aware shaders)."""
+
 _GOOD_STATE_EVERY = 50  # iterations between copies of the last good state (for roll-backs)
 
 
@@ -316,7 +319,10 @@ class ReconstructionSession:
     @classmethod
     def from_dataset(cls, ds, config: ReconConfig | None = None, **kwargs) -> "ReconstructionSession":
         """A session on the training views of a :class:`~studio.data.Dataset` (its lights included)."""
-        return cls(ds.images, ds.masks, ds.cameras, ds.bbox, config, light_dirs=ds.light_dirs, **kwargs)
+        s = cls(ds.images, ds.masks, ds.cameras, ds.bbox, config, light_dirs=ds.light_dirs, **kwargs)
+        if s.light_dirs is not None:
+            s.log(f"lighting: each view's sun direction (from {ds.light_source}) is a shader input")
+        return s
 
     # ------------------------------------------------------------------ set-up helpers
     def _lights(self, light_dirs: Tensor | None) -> Tensor | None:
@@ -345,7 +351,7 @@ class ReconstructionSession:
             return None
         lc = torch.nn.functional.normalize((self.cameras.R @ self.light_dirs[:, :, None])[..., 0].mean(0), dim=0)
         if not bool(torch.isfinite(lc).all()) or float(lc.norm()) < 0.5:
-            lc = lc.new_tensor([0.0, 0.0, -1.0])  # lights all around: a headlight
+            lc = lc.new_tensor(HEADLIGHT)  # lights all around
         return lc
 
     def log(self, msg: str) -> None:
@@ -691,7 +697,7 @@ class RenderSnapshot:
                 ld = None
                 if self.shader.config.light_input:
                     if light_dir is None:
-                        lc = self.light_camera if self.light_camera is not None else torch.tensor([0.0, 0.0, -1.0])
+                        lc = self.light_camera if self.light_camera is not None else torch.tensor(HEADLIGHT)
                         light_dir = cam.R[0].T @ lc.to(cam.R)
                     ld = torch.nn.functional.normalize(torch.as_tensor(light_dir).to(vd).reshape(1, 3), dim=-1).expand_as(vd)
                 img[frags.pix] = shade(self.shader, g[:, :3], g[:, 3:], vd, self.precision, light_dir=ld).clamp(0, 1)

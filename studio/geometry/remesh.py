@@ -120,8 +120,8 @@ def check_remesh(
     ``max_bad_fraction`` of its faces degenerate (zero area); area below ``min_area_ratio`` or
     above ``max_area_ratio`` of the old one (collapsed or crumpled); more than
     ``max_bad_fraction`` of its faces flipped (normal opposite to all of the 4 nearest old
-    faces' normals and to that of the closest old triangle, which tolerates thin sheets). For a closed (watertight, consistently
-    oriented) input also: signed volume changed sign or by more than 2x, or the result is no
+    faces' normals and to that of the closest old triangle, which tolerates thin sheets). For a
+    closed (watertight, consistently oriented) input also: signed volume changed sign or by more than 2x, or the result is no
     longer closed.
 
     Args:

@@ -37,8 +37,6 @@ def mesh_bytes(V: np.ndarray, F: np.ndarray, fmt: MeshFormat) -> bytes:
     return data.encode() if isinstance(data, str) else bytes(data)
 
 
-
-
 def shader_bytes(session: ReconstructionSession, dataset_path: str | os.PathLike | None = None) -> bytes:
     """The shader checkpoint (``save_shader`` format) as bytes, for a browser download."""
     with session.lock, tempfile.TemporaryDirectory() as tmp:

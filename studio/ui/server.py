@@ -481,13 +481,11 @@ class Studio:
     def novel_light(self, camera: Cameras) -> torch.Tensor | None:
         """The light of a novel view (world axes) for a light-aware shader: the GUI's sun, which
         is set relative to the viewer (so it follows the camera, as the capture's sun followed
-        the observer); None for NDS's object-fixed lighting."""
-        if self.session.light_dirs is None:
-            return None
+        the observer); None without the sliders (NDS's object-fixed lighting, or before the GUI
+        exists: the snapshot then uses the capture's mean sun)."""
         if self.gui_sun is None:
-            l_cam = self.session.light_camera.cpu()
-        else:
-            l_cam = torch.as_tensor(sun_vector(float(self.gui_sun[0].value), float(self.gui_sun[1].value)), dtype=torch.float32)
+            return None
+        l_cam = torch.as_tensor(sun_vector(float(self.gui_sun[0].value), float(self.gui_sun[1].value)), dtype=torch.float32)
         return camera.R[0].cpu().float().T @ l_cam
 
     # ================================================================== scene
