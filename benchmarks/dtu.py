@@ -1,6 +1,7 @@
 """Reconstruction quality and time on the DTU scans in ../shared/data (issue 3).
 
     python benchmarks/dtu.py [--scans 65 24 37] [--presets default fast] [--iterations N]
+                             [--set KEY=VALUE ...]   # e.g. shader.encoding=gaussian
 
 Every 8th view held out; 400x300 images; prints held-out mask IoU, PSNR and SSIM inside the
 true mask, wall time, iterations per second and final face count per scan and preset.
@@ -32,14 +33,19 @@ import torch
 
 from studio.data import load_dataset
 from studio.evaluation import fit_and_score
-from studio.reconstruct import preset, scale_iterations
+from studio.reconstruct import apply_overrides, preset, scale_iterations
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
-def run(scan: str, preset_name: str, iterations: int | None, holdout: int, out: Path | None) -> dict:
+def run(scan: str, preset_name: str, iterations: int | None, holdout: int, out: Path | None,
+        assignments: list[str] | None = None) -> dict:
     ds = load_dataset(DATA / f"dtu_scan{scan}_400", holdout=holdout)
     cfg = preset(preset_name)
+    try:
+        apply_overrides(cfg, assignments or [])
+    except ValueError as e:
+        raise SystemExit(f"--set {e}") from None
     if iterations:
         scale_iterations(cfg, iterations)
     session, res = fit_and_score(ds, cfg)
@@ -59,6 +65,8 @@ def main() -> None:
     ap.add_argument("--holdout", type=int, default=8)
     ap.add_argument("--out", type=Path, default=None, help="also save each run folder here")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
+                    help="override settings of every preset, e.g. shader.encoding=gaussian optim.precision=fp32")
     args = ap.parse_args()
     if not DATA.exists():
         print(f"skipped: {DATA} not found")
@@ -68,7 +76,7 @@ def main() -> None:
     rows = []
     for scan in args.scans:
         for p in args.presets:
-            r = run(scan, p, args.iterations, args.holdout, args.out)
+            r = run(scan, p, args.iterations, args.holdout, args.out, args.set)
             rows.append(r)
             print(
                 f"{scan:>5} {p:>16} {r['iou']:>7.4f} {r['psnr']:>7.2f} {r['ssim']:>6.3f} {r['seconds']:>8.1f} "

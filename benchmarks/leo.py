@@ -40,7 +40,7 @@ import trimesh
 from studio.data import load_dataset
 from studio.evaluation import fit_and_score
 from studio.metrics import surface_metrics
-from studio.reconstruct import preset, scale_iterations
+from studio.reconstruct import apply_overrides, preset, scale_iterations
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -62,27 +62,15 @@ def scene_dir(name: str) -> Path | None:
     return Path(name)
 
 
-def override(cfg, assignments: list[str]) -> None:
-    """``section.field=value`` or ``field=value`` (e.g. ``shader.light_cosines=True``, ``seed=1``)."""
-    import ast
-
-    for a in assignments:
-        key, _, value = a.partition("=")
-        *path, name = key.split(".")
-        obj = cfg
-        for p in path:
-            obj = getattr(obj, p)
-        if not hasattr(obj, name) or not value:
-            raise SystemExit(f"--set {a!r}: no such setting (use section.field=value, e.g. shader.light_cosines=True)")
-        setattr(obj, name, ast.literal_eval(value) if value not in ("auto", "object") else value)
-
-
 def run(root: Path, preset_name: str, iterations: int | None, holdout: int, save: Path | None, lighting: str = "auto",
         assignments: list[str] | None = None) -> dict:
     ds = load_dataset(root, holdout=holdout)
     cfg = preset(preset_name)
     cfg.lighting = lighting
-    override(cfg, assignments or [])
+    try:
+        apply_overrides(cfg, assignments or [])
+    except ValueError as e:
+        raise SystemExit(f"--set {e}") from None
     if iterations:
         scale_iterations(cfg, iterations)
     session, res = fit_and_score(ds, cfg)

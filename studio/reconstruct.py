@@ -154,6 +154,32 @@ def scale_iterations(cfg: ReconConfig, iterations: int) -> ReconConfig:
     return cfg
 
 
+def apply_overrides(cfg: ReconConfig, assignments: list[str]) -> ReconConfig:
+    """Set fields from ``section.field=value`` strings (``shader.encoding=gaussian``, ``seed=1``).
+
+    Values are Python literals (``True``, ``2e-3``, ``(500, 1000)``); anything else is taken as a
+    string. An unknown name is a ``ValueError`` that names it.
+    """
+    import ast
+
+    for a in assignments:
+        key, sep, value = a.partition("=")
+        *path, name = key.strip().split(".")
+        obj = cfg
+        for p in path:
+            obj = getattr(obj, p, None)
+            if obj is None or not dataclasses.is_dataclass(obj):
+                break
+        if not sep or not value or obj is None or not dataclasses.is_dataclass(obj) or name not in {f.name for f in dataclasses.fields(obj)} or dataclasses.is_dataclass(getattr(obj, name)):
+            raise ValueError(f"{a!r}: no such setting (use section.field=value, e.g. shader.encoding=gaussian or seed=1)")
+        try:
+            v = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            v = value
+        setattr(obj, name, v)
+    return cfg
+
+
 def config_to_dict(cfg: ReconConfig) -> dict:
     def conv(x):
         if isinstance(x, Path):

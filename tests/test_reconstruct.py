@@ -14,7 +14,7 @@ import torch
 from scene_utils import make_scene, render_truth, ring_cameras, dented_sphere
 from studio.data import load_dataset
 from studio.metrics import surface_metrics
-from studio.reconstruct import ReconstructionSession, config_from_dict, config_to_dict, preset
+from studio.reconstruct import ReconstructionSession, apply_overrides, config_from_dict, config_to_dict, preset
 
 
 def _session(tmp_path, iterations=300, **kw):
@@ -107,6 +107,16 @@ def test_config_dict_round_trip():
     cfg.remesh.iterations = (3, 7)
     again = config_from_dict(json.loads(json.dumps(config_to_dict(cfg))))
     assert again == cfg
+
+
+def test_overrides_set_nested_fields_and_name_unknown_ones():
+    cfg = apply_overrides(preset("default"), ["shader.encoding=gaussian", "seed=3", "optim.lr_shader=2e-3",
+                                              "remesh.iterations=(10, 20)", "shader.light_input=True"])
+    assert (cfg.shader.encoding, cfg.seed, cfg.optim.lr_shader) == ("gaussian", 3, 2e-3)
+    assert cfg.remesh.iterations == (10, 20) and cfg.shader.light_input is True
+    for bad in ("shader.nope=1", "nope=1", "shader=1", "seed", "seed=", "shader.encoding.x=1"):
+        with pytest.raises(ValueError, match="no such setting"):
+            apply_overrides(preset("default"), [bad])
 
 
 def test_cli_reconstruct_evaluate_render(tmp_path):
