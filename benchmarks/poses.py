@@ -107,14 +107,13 @@ def reconstruct(data: Path, gt_path: Path, args, sim: dict | None) -> tuple[floa
     """Chamfer (relative to the gt diagonal) of an NDS run on ``data``, in the truth's frame."""
     from studio.data import load_dataset
     from studio.metrics import surface_metrics
-    from studio.reconstruct import ReconstructionSession, preset
+    from studio.reconstruct import ReconstructionSession, preset, scale_iterations
 
     ds = load_dataset(data)
     cfg = preset(args.recon_preset)
     if args.recon_iterations:
-        s = args.recon_iterations / cfg.optim.iterations
-        cfg.remesh.iterations = tuple(int(round(i * s)) for i in cfg.remesh.iterations)
-        cfg.optim.iterations = args.recon_iterations
+        scale_iterations(cfg, args.recon_iterations)
+    cfg.polish.steps = 0  # only the surface is compared
     t0 = time.perf_counter()
     session = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
     session.run()

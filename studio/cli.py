@@ -74,9 +74,12 @@ class Reconstruct:
     """Continue from OUT/session.pt."""
     profile: bool = False
     """Write profile.json and print the hierarchical timing table at the end."""
+    set: tuple[str, ...] = ()
+    """Override any setting of the preset, applied last, as section.field=value: e.g.
+    shader.encoding=gaussian weights.laplacian=20 optim.lr_shader=2e-3 (see config.json)."""
 
     def config(self):
-        from studio.reconstruct import preset, scale_iterations
+        from studio.reconstruct import apply_overrides, preset, scale_iterations
 
         cfg = preset(self.preset)
         if self.iterations is not None:
@@ -92,6 +95,10 @@ class Reconstruct:
             cfg.optim.precision = self.precision
         cfg.seed = self.seed
         cfg.lighting = self.lighting
+        try:
+            apply_overrides(cfg, list(self.set))
+        except ValueError as e:
+            raise ValueError(f"--set {e}") from None
         return cfg
 
     def run(self) -> int:
@@ -166,6 +173,19 @@ class Reconstruct:
             print(f"interrupted at iteration {session.iteration}; saved to {out} (resume with --resume)")
             return 130
         bar.close()
+        bar = None
+        if session.polish_pending:
+            save_run(session, out, run_info)  # the NDS result is safe before the polish starts
+            pbar = tqdm(total=cfg.polish.steps, unit="step", desc="shader polish", dynamic_ncols=True, file=sys.stdout)
+            bar = pbar
+            try:
+                session.polish(lambda k, loss: (pbar.update(1), pbar.set_postfix_str(f"L1 {loss:.4f}", refresh=False)))
+            except KeyboardInterrupt:
+                pbar.close()
+                print(f"polish interrupted; {out} holds the shader of iteration {session.iteration} before it")
+                return 130
+            pbar.close()
+            bar = None
         save_run(session, out, run_info)
         (out / "log.txt").write_text("\n".join(logs) + "\n")
         elapsed = time.perf_counter() - t0

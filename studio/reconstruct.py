@@ -30,6 +30,7 @@ from studio.cameras import Cameras
 from studio.geometry import MeshTopology, face_cross, mean_edge_length, safe_remesh, vertex_normals
 from studio.geometry.visual_hull import load_init_mesh, sphere_mesh, visual_hull
 from studio.losses import LossWeights, edge_length_loss, mask_loss, normal_consistency_loss, sample_pixels, shading_loss
+from studio.polish import PolishConfig, cosine_lr, gbuffer_samples
 from studio.profiling import Profiler
 from studio.render import antialias, face_neighbors, interpolate_packed, rasterize
 from studio.shader import NeuralShader, ShaderConfig, shade
@@ -99,6 +100,7 @@ class ReconConfig:
     remesh: RemeshConfig = field(default_factory=RemeshConfig)
     weights: LossWeights = field(default_factory=LossWeights)
     shader: ShaderConfig = field(default_factory=ShaderConfig)
+    polish: PolishConfig = field(default_factory=PolishConfig)
     lighting: Literal["auto", "object"] = "auto"
     """"auto": when the dataset records each view's light direction (a sunlit satellite from
     ``studio synth``, or a ``light_dirs.txt``), the shader takes it as an input
@@ -116,6 +118,7 @@ def _preset_fast() -> ReconConfig:
     c = ReconConfig(preset="fast")
     c.optim.iterations = 640
     c.remesh.iterations = (160, 320, 480)
+    c.polish.steps = 320  # the same share of the schedule as default's 1000 of 2000
     c.remesh.max_faces = 60_000
     return c
 
@@ -147,9 +150,12 @@ def preset(name: str) -> ReconConfig:
 
 
 def scale_iterations(cfg: ReconConfig, iterations: int) -> ReconConfig:
-    """Set the iteration count and scale the remesh schedule with it (same mix of mesh sizes)."""
+    """Set the iteration count and scale the remesh schedule (same mix of mesh sizes) and the
+    shader polish's steps with it."""
     s = iterations / cfg.optim.iterations
     cfg.remesh.iterations = tuple(int(round(i * s)) for i in cfg.remesh.iterations)
+    if cfg.polish.steps:
+        cfg.polish.steps = max(1, int(round(cfg.polish.steps * s)))
     cfg.optim.iterations = iterations
     return cfg
 
@@ -176,7 +182,20 @@ def apply_overrides(cfg: ReconConfig, assignments: list[str]) -> ReconConfig:
             v = ast.literal_eval(value)
         except (ValueError, SyntaxError):
             v = value
-        setattr(obj, name, v)
+        old = getattr(obj, name)
+        if isinstance(old, tuple) and isinstance(v, (int, float)):
+            v = (v,)
+        elif isinstance(old, float) and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        elif old is not None and not isinstance(v, type(old)) and not (isinstance(old, Path) and isinstance(v, str)):
+            raise ValueError(f"{a!r}: {key} takes a {type(old).__name__}, got {v!r}")
+        setattr(obj, name, Path(v) if isinstance(old, Path) else v)
+        if hasattr(obj, "__post_init__"):  # the section's own checks (e.g. ShaderConfig's)
+            try:
+                obj.__post_init__()
+            except ValueError:
+                setattr(obj, name, old)
+                raise
     return cfg
 
 
@@ -195,7 +214,8 @@ def config_to_dict(cfg: ReconConfig) -> dict:
 
 def config_from_dict(d: dict) -> ReconConfig:
     cfg = ReconConfig()
-    for section, cls in (("init", InitConfig), ("optim", OptimConfig), ("remesh", RemeshConfig), ("weights", LossWeights), ("shader", ShaderConfig)):
+    for section, cls in (("init", InitConfig), ("optim", OptimConfig), ("remesh", RemeshConfig), ("weights", LossWeights), ("shader", ShaderConfig),
+                         ("polish", PolishConfig)):
         vals = dict(d.get(section, {}))
         known = {f.name for f in dataclasses.fields(cls)}
         vals = {k: v for k, v in vals.items() if k in known}
@@ -341,6 +361,10 @@ class ReconstructionSession:
         self.rollbacks = 0
         self._last_good = None
         self.holdout = 0  # every k-th view of the dataset was held out (metadata for run folders)
+        self.polished_at: int | None = None  # iteration whose mesh the shader was polished on
+        self.polish_progress = 0  # polish steps done on the current iteration's mesh
+        self.polish_history: list[float] = []  # L1 of each polish step
+        self._polish_state = None  # (samples, optimizer, generator) while polishing
 
     @classmethod
     def from_dataset(cls, ds, config: ReconConfig | None = None, **kwargs) -> "ReconstructionSession":
@@ -458,6 +482,8 @@ class ReconstructionSession:
             self.remesh_count = 0
             for v in self.history.values():
                 v.clear()
+            self.polished_at, self.polish_progress, self._polish_state = None, 0, None
+            self.polish_history.clear()
             self.log("reset to the initial mesh")
 
     # ------------------------------------------------------------------ remeshing
@@ -565,6 +591,7 @@ class ReconstructionSession:
                 with prof("descent step"):
                     ok = self._guarded_step(total)
             self.iteration += 1
+            self.polish_progress, self._polish_state = 0, None  # a new mesh: polish again at the end
             losses = {k: float(v.detach()) for k, v in terms.items()}
             self.history["iteration"].append(self.iteration)
             for k in LOSS_TERMS:  # every term has a list: __init__ and load_state_dict make them
@@ -616,6 +643,62 @@ class ReconstructionSession:
             r = self.step()
             if callback is not None:
                 callback(r)
+        if iterations is None:
+            self.polish()
+
+    # ------------------------------------------------------------------ shader polish
+    @property
+    def polish_pending(self) -> bool:
+        """Training is complete and the shader is not yet polished on its final mesh."""
+        return self.config.polish.steps > 0 and self.iteration >= self.config.optim.iterations and self.polished_at != self.iteration
+
+    def polish_step(self) -> float:
+        """One shader step of the polish (``studio/polish.py``) on the current, frozen mesh;
+        the first one caches the training views' G-buffer samples. Returns its L1 loss."""
+        pc = self.config.polish
+        with self.lock, self.profiler("shader polish"):
+            if self._polish_state is None:
+                with self.profiler("g-buffer samples"):
+                    g = torch.Generator().manual_seed(self.config.seed + 1)
+                    samples = gbuffer_samples(
+                        self.vertices, self.faces, self.cameras, self.images, self.masks, self.near, self.far,
+                        self.light_dirs, self.config.optim.cull_backfaces, pc.max_samples, g,
+                    )
+                if samples["position"].shape[0] == 0:
+                    self.log("shader polish skipped: the mesh covers no pixel of the true masks")
+                    self.polished_at = self.iteration
+                    return float("nan")
+                self._polish_state = (samples, _adam(self.shader.parameters(), pc.lr), g)
+                self.log(f"polishing the shader on the final mesh: {pc.steps} steps over {samples['position'].shape[0]} "
+                         f"samples of {self.n_views} views")
+            samples, opt, g = self._polish_state
+            k = self.polish_progress + 1
+            for group in opt.param_groups:
+                group["lr"] = cosine_lr(pc.lr, k - 1, pc.steps)
+            S = samples["position"].shape[0]
+            idx = torch.randint(S, (min(pc.batch, S),), generator=g).to(self.device)
+            with self.profiler("step"):
+                opt.zero_grad(set_to_none=True)
+                rgb = shade(self.shader, samples["position"][idx], samples["normal"][idx], samples["view_dir"][idx],
+                            self.config.optim.precision, light_dir=samples["light_dir"][idx] if "light_dir" in samples else None)
+                loss = shading_loss(rgb, samples["color"][idx])
+                if torch.isfinite(loss):
+                    loss.backward()
+                    opt.step()
+            self.polish_progress = k
+            self.polish_history.append(float(loss.detach()))
+            if k >= pc.steps:
+                self.polished_at, self._polish_state = self.iteration, None
+                self.log(f"shader polished: L1 {sum(self.polish_history[-50:]) / len(self.polish_history[-50:]):.4f} "
+                         f"over its last 50 steps")
+            return self.polish_history[-1]
+
+    def polish(self, callback: Callable[[int, float], None] | None = None) -> None:
+        """Run the pending polish steps (none when ``polish.steps`` is 0 or already done)."""
+        while self.polish_pending:
+            loss = self.polish_step()
+            if callback is not None:
+                callback(self.polish_progress, loss)
 
     # ------------------------------------------------------------------ rendering
     def render(self, camera: Cameras, mode: str = "shaded", light_dir: Tensor | None = None) -> dict[str, np.ndarray]:
@@ -639,6 +722,8 @@ class ReconstructionSession:
                 "lr_shader": self.config.optim.lr_shader,
                 "remesh_count": self.remesh_count,
                 "history": {k: list(v) for k, v in self.history.items()},
+                "polished_at": self.polished_at,
+                "polish_history": list(self.polish_history),
                 "generator": self.generator.get_state(),
                 "torch_rng": torch.get_rng_state(),
                 "config": config_to_dict(self.config),
@@ -665,6 +750,9 @@ class ReconstructionSession:
                 self.history.setdefault(k, [0.0] * n_hist)
             self.generator.set_state(s["generator"])
             torch.set_rng_state(s["torch_rng"])
+            self.polished_at = s.get("polished_at")  # a polish interrupted midway starts over
+            self.polish_history = list(s.get("polish_history", []))
+            self.polish_progress, self._polish_state = 0, None
 
 
 def _subset_fragments(frags, pick: Tensor):

@@ -112,3 +112,15 @@ def test_every_corruption_gives_a_clear_error_and_writes_nothing(clean_scene, tm
     assert "Traceback" not in msg
     assert expect.lower() in msg.lower(), (kind, expect, msg)
     assert not out.exists(), f"{kind}: the output folder was written"
+
+
+def test_cli_set_overrides_the_preset_and_a_bad_one_is_a_one_line_error(clean_scene, tmp_path):
+    cfg = Reconstruct(data=clean_scene, set=("weights.laplacian=20", "shader.encoding=gaussian")).config()
+    assert cfg.weights.laplacian == 20.0 and cfg.shader.encoding == "gaussian"
+    out = tmp_path / "out"
+    err = io.StringIO()
+    with redirect_stderr(err):
+        rc = run_command(Reconstruct(data=clean_scene, out=out, iterations=2, set=("shader.width=3",)))
+    msg = err.getvalue().strip()
+    assert rc == 2 and msg.startswith("error: --set") and "shader.width" in msg and "\n" not in msg, msg
+    assert not out.exists()

@@ -115,6 +115,7 @@ def _fit_shader(root, ds, lighting, cosines=False, iterations=600):
     cfg.init.mesh = root / "gt_mesh.ply"
     cfg.optim.iterations, cfg.optim.lr_vertices = iterations, 0.0
     cfg.remesh.iterations = ()
+    cfg.polish.steps = 0  # NDS's own shader training is what is compared
     s = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
     s.run()
     ho, err = ds.heldout, []

@@ -24,6 +24,7 @@ def _session(tmp_path, iterations=300, **kw):
     cfg.optim.iterations = iterations
     cfg.remesh.iterations = (100, 200)
     cfg.init.hull_resolution = 16
+    cfg.polish.steps = 0  # the geometry is what these tests check; test_polish.py covers the polish
     for k, v in kw.items():
         setattr(cfg.optim, k, v)
     logs = []
@@ -114,9 +115,16 @@ def test_overrides_set_nested_fields_and_name_unknown_ones():
                                               "remesh.iterations=(10, 20)", "shader.light_input=True"])
     assert (cfg.shader.encoding, cfg.seed, cfg.optim.lr_shader) == ("gaussian", 3, 2e-3)
     assert cfg.remesh.iterations == (10, 20) and cfg.shader.light_input is True
+    assert apply_overrides(preset("default"), ["remesh.iterations=500", "optim.lr_shader=1"]).remesh.iterations == (500,)
     for bad in ("shader.nope=1", "nope=1", "shader=1", "seed", "seed=", "shader.encoding.x=1"):
         with pytest.raises(ValueError, match="no such setting"):
             apply_overrides(preset("default"), [bad])
+    with pytest.raises(ValueError, match="takes a int"):
+        apply_overrides(preset("default"), ["seed=abc"])
+    cfg = preset("default")
+    with pytest.raises(ValueError, match="unknown shader encoding"):
+        apply_overrides(cfg, ["shader.encoding=fourier"])
+    assert cfg.shader.encoding == "positional"  # a rejected value is not kept
 
 
 def test_cli_reconstruct_evaluate_render(tmp_path):
@@ -154,12 +162,17 @@ def test_kill_9_mid_run_then_resume_matches_an_uninterrupted_run(tmp_path):
     root, _ = make_scene(tmp_path / "scene", n_views=8, size=48)
     base = [sys.executable, "-m", "studio", "reconstruct", str(root), "--iterations", "30", "--hull-resolution", "16",
             "--precision", "fp32", "--snapshot-every", "10"]
+    # MKL picks its fp32 GEMM code path by the buffers' memory alignment, which differs between
+    # a process that ran from the start and one that loaded a checkpoint: ~1 resume in 3 then
+    # drifted by 1e-4 relative after a few iterations. Strict CNR mode makes MKL bitwise
+    # reproducible, so that what is compared is the session's own state.
+    env = {**os.environ, "MKL_CBWR": "AUTO,STRICT", "MKL_DYNAMIC": "FALSE"}
     ref = tmp_path / "ref"
-    r = subprocess.run(base + ["--out", str(ref)], capture_output=True, text=True, timeout=300)
+    r = subprocess.run(base + ["--out", str(ref)], capture_output=True, text=True, timeout=300, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
 
     out = tmp_path / "killed"
-    p = subprocess.Popen(base + ["--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    p = subprocess.Popen(base + ["--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     t0 = time.time()
     while not (out / "snapshots" / "mesh_00020.ply").exists():
         assert p.poll() is None and time.time() - t0 < 240, "run ended before the kill"
@@ -168,7 +181,7 @@ def test_kill_9_mid_run_then_resume_matches_an_uninterrupted_run(tmp_path):
     p.wait()
     state = torch.load(out / "session.pt", weights_only=False)  # never half-written
     assert state["iteration"] >= 10  # at most --snapshot-every iterations lost
-    r = subprocess.run(base + ["--out", str(out), "--resume"], capture_output=True, text=True, timeout=300)
+    r = subprocess.run(base + ["--out", str(out), "--resume"], capture_output=True, text=True, timeout=300, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
     a = np.loadtxt(ref / "losses.csv", delimiter=",", skiprows=1)
     b = np.loadtxt(out / "losses.csv", delimiter=",", skiprows=1)

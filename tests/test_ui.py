@@ -35,6 +35,7 @@ def make_session(ds) -> ReconstructionSession:
     cfg.init.kind = "sphere"
     cfg.init.sphere_subdivisions = 2
     cfg.optim.iterations = 10_000
+    cfg.polish.steps, cfg.polish.batch = 15, 2048  # a short shader polish whenever training completes
     return ReconstructionSession.from_dataset(ds, cfg, profile=True)
 
 
@@ -146,11 +147,14 @@ def test_training_completes_at_the_iteration_count(studio):
     studio.resume()
     assert wait_until(lambda: studio.state == "completed")
     assert s.iteration == 4
+    assert s.polished_at == 4 and len(s.polish_history) == 15  # the shader polish ran before "completed"
+    assert any("shader polished" in m for m in s.messages)
     studio.resume()  # nothing more to do
     assert studio.state == "completed"
     studio.gui_iterations.value = 6
     studio.resume()
     assert wait_until(lambda: studio.state == "completed" and s.iteration == 6)
+    assert s.polished_at == 6 and len(s.polish_history) == 30  # polished again on the new mesh
 
 
 def test_step_once_and_reset_restore_the_initial_mesh(studio):

@@ -289,7 +289,7 @@ class Studio:
             self.set_state("paused")
 
     def resume(self) -> None:
-        if self.session.iteration >= self.session.config.optim.iterations:
+        if self.session.iteration >= self.session.config.optim.iterations and not self.session.polish_pending:
             it = self.session.iteration
             self._notify(None, "Training is complete", f"Reached {it} iterations; raise the iteration count to go on.")
             self.set_state("completed")
@@ -351,6 +351,16 @@ class Studio:
                 if self.state != "training":  # paused while we waited for the lock
                     continue
                 if s.iteration >= s.config.optim.iterations:
+                    if s.polish_pending:  # the shader alone on the final mesh, a few steps per turn
+                        for _ in range(10):
+                            if s.polish_pending:
+                                s.polish_step()
+                        if self._snapshot_wanted:
+                            self._take_snapshot()  # novel views follow the polish
+                        if not s.polish_pending and self.dataset.heldout is not None and self.options.eval_every:
+                            self._last_eval_iteration = -1  # score the polished shader once more
+                            self._eval_event.set()
+                        continue
                     self.set_state("completed")
                     s.log(f"training complete at iteration {s.iteration}")
                     continue
@@ -1024,8 +1034,10 @@ class Studio:
         total = max(1, s.config.optim.iterations)
         ips = self.iterations_per_second() if self.state == "training" else 0.0
         n_faces = len(s.faces)
+        polishing = s.polish_pending and self.state == "training"
+        phase = f" · shader polish {s.polish_progress} / {s.config.polish.steps}" if polishing else ""
         self.gui_status.content = (
-            f"**{self.state}** · iteration **{s.iteration}** / {total} · {ips:.2f} it/s  \n"
+            f"**{self.state}** · iteration **{s.iteration}** / {total} · {ips:.2f} it/s{phase}  \n"
             f"{n_faces:,} faces · {s.remesh_count} remeshes · {len(self.renderers)} browser(s)"
         )
         self.gui_progress.value = float(min(100.0, 100.0 * s.iteration / total))
