@@ -689,8 +689,10 @@ class ReconstructionSession:
             self.polish_history.append(float(loss.detach()))
             if k >= pc.steps:
                 self.polished_at, self._polish_state = self.iteration, None
-                self.log(f"shader polished: L1 {sum(self.polish_history[-50:]) / len(self.polish_history[-50:]):.4f} "
-                         f"over its last 50 steps")
+                last = self.polish_history[-min(50, pc.steps):]
+                first = self.polish_history[-pc.steps:][: len(last)]
+                self.log(f"shader polished: L1 {sum(first) / len(first):.4f} -> {sum(last) / len(last):.4f} "
+                         f"(means of its first and last {len(last)} steps)")
             return self.polish_history[-1]
 
     def polish(self, callback: Callable[[int, float], None] | None = None) -> None:
