@@ -173,19 +173,16 @@ class Reconstruct:
             print(f"interrupted at iteration {session.iteration}; saved to {out} (resume with --resume)")
             return 130
         bar.close()
-        bar = None
         if session.polish_pending:
             save_run(session, out, run_info)  # the NDS result is safe before the polish starts
-            pbar = tqdm(total=cfg.polish.steps, unit="step", desc="shader polish", dynamic_ncols=True, file=sys.stdout)
-            bar = pbar
+            bar = tqdm(total=cfg.polish.steps, unit="step", desc="shader polish", dynamic_ncols=True, file=sys.stdout)
             try:
-                session.polish(lambda k, loss: (pbar.update(1), pbar.set_postfix_str(f"L1 {loss:.4f}", refresh=False)))
+                session.polish(lambda k, loss: (bar.update(1), bar.set_postfix_str(f"L1 {loss:.4f}", refresh=False)))
             except KeyboardInterrupt:
-                pbar.close()
+                bar.close()
                 print(f"polish interrupted; {out} holds the shader of iteration {session.iteration} before it")
                 return 130
-            pbar.close()
-            bar = None
+            bar.close()
         save_run(session, out, run_info)
         (out / "log.txt").write_text("\n".join(logs) + "\n")
         elapsed = time.perf_counter() - t0

@@ -59,7 +59,8 @@ def gbuffer_samples(
     N, H, W = masks.shape
     vn = vertex_normals(vertices, faces)
     attrs = torch.cat([vertices, vn], -1)
-    out: dict[str, list[Tensor]] = {k: [] for k in ("position", "normal", "view_dir", "color", "light_dir", "view", "pixel")}
+    keys = ("position", "normal", "view_dir", "color", "view", "pixel") + (("light_dir",) if light_dirs is not None else ())
+    out: dict[str, list[Tensor]] = {k: [] for k in keys}
     for i in range(N):
         cam = cameras[i : i + 1]
         frags = rasterize(cam.project_clip(vertices, near[i : i + 1], far[i : i + 1]), faces, (H, W), cull_backfaces=cull_backfaces)
@@ -78,9 +79,8 @@ def gbuffer_samples(
         if light_dirs is not None:
             out["light_dir"].append(light_dirs[i].expand(len(keep), 3))
     dev = vertices.device
-    empty = {"view": torch.zeros(0, dtype=torch.int64, device=dev), "pixel": torch.zeros(0, dtype=torch.int64, device=dev)}
-    res = {k: (torch.cat(v) if v else empty.get(k, torch.zeros(0, 3, device=dev))) for k, v in out.items()
-           if light_dirs is not None or k != "light_dir"}
+    res = {k: torch.cat(v) if v else (torch.zeros(0, dtype=torch.int64, device=dev) if k in ("view", "pixel") else
+                                      torch.zeros(0, 3, device=dev)) for k, v in out.items()}
     S = res["position"].shape[0]
     if S > max_samples:
         pick = torch.randperm(S, generator=generator)[:max_samples].to(dev)

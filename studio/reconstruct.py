@@ -174,9 +174,10 @@ def apply_overrides(cfg: ReconConfig, assignments: list[str]) -> ReconConfig:
         obj = cfg
         for p in path:
             obj = getattr(obj, p, None)
-            if obj is None or not dataclasses.is_dataclass(obj):
+            if not dataclasses.is_dataclass(obj):
                 break
-        if not sep or not value or obj is None or not dataclasses.is_dataclass(obj) or name not in {f.name for f in dataclasses.fields(obj)} or dataclasses.is_dataclass(getattr(obj, name)):
+        is_field = dataclasses.is_dataclass(obj) and name in {f.name for f in dataclasses.fields(obj)}
+        if not (sep and value and is_field) or dataclasses.is_dataclass(getattr(obj, name)):
             raise ValueError(f"{a!r}: no such setting (use section.field=value, e.g. shader.encoding=gaussian or seed=1)")
         try:
             v = ast.literal_eval(value)
