@@ -162,17 +162,12 @@ def test_kill_9_mid_run_then_resume_matches_an_uninterrupted_run(tmp_path):
     root, _ = make_scene(tmp_path / "scene", n_views=8, size=48)
     base = [sys.executable, "-m", "studio", "reconstruct", str(root), "--iterations", "30", "--hull-resolution", "16",
             "--precision", "fp32", "--snapshot-every", "10"]
-    # MKL picks its fp32 GEMM code path by the buffers' memory alignment, which differs between
-    # a process that ran from the start and one that loaded a checkpoint: ~1 resume in 3 then
-    # drifted by 1e-4 relative after a few iterations. Strict CNR mode makes MKL bitwise
-    # reproducible, so that what is compared is the session's own state.
-    env = {**os.environ, "MKL_CBWR": "AUTO,STRICT", "MKL_DYNAMIC": "FALSE"}
     ref = tmp_path / "ref"
-    r = subprocess.run(base + ["--out", str(ref)], capture_output=True, text=True, timeout=300, env=env)
+    r = subprocess.run(base + ["--out", str(ref)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
 
     out = tmp_path / "killed"
-    p = subprocess.Popen(base + ["--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    p = subprocess.Popen(base + ["--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     t0 = time.time()
     while not (out / "snapshots" / "mesh_00020.ply").exists():
         assert p.poll() is None and time.time() - t0 < 240, "run ended before the kill"
@@ -181,7 +176,7 @@ def test_kill_9_mid_run_then_resume_matches_an_uninterrupted_run(tmp_path):
     p.wait()
     state = torch.load(out / "session.pt", weights_only=False)  # never half-written
     assert state["iteration"] >= 10  # at most --snapshot-every iterations lost
-    r = subprocess.run(base + ["--out", str(out), "--resume"], capture_output=True, text=True, timeout=300, env=env)
+    r = subprocess.run(base + ["--out", str(out), "--resume"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     a = np.loadtxt(ref / "losses.csv", delimiter=",", skiprows=1)
     b = np.loadtxt(out / "losses.csv", delimiter=",", skiprows=1)
