@@ -40,6 +40,9 @@ class AppArgs:
     """Hold out every k-th view for the held-out IoU/PSNR plot (0: none)."""
     downscale: float = 1.0
     """Divide the image size by this factor when loading."""
+    pixel_offset: float = 0.0
+    """Where the cameras put the centre of the top-left pixel (0.375 for ../shared/data's DTU at
+    400x300; see studio/data/loaders.py)."""
     device: str = "cpu"
     """Where to optimize: cpu or cuda."""
     paused: bool = False
@@ -74,7 +77,7 @@ def main(args: AppArgs) -> int:
         data = default_data()
     server = None
     try:
-        ds = load_dataset(data, downscale=args.downscale, holdout=args.holdout)
+        ds = load_dataset(data, downscale=args.downscale, holdout=args.holdout, pixel_offset=args.pixel_offset)
     except DatasetError as e:
         from studio.ui.poses_live import PoseStage, read_without_cameras
 
@@ -92,7 +95,7 @@ def main(args: AppArgs) -> int:
         stage = PoseStage(server, data, out, args.fov, args.poses_preset, seq=seq).start()
         try:
             data = stage.wait()
-            ds = load_dataset(data, downscale=args.downscale, holdout=args.holdout)
+            ds = load_dataset(data, downscale=args.downscale, holdout=args.holdout, pixel_offset=args.pixel_offset)
         except (RuntimeError, DatasetError, ValueError) as e2:
             print(f"error: {e2}", file=sys.stderr)
             server.stop()

@@ -2,6 +2,7 @@
 
     python benchmarks/dtu.py [--scans 65 24 37] [--presets default fast] [--iterations N]
                              [--set KEY=VALUE ...]   # e.g. shader.encoding=gaussian
+                             [--pixel-offset 0.375]  # the folders' pixel convention (see below)
 
 Every 8th view held out; 400x300 images; prints held-out mask IoU, PSNR and SSIM inside the
 true mask, wall time, iterations per second and final face count per scan and preset.
@@ -36,11 +37,17 @@ from studio.evaluation import fit_and_score
 from studio.reconstruct import apply_overrides, preset, scale_iterations
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+# The 400x300 folders were resized from 1600x1200 originals with PIL's centre-aligned filters
+# while world_mat was only multiplied by s = 1/4 (the data README), so the centre of the top-left
+# pixel lies at 0.5 - 0.5 s = 0.375 in the cameras' pixel coordinates (checked: the 400 px
+# images equal a PIL Lanczos resize of the 800 px ones to 55 dB). Correcting for it raised
+# scan 65's held-out IoU 0.9907 -> 0.9912 and PSNR 24.97 -> 25.14 (default preset).
+PIXEL_OFFSET = 0.5 - 0.5 * 400 / 1600
 
 
 def run(scan: str, preset_name: str, iterations: int | None, holdout: int, out: Path | None,
-        assignments: list[str] | None = None) -> dict:
-    ds = load_dataset(DATA / f"dtu_scan{scan}_400", holdout=holdout)
+        assignments: list[str] | None = None, pixel_offset: float = PIXEL_OFFSET) -> dict:
+    ds = load_dataset(DATA / f"dtu_scan{scan}_400", holdout=holdout, pixel_offset=pixel_offset)
     cfg = preset(preset_name)
     try:
         apply_overrides(cfg, assignments or [])
@@ -53,7 +60,8 @@ def run(scan: str, preset_name: str, iterations: int | None, holdout: int, out: 
     if out is not None:
         from studio.runio import save_run
 
-        save_run(session, out / f"scan{scan}_{preset_name}", {"data": str(DATA / f"dtu_scan{scan}_400"), "holdout": holdout})
+        save_run(session, out / f"scan{scan}_{preset_name}", {"data": str(DATA / f"dtu_scan{scan}_400"), "holdout": holdout,
+                                                                "pixel_offset": pixel_offset})
     return res
 
 
@@ -65,18 +73,20 @@ def main() -> None:
     ap.add_argument("--holdout", type=int, default=8)
     ap.add_argument("--out", type=Path, default=None, help="also save each run folder here")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--pixel-offset", type=float, default=PIXEL_OFFSET,
+                    help=f"centre of the top-left pixel in the cameras' pixel coordinates (default {PIXEL_OFFSET}, see above; 0: as stored)")
     ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
                     help="override settings of every preset, e.g. shader.encoding=gaussian optim.precision=fp32")
     args = ap.parse_args()
     if not DATA.exists():
         print(f"skipped: {DATA} not found")
         return
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, OMP_WAIT_POLICY={WAIT_POLICY}")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, OMP_WAIT_POLICY={WAIT_POLICY}, pixel offset {args.pixel_offset}")
     print(f"{'scan':>5} {'preset':>16} {'IoU':>7} {'PSNR':>7} {'SSIM':>6} {'time s':>8} {'it/s':>6} {'faces':>8}")
     rows = []
     for scan in args.scans:
         for p in args.presets:
-            r = run(scan, p, args.iterations, args.holdout, args.out, args.set)
+            r = run(scan, p, args.iterations, args.holdout, args.out, args.set, args.pixel_offset)
             rows.append(r)
             print(
                 f"{scan:>5} {p:>16} {r['iou']:>7.4f} {r['psnr']:>7.2f} {r['ssim']:>6.3f} {r['seconds']:>8.1f} "

@@ -53,6 +53,9 @@ class Reconstruct:
     """Leave every k-th view out of training for evaluation (0: train on all)."""
     downscale: float = 1.0
     """Divide the image resolution by this factor."""
+    pixel_offset: float = 0.0
+    """Where the cameras put the centre of the top-left pixel (0 for calibrated originals; 0.375
+    for DTU images resized 1600 -> 400 px with only K scaled; see studio/data/loaders.py)."""
     device: str = "cpu"
     """Torch device: cpu or cuda."""
     init: Literal["hull", "sphere", "mesh"] | None = None
@@ -112,7 +115,7 @@ class Reconstruct:
             raise ValueError("--device cuda: no CUDA device is available")
         cfg = self.config()
         t0 = time.perf_counter()
-        ds = load_dataset(self.data, downscale=self.downscale, holdout=self.holdout)
+        ds = load_dataset(self.data, downscale=self.downscale, holdout=self.holdout, pixel_offset=self.pixel_offset)
         t_read = time.perf_counter() - t0
         logs: list[str] = []
         bar = None
@@ -129,6 +132,7 @@ class Reconstruct:
             "data": str(Path(self.data).resolve()),
             "holdout": self.holdout,
             "downscale": self.downscale,
+            "pixel_offset": self.pixel_offset,
             "device": self.device,
             "command": " ".join(sys.argv),
         }
@@ -231,6 +235,8 @@ class Render:
     """Render N views on a circle around the object and write orbit.mp4 instead."""
     downscale: float = 1.0
     """Divide the dataset's resolution by this factor."""
+    pixel_offset: float | None = None
+    """The dataset's pixel convention (see reconstruct --pixel-offset; default: the run's, else 0)."""
     device: str = "cpu"
 
     def run(self) -> int:

@@ -89,8 +89,9 @@ def evaluate_run(
     data = Path(data) if data is not None else (Path(run.data) if run.data else None)
     if data is None:
         raise RunError(f"{Path(run_dir) / 'config.json'}: no dataset recorded; pass --data")
-    downscale = float(run.config.get("run", {}).get("downscale", 1.0) or 1.0)
-    ds = load_dataset(data, downscale=downscale, holdout=run.holdout)
+    info = run.config.get("run", {})
+    downscale = float(info.get("downscale", 1.0) or 1.0)
+    ds = load_dataset(data, downscale=downscale, holdout=run.holdout, pixel_offset=float(info.get("pixel_offset", 0.0) or 0.0))
     views = ds.heldout if ds.heldout is not None else ds
     snap = snapshot_of(run, device)
     per_view, panels = [], []
@@ -164,7 +165,10 @@ def render_command(args) -> int:
         data = args.data
     if data is None:
         raise RunError("render: pass --data DATA (whose cameras to render)")
-    ds = load_dataset(data, downscale=args.downscale)
+    offset = args.pixel_offset
+    if offset is None:
+        offset = float(run.config.get("run", {}).get("pixel_offset", 0.0) or 0.0)
+    ds = load_dataset(data, downscale=args.downscale, pixel_offset=offset)
     snap = snapshot_of(run, args.device)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -362,6 +362,7 @@ class ReconstructionSession:
         self.rollbacks = 0
         self._last_good = None
         self.holdout = 0  # every k-th view of the dataset was held out (metadata for run folders)
+        self.pixel_offset = 0.0  # the dataset's pixel convention (load_dataset(pixel_offset=...)), idem
         self.polished_at: int | None = None  # iteration whose mesh the shader was polished on
         self.polish_progress = 0  # polish steps done on the current iteration's mesh
         self.polish_history: list[float] = []  # L1 of each polish step
@@ -371,6 +372,7 @@ class ReconstructionSession:
     def from_dataset(cls, ds, config: ReconConfig | None = None, **kwargs) -> "ReconstructionSession":
         """A session on the training views of a :class:`~studio.data.Dataset` (its lights included)."""
         s = cls(ds.images, ds.masks, ds.cameras, ds.bbox, config, light_dirs=ds.light_dirs, **kwargs)
+        s.pixel_offset = float(getattr(ds, "pixel_offset", 0.0))
         if s.light_dirs is not None:
             s.log(f"lighting: each view's sun direction (from {ds.light_source}) is a shader input")
         return s
@@ -454,7 +456,7 @@ class ReconstructionSession:
         with self.lock:
             return RenderSnapshot(
                 self.vertices.clone(), self.faces.clone(), copy.deepcopy(self.shader).eval(), self.norm, self.config.optim.precision,
-                self.light_camera,
+                self.light_camera, self.neighbors,
             )
 
     def set_lr(self, vertices: float | None = None, shader: float | None = None) -> None:
@@ -778,10 +780,13 @@ class RenderSnapshot:
     light_camera: Tensor | None = None
     """[3] light direction in camera axes for views without one of their own (shaders with
     ``light_input``; see ``ReconstructionSession.light_camera``)."""
+    neighbors: Tensor | None = None
+    """[F, 3] face adjacency (``face_neighbors``) for antialiasing; built on first use."""
 
     @torch.no_grad()
     def render(
-        self, camera: Cameras, mode: str = "shaded", background: float = 0.0, light_dir: Tensor | None = None
+        self, camera: Cameras, mode: str = "shaded", background: float = 0.0, light_dir: Tensor | None = None,
+        antialiased: bool = True,
     ) -> dict[str, np.ndarray]:
         """Render one world-unit camera.
 
@@ -792,10 +797,17 @@ class RenderSnapshot:
             light_dir: [3] unit direction towards the light, world axes, for a shader with
                 ``light_input`` (a held-out view's own light); default: ``light_camera`` turned
                 with this camera (the light keeps its place relative to the viewer).
+            antialiased: blend the image across silhouette and occlusion edges by the edge's
+                position inside the pixel (:func:`studio.render.antialias`, the same filter
+                the mask loss uses). A photo's edge pixels mix object and background; on
+                dtu_scan65_400's held-out views this took PSNR inside the mask from 24.34 to
+                24.97 dB with the same mesh and shader (the 2-pixel band along the silhouette,
+                4% of the pixels, held 17-51% of the squared error unantialiased).
 
         Returns:
-            {"image": [H, W, 3] float32 in [0, 1], "mask": [H, W] bool, "depth": [H, W] float32
-            world-unit camera depth (0 on background)}.
+            {"image": [H, W, 3] float32 in [0, 1], "mask": [H, W] bool (pixel centres
+            covered; not antialiased), "depth": [H, W] float32 world-unit camera depth (0 on
+            background)}.
         """
         cam = self.norm.cameras(camera.to(self.vertices.device, torch.float32))
         V, F = self.vertices, self.faces
@@ -829,8 +841,13 @@ class RenderSnapshot:
                 img[frags.pix] = (1 - dn)[:, None].expand(-1, 3)
             else:
                 raise ValueError(f"unknown render mode {mode!r}; use shaded, normals, mask or depth")
+        img = img.reshape(1, H, W, 3)
+        if antialiased and len(frags.pix):
+            if self.neighbors is None:
+                self.neighbors = face_neighbors(F)
+            img = antialias(img, frags, pos, F, self.neighbors).clamp(0, 1)
         return {
-            "image": img.reshape(H, W, 3).cpu().numpy(),
+            "image": img[0].cpu().numpy(),
             "mask": mask.cpu().numpy(),
             "depth": depth.cpu().numpy(),
         }

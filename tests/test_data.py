@@ -275,6 +275,39 @@ def test_downscale_moves_pixels_with_the_image(tmp_path, scene, factor):
     np.testing.assert_allclose(ds.images.mean((1, 2)).numpy(), (scene["rgb"] / 255.0).mean((1, 2)), atol=0.01)
 
 
+def test_pixel_offset_undoes_a_resize_that_only_scaled_the_intrinsics(tmp_path, scene):
+    """The DTU 400x300 recipe: images resized by 1/4 with a centre-aligned filter, world_mat
+    multiplied by diag(s, s, 1, 1). With pixel_offset = 0.5 - 0.5 s the cameras equal those of our
+    own (centre-aligned) ``downscale=4`` of the originals; without it they are 0.375 px off."""
+    from PIL import Image
+
+    full = write_idr(tmp_path / "full", scene)
+    s = 0.25
+    small = tmp_path / "small"
+    (small / "image").mkdir(parents=True), (small / "mask").mkdir()
+    for f in sorted((full / "image").glob("*.png")):
+        Image.open(f).resize((round(W * s), round(H * s)), Image.LANCZOS).save(small / "image" / f.name)
+    for f in sorted((full / "mask").glob("*.png")):
+        Image.open(f).resize((round(W * s), round(H * s)), Image.NEAREST).save(small / "mask" / f.name)
+    with np.load(full / "cameras_sphere.npz") as z:
+        mats = {k: z[k] for k in z.files}
+    for k in [k for k in mats if k.startswith("world_mat_")]:
+        mats[k] = np.diag([s, s, 1.0, 1.0]) @ mats[k]
+    np.savez(small / "cameras_sphere.npz", **mats)
+
+    ref = load_dataset(full, downscale=4)
+    fixed = load_dataset(small, pixel_offset=0.5 - 0.5 * s)
+    raw = load_dataset(small)
+    assert fixed.pixel_offset == 0.375 and raw.pixel_offset == 0.0
+    np.testing.assert_allclose(fixed.cameras.K.numpy(), ref.cameras.K.numpy(), atol=1e-4)
+    np.testing.assert_allclose((raw.cameras.K - ref.cameras.K)[:, :2, 2].numpy(), 0.375, atol=1e-4)
+    assert fixed.subset([0, 1]).pixel_offset == 0.375  # travels with views and held-out splits
+    with pytest.raises(ValueError, match="pixel_offset"):
+        load_dataset(small, pixel_offset=float("nan"))
+    with pytest.raises(ValueError, match="pixel_offset"):
+        load_dataset(small, pixel_offset=2)
+
+
 def test_downscale_alpha_masks_stay_soft(tmp_path, scene):
     ds = load_dataset(write_nds(tmp_path, scene), downscale=3)
     assert float(ds.masks.min()) >= 0 and float(ds.masks.max()) <= 1

@@ -138,6 +138,7 @@ def test_cli_reconstruct_evaluate_render(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     for f in ("mesh.ply", "shader.pt", "config.json", "losses.csv", "session.pt"):
         assert (out / f).exists(), f
+    assert json.loads((out / "config.json").read_text())["run"]["pixel_offset"] == 0.0  # evaluate/render reload with it
     r = subprocess.run(env_py + ["evaluate", str(out)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     m = json.loads((out / "metrics.json").read_text())
@@ -176,9 +177,16 @@ def test_kill_9_mid_run_then_resume_matches_an_uninterrupted_run(tmp_path):
     p.wait()
     state = torch.load(out / "session.pt", weights_only=False)  # never half-written
     assert state["iteration"] >= 10  # at most --snapshot-every iterations lost
+    killed_rows = np.loadtxt(out / "losses.csv", delimiter=",", skiprows=1, ndmin=2)
     r = subprocess.run(base + ["--out", str(out), "--resume"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     a = np.loadtxt(ref / "losses.csv", delimiter=",", skiprows=1)
     b = np.loadtxt(out / "losses.csv", delimiter=",", skiprows=1)
     assert a.shape == b.shape == (30, 7)  # iteration + total + 5 terms
-    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    # Tell a run-to-run difference (the killed process already differed before the kill) from an
+    # inexact resume when this fails: it has failed by chance on these machines, cause not found.
+    pre = killed_rows[: len(a)]
+    differ = np.nonzero(~np.isclose(pre, a[: len(pre)], rtol=1e-4, atol=1e-6).all(1))[0]
+    where = f"the killed run itself differed from the reference from row {differ[0]} (before the kill at row {len(pre)})" \
+        if len(differ) else f"the rows before the kill (1-{len(pre)}) match; the difference comes after the resume"
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6, err_msg=where)

@@ -218,3 +218,32 @@ def test_antialias_coverage_is_area_like():
         m = antialias(frags.mask.float()[..., None], frags, pos, F)[0, ..., 0]
         # each row: covered length is (7 + offset) - (-0.5) pixels
         np.testing.assert_allclose(m.sum(1).numpy(), np.full(H, 7.5 + offset), atol=1e-4)
+
+
+def test_rendered_views_are_antialiased_like_pixel_area_coverage():
+    """RenderSnapshot.render blends edge pixels by the covered part of the pixel (a box filter),
+    in every mode, while its "mask" (used for IoU) stays the binary pixel-centre coverage."""
+    from studio.reconstruct import Normalization, RenderSnapshot
+    from studio.shader import NeuralShader, ShaderConfig
+
+    H = W = 16
+    K = torch.tensor([[16.0, 0, 7.5], [0, 16.0, 7.5], [0, 0, 1]])
+    cam = Cameras(K, torch.eye(3), torch.zeros(3), W, H)
+    torch.manual_seed(0)
+    shader = NeuralShader(ShaderConfig()).eval()
+    for offset in (0.2, 0.37, 0.81):
+        x_edge = (7 + offset - 7.5) / 16.0  # the quad covers u < 7 + offset (pixel units)
+        Vq = torch.tensor([[-5.0, -5.0, 1.0], [x_edge, -5.0, 1.0], [x_edge, 5.0, 1.0], [-5.0, 5.0, 1.0]])
+        snap = RenderSnapshot(Vq, torch.tensor([[0, 2, 1], [0, 3, 2]]), shader, Normalization(torch.zeros(3), 1.0), "fp32")
+        cover = np.clip(7 + offset - (np.arange(W) - 0.5), 0, 1)  # covered fraction of each column's pixels
+        m = snap.render(cam, "mask")
+        np.testing.assert_allclose(m["image"][..., 0], np.broadcast_to(cover, (H, W)), atol=1e-4)
+        assert m["mask"].dtype == bool and (m["mask"] == (cover > 0.5)[None]).all()
+        hard = snap.render(cam, "mask", antialiased=False)["image"][..., 0]
+        np.testing.assert_array_equal(hard, np.broadcast_to((cover > 0.5).astype(np.float32), (H, W)))
+        # shaded: the interior keeps its colour, the edge pixel holds coverage x its neighbour's colour
+        s, s0 = snap.render(cam)["image"], snap.render(cam, antialiased=False)["image"]
+        np.testing.assert_array_equal(s[:, :6], s0[:, :6])
+        edge = int(np.nonzero((cover > 0) & (cover < 1))[0][0])
+        inner = edge if cover[edge] > 0.5 else edge - 1
+        np.testing.assert_allclose(s[:, edge], cover[edge] * s0[:, inner], atol=2e-3)

@@ -48,6 +48,8 @@ class Dataset:
             axes, when the capture records them (``poses.json`` of ``studio synth``, or a
             ``light_dirs.txt``); None otherwise.
         light_source: where ``light_dirs`` came from ("" when None).
+        pixel_offset: the pixel convention ``load_dataset`` corrected the principal points for
+            (see ``studio.data.loaders``, "Pixel convention"); run folders record it.
     """
 
     images: Tensor
@@ -64,6 +66,7 @@ class Dataset:
     heldout: "Dataset | None" = None
     light_dirs: Tensor | None = None
     light_source: str = ""
+    pixel_offset: float = 0.0
 
     def __post_init__(self) -> None:
         n, h, w = self.images.shape[:3]

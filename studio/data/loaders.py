@@ -31,6 +31,13 @@ that view's camera frame: x right, y down, z forward) or else from the ``light_d
 in the camera frame and turned into world axes with the loaded rotation, so the light stays
 right when the cameras are replaced by recovered ones (``studio poses``).
 
+Pixel convention: a camera's pixel coordinates put the centre of the top-left pixel at (0, 0)
+(OpenCV, IDR). Data whose images were resized after calibration by a centre-aligned filter
+(PIL, OpenCV, torch with ``align_corners=False``) while the intrinsics were only multiplied by
+the scale ``s`` do not: there the centre of the top-left pixel lies at ``0.5 - 0.5 s`` (0.375
+for ../shared/data's DTU folders made from 1600 px wide originals at 400 px, 0.25 at 800 px).
+``load_dataset(pixel_offset=...)`` (``--pixel-offset``) subtracts it from the principal point.
+
 In every layout a top-level ``bbox.txt`` (2 rows: min corner, max corner) overrides the box;
 without one (and without an IDR ``scale_mat_0``) the box is estimated from the masks
 (:func:`studio.data.bbox.estimate_bbox`). NeRF-synthetic and alpha-masked COLMAP images are
@@ -591,6 +598,7 @@ def load_dataset(
     downscale: int | float = 1,
     views: list[int] | None = None,
     holdout: int = 0,
+    pixel_offset: float = 0.0,
 ) -> Dataset:
     """Load every image, mask and camera of a capture (layout auto-detected, see the module doc).
 
@@ -602,6 +610,9 @@ def load_dataset(
         holdout: when k >= 2, hold out every k-th loaded view (``i % k == 0``) for evaluation:
             the result holds the training views and ``result.heldout`` the others. An estimated
             bbox then uses the training views only.
+        pixel_offset: where the cameras put the centre of the top-left pixel, in pixels (x and y
+            alike; 0 for calibrated originals), subtracted from every principal point; see the
+            module doc ("Pixel convention") for resized data such as DTU at 400x300 (0.375).
 
     Raises:
         DatasetError: malformed data; the one-line message names the file and the problem.
@@ -611,6 +622,8 @@ def load_dataset(
         raise ValueError(f"downscale must be a number >= 1, got {downscale!r}")
     if holdout < 0 or holdout == 1:
         raise ValueError(f"holdout must be 0 (none) or >= 2 (every k-th view), got {holdout}")
+    if not (isinstance(pixel_offset, (int, float)) and math.isfinite(pixel_offset) and abs(pixel_offset) <= 1):
+        raise ValueError(f"pixel_offset must be a number of pixels in [-1, 1], got {pixel_offset!r}")
     fmt, src = detect_format(path)
     root = src.parent if src.is_file() else src
     reader = {"nds": _read_nds, "idr": _read_idr, "blender": _read_blender, "colmap": _read_colmap}[fmt]
@@ -633,7 +646,9 @@ def load_dataset(
     mask_src = (v.mask_files or v.image_files)[ids[0]].parent
     if not bool((masks > 0.5).any()):
         raise DatasetError(f"{mask_src}: the mask is empty in every view")
-    cameras = Cameras(v.K[ids], v.R[ids], v.t[ids], W, H)
+    K = np.array(v.K[ids], dtype=np.float64)
+    K[:, :2, 2] -= float(pixel_offset)
+    cameras = Cameras(K, v.R[ids], v.t[ids], W, H)
 
     if downscale != 1:
         w2, h2 = max(1, round(W / downscale)), max(1, round(H / downscale))
@@ -648,6 +663,7 @@ def load_dataset(
         images=images, masks=masks, cameras=cameras, bbox=torch.zeros(2, 3), names=[v.names[i] for i in ids],
         format=fmt, root=root, view_ids=ids, gt_mesh=gt_mesh, poses_json=poses_json,
         light_dirs=None if lights is None else torch.as_tensor(lights[ids], dtype=torch.float32), light_source=light_source,
+        pixel_offset=float(pixel_offset),
     )
     train, held = ds.split_holdout(holdout) if holdout else (ds, None)
 

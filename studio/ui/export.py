@@ -70,7 +70,7 @@ def save_run(session: ReconstructionSession, dataset_path: str | os.PathLike | N
             lr_vertices=float(session.lr_vertices),
         )
         # what `studio evaluate` / `render` read to find the data (as `reconstruct` writes it)
-        cfg["run"] = {"data": cfg["dataset"], "holdout": int(session.holdout)}
+        cfg["run"] = {"data": cfg["dataset"], "holdout": int(session.holdout), "pixel_offset": float(session.pixel_offset)}
         history = {k: list(v) for k, v in session.history.items()}
         state = session.state_dict()  # for `reconstruct --resume DIR` and the studio's Resume
     import io

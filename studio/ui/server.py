@@ -434,7 +434,7 @@ class Studio:
                     for dst, src in zip(buf["shader"].state_dict().values(), s.shader.state_dict().values()):
                         dst.copy_(src)
             # session.vertices is a new tensor every call and faces are replaced, never edited
-            snap = RenderSnapshot(s.vertices, s.faces, buf["module"], s.norm, s.config.optim.precision, s.light_camera)
+            snap = RenderSnapshot(s.vertices, s.faces, buf["module"], s.norm, s.config.optim.precision, s.light_camera, s.neighbors)
             key = self._model_version()
         with self._snap_lock:
             self._snap = (key, time.monotonic(), snap)
