@@ -40,8 +40,9 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 # The 400x300 folders were resized from 1600x1200 originals with PIL's centre-aligned filters
 # while world_mat was only multiplied by s = 1/4 (the data README), so the centre of the top-left
 # pixel lies at 0.5 - 0.5 s = 0.375 in the cameras' pixel coordinates (checked: the 400 px
-# images equal a PIL Lanczos resize of the 800 px ones to 55 dB). Correcting for it raised
-# scan 65's held-out IoU 0.9907 -> 0.9912 and PSNR 24.97 -> 25.14 (default preset).
+# images equal a PIL Lanczos resize of the 800 px ones to 55 dB). Scan 65, default preset: IoU
+# 0.9907 uncorrected, 0.9908 and 0.9912 in two corrected runs; the PSNR (24.97 vs 24.68 and
+# 25.14) moves within the run-to-run spread.
 PIXEL_OFFSET = 0.5 - 0.5 * 400 / 1600
 
 
