@@ -89,9 +89,7 @@ def evaluate_run(
     data = Path(data) if data is not None else (Path(run.data) if run.data else None)
     if data is None:
         raise RunError(f"{Path(run_dir) / 'config.json'}: no dataset recorded; pass --data")
-    info = run.config.get("run", {})
-    downscale = float(info.get("downscale", 1.0) or 1.0)
-    ds = load_dataset(data, downscale=downscale, holdout=run.holdout, pixel_offset=float(info.get("pixel_offset", 0.0) or 0.0))
+    ds = load_dataset(data, downscale=run.downscale, holdout=run.holdout, pixel_offset=run.pixel_offset)
     views = ds.heldout if ds.heldout is not None else ds
     snap = snapshot_of(run, device)
     per_view, panels = [], []
@@ -165,9 +163,7 @@ def render_command(args) -> int:
         data = args.data
     if data is None:
         raise RunError("render: pass --data DATA (whose cameras to render)")
-    offset = args.pixel_offset
-    if offset is None:
-        offset = float(run.config.get("run", {}).get("pixel_offset", 0.0) or 0.0)
+    offset = run.pixel_offset if args.pixel_offset is None else args.pixel_offset
     ds = load_dataset(data, downscale=args.downscale, pixel_offset=offset)
     snap = snapshot_of(run, args.device)
     out = Path(args.out)

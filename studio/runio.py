@@ -127,6 +127,15 @@ class Run:
     def holdout(self) -> int:
         return int(self.config.get("run", {}).get("holdout", 0) or 0)
 
+    @property
+    def downscale(self) -> float:
+        return float(self.config.get("run", {}).get("downscale", 1.0) or 1.0)
+
+    @property
+    def pixel_offset(self) -> float:
+        """The pixel convention the run's data was loaded with (``load_dataset(pixel_offset=...)``)."""
+        return float(self.config.get("run", {}).get("pixel_offset", 0.0) or 0.0)
+
 
 def load_run(root: Path, need_shader: bool = True) -> Run:
     root = Path(root)
