@@ -21,6 +21,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+import studio.numerics  # noqa: F401  (MKL VML set up from one thread; see the module)
+
 
 def _as_tensor(x, like: Tensor | None = None, dtype=torch.float32) -> Tensor:
     if isinstance(x, Tensor):

@@ -14,6 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+import studio.numerics  # noqa: F401  (MKL VML set up from one thread; see the module)
+
 __all__ = [
     "LossWeights",
     "mask_loss",

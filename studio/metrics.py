@@ -11,6 +11,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+import studio.numerics  # noqa: F401  (MKL VML set up from one thread; see the module)
+
 __all__ = ["mask_iou", "psnr", "ssim", "surface_metrics", "sample_surface"]
 
 

@@ -39,6 +39,8 @@ from typing import Any, Literal
 import torch
 from torch import Tensor, nn
 
+import studio.numerics  # noqa: F401  (MKL VML set up from one thread; see the module)
+
 __all__ = [
     "ShaderConfig",
     "NeuralShader",

@@ -12,6 +12,8 @@ import hashlib
 import torch
 from torch import Tensor
 
+import studio.numerics  # noqa: F401  (MKL VML set up from one thread; see the module)
+
 __all__ = [
     "MeshTopology",
     "face_areas",

@@ -22,6 +22,8 @@ import dataclasses
 import torch
 from torch import Tensor
 
+import studio.numerics  # noqa: F401  (MKL VML set up from one thread; see the module)
+
 _MAX_CANDIDATES = 1 << 24  # triangle-pixel pairs per chunk; bounds peak memory (~0.5 GB)
 _KEY_EMPTY = torch.iinfo(torch.int64).max
 
