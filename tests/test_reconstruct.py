@@ -184,7 +184,8 @@ def test_kill_9_mid_run_then_resume_matches_an_uninterrupted_run(tmp_path):
     b = np.loadtxt(out / "losses.csv", delimiter=",", skiprows=1)
     assert a.shape == b.shape == (30, 7)  # iteration + total + 5 terms
     # Tell a run-to-run difference (the killed process already differed before the kill) from an
-    # inexact resume when this fails: it has failed by chance on these machines, cause not found.
+    # inexact resume when this fails. It once failed on CI because processes differed: MKL's VML
+    # start-up race (fixed by studio.numerics, tests/test_numerics.py).
     pre = killed_rows[: len(a)]
     differ = np.nonzero(~np.isclose(pre, a[: len(pre)], rtol=1e-4, atol=1e-6).all(1))[0]
     where = f"the killed run itself differed from the reference from row {differ[0]} (before the kill at row {len(pre)})" \
