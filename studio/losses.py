@@ -59,8 +59,10 @@ def mask_loss(
 def shading_loss(
     pred_rgb: Tensor,  # [P, 3] shaded colours of the selected pixels
     gt_rgb: Tensor,  # [P, 3] true colours of the same pixels
+    norm: str = "l1",
 ) -> Tensor:
-    """Mean absolute error over the selected pixels and channels (NDS uses ``nn.L1Loss``).
+    """Mean absolute error over the selected pixels and channels (NDS uses ``nn.L1Loss``), or
+    with ``norm="l2"`` the mean squared error (the shader polish's default: PSNR is an L2 score).
 
     The caller selects the pixels: inside both the rendered and the true mask, then a random
     subset (:func:`sample_pixels`).
@@ -68,7 +70,11 @@ def shading_loss(
     P = pred_rgb.shape[0]
     assert pred_rgb.shape == (P, 3), pred_rgb.shape
     assert gt_rgb.shape == (P, 3), gt_rgb.shape
-    return F.l1_loss(pred_rgb, gt_rgb.to(pred_rgb.dtype))
+    if norm == "l1":
+        return F.l1_loss(pred_rgb, gt_rgb.to(pred_rgb.dtype))
+    if norm == "l2":
+        return F.mse_loss(pred_rgb, gt_rgb.to(pred_rgb.dtype))
+    raise ValueError(f"shading loss norm {norm!r}: expected 'l1' or 'l2'")
 
 
 def sample_pixels(

@@ -365,7 +365,7 @@ class ReconstructionSession:
         self.pixel_offset = 0.0  # the dataset's pixel convention (load_dataset(pixel_offset=...)), idem
         self.polished_at: int | None = None  # iteration whose mesh the shader was polished on
         self.polish_progress = 0  # polish steps done on the current iteration's mesh
-        self.polish_history: list[float] = []  # L1 of each polish step
+        self.polish_history: list[float] = []  # loss of each polish step (polish.loss)
         self._polish_state = None  # (samples, optimizer, generator) while polishing
 
     @classmethod
@@ -657,7 +657,7 @@ class ReconstructionSession:
 
     def polish_step(self) -> float:
         """One shader step of the polish (``studio/polish.py``) on the current, frozen mesh;
-        the first one caches the training views' G-buffer samples. Returns its L1 loss."""
+        the first one caches the training views' G-buffer samples. Returns its loss (``polish.loss``)."""
         pc = self.config.polish
         with self.lock, self.profiler("shader polish"):
             if self._polish_state is None:
@@ -684,7 +684,7 @@ class ReconstructionSession:
                 opt.zero_grad(set_to_none=True)
                 rgb = shade(self.shader, samples["position"][idx], samples["normal"][idx], samples["view_dir"][idx],
                             self.config.optim.precision, light_dir=samples["light_dir"][idx] if "light_dir" in samples else None)
-                loss = shading_loss(rgb, samples["color"][idx])
+                loss = shading_loss(rgb, samples["color"][idx], pc.loss)
                 if torch.isfinite(loss):
                     loss.backward()
                     opt.step()
@@ -694,7 +694,7 @@ class ReconstructionSession:
                 self.polished_at, self._polish_state = self.iteration, None
                 last = self.polish_history[-min(50, pc.steps):]
                 first = self.polish_history[-pc.steps:][: len(last)]
-                self.log(f"shader polished: L1 {sum(first) / len(first):.4f} -> {sum(last) / len(last):.4f} "
+                self.log(f"shader polished: {pc.loss.upper()} {sum(first) / len(first):.4f} -> {sum(last) / len(last):.4f} "
                          f"(means of its first and last {len(last)} steps)")
             return self.polish_history[-1]
 

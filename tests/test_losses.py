@@ -192,6 +192,10 @@ def test_shading_loss_matches_numpy():
     got = shading_loss(torch.from_numpy(pred), torch.from_numpy(gt))
     assert got.dtype == torch.float64
     assert got.item() == pytest.approx(float(np.mean(np.abs(pred - gt))), rel=1e-12)
+    l2 = shading_loss(torch.from_numpy(pred), torch.from_numpy(gt), "l2")  # the polish's default
+    assert l2.item() == pytest.approx(float(np.mean((pred - gt) ** 2)), rel=1e-12)
+    with pytest.raises(ValueError, match="'l3'"):
+        shading_loss(torch.from_numpy(pred), torch.from_numpy(gt), "l3")
 
 
 def test_sample_pixels_fraction_and_validity():
