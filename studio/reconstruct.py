@@ -17,6 +17,7 @@ import copy
 import dataclasses
 import math
 import threading
+import typing
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -190,6 +191,10 @@ def apply_overrides(cfg: ReconConfig, assignments: list[str]) -> ReconConfig:
             v = float(v)
         elif old is not None and not isinstance(v, type(old)) and not (isinstance(old, Path) and isinstance(v, str)):
             raise ValueError(f"{a!r}: {key} takes a {type(old).__name__}, got {v!r}")
+        hint = typing.get_type_hints(type(obj)).get(name)
+        choices = typing.get_args(hint) if typing.get_origin(hint) is typing.Literal else ()
+        if choices and v not in choices:
+            raise ValueError(f"{a!r}: {key} is one of {', '.join(map(str, choices))}")
         setattr(obj, name, Path(v) if isinstance(old, Path) else v)
         if hasattr(obj, "__post_init__"):  # the section's own checks (e.g. ShaderConfig's)
             try:

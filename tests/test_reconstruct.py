@@ -122,9 +122,12 @@ def test_overrides_set_nested_fields_and_name_unknown_ones():
     with pytest.raises(ValueError, match="takes a int"):
         apply_overrides(preset("default"), ["seed=abc"])
     cfg = preset("default")
-    with pytest.raises(ValueError, match="unknown shader encoding"):
+    with pytest.raises(ValueError, match="shader.encoding is one of positional, gaussian, none"):
         apply_overrides(cfg, ["shader.encoding=fourier"])
     assert cfg.shader.encoding == "positional"  # a rejected value is not kept
+    with pytest.raises(ValueError, match="polish.loss is one of l1, l2"):  # every Literal field is checked
+        apply_overrides(cfg, ["polish.loss=l3"])
+    assert cfg.polish.loss == "l2"
 
 
 def test_cli_reconstruct_evaluate_render(tmp_path):
