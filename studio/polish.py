@@ -29,7 +29,8 @@ class PolishConfig:
 
     steps: int = 1000
     """Shader steps on the frozen final mesh (0: keep NDS's last-iterate shader). On
-    dtu_scan65_400: +1.0 dB held-out PSNR in 1000 steps (75 s on 2 cores), +1.3 dB in 3000."""
+    dtu_scan65_400 with the L1 loss: +1.0 dB held-out PSNR in 1000 steps (75 s on 2 cores), +1.3 dB
+    in 3000; with L2 (the default ``loss``) +1.7 dB in 1000 steps (one run, 60 s)."""
     lr: float = 1e-3
     """Initial Adam step size; it decays to 0 over the steps (half a cosine)."""
     batch: int = 16384
