@@ -40,9 +40,9 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 # The 400x300 folders were resized from 1600x1200 originals with PIL's centre-aligned filters
 # while world_mat was only multiplied by s = 1/4 (the data README), so the centre of the top-left
 # pixel lies at 0.5 - 0.5 s = 0.375 in the cameras' pixel coordinates (checked: the 400 px
-# images equal a PIL Lanczos resize of the 800 px ones to 55 dB). Scan 65, default preset: IoU
-# 0.9907 uncorrected, 0.9908 and 0.9912 in two corrected runs; the PSNR (24.97 vs 24.68 and
-# 25.14) moves within the run-to-run spread.
+# images equal a PIL Lanczos resize of the 800 px ones to 55 dB). Scan 65, default preset with
+# the L1 polish: IoU 0.9907 uncorrected, 0.9908 and 0.9912 in two corrected runs; their PSNR
+# (24.97 vs 24.68 and 25.14) differed by less than two seeds do (~0.5 dB).
 PIXEL_OFFSET = 0.5 - 0.5 * 400 / 1600
 
 

@@ -9,6 +9,7 @@ weights x4 after each remeshing) are the session's business (``studio.reconstruc
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -59,7 +60,7 @@ def mask_loss(
 def shading_loss(
     pred_rgb: Tensor,  # [P, 3] shaded colours of the selected pixels
     gt_rgb: Tensor,  # [P, 3] true colours of the same pixels
-    norm: str = "l1",
+    norm: Literal["l1", "l2"] = "l1",
 ) -> Tensor:
     """Mean absolute error over the selected pixels and channels (NDS uses ``nn.L1Loss``), or
     with ``norm="l2"`` the mean squared error (the shader polish's default: PSNR is an L2 score).

@@ -14,7 +14,8 @@ tiny tensor from a single thread, before any parallel call, prevents it: 0 of 40
 were off afterwards (``tests/test_numerics.py`` checks this in fresh processes).
 
 Imported for its side effect by the modules every pipeline goes through (cameras, shader,
-rasterizer, geometry, losses, metrics); :func:`warm_up_vml` is idempotent and cheap (~1 ms).
+rasterizer, geometry, losses, metrics); Python runs it once per process; :func:`warm_up_vml`
+costs ~1 ms and is harmless to call again.
 """
 
 from __future__ import annotations
@@ -25,15 +26,10 @@ _VML_FUNCTIONS = (
     "abs", "acos", "asin", "atan", "cos", "cosh", "erf", "erfc", "erfinv", "exp", "expm1", "log",
     "log10", "log1p", "log2", "sin", "sinh", "sqrt", "rsqrt", "tan", "tanh", "trunc", "sigmoid",
 )  # fmt: skip
-_done = False
 
 
 def warm_up_vml() -> None:
     """Call every VML-backed element-wise function once, single-threaded, in float32 and float64."""
-    global _done
-    if _done:
-        return
-    _done = True
     with torch.no_grad():
         for dtype in (torch.float32, torch.float64):
             x = torch.full((16,), 0.5, dtype=dtype)  # small: runs in this thread only
