@@ -30,7 +30,7 @@ from pathlib import Path
 
 import torch
 
-from studio.reconstruct import ReconstructionSession, preset, scale_iterations
+from studio.reconstruct import ReconstructionSession, _adam, preset, scale_iterations
 from studio.shader import NeuralShader, shade
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -66,9 +66,10 @@ def matmul_gflops(dtype: torch.dtype, n: int = 2048, reps: int = 5) -> float:
 
 
 def mlp_gflops(points: int, precision: str, reps: int = 5) -> tuple[float, float]:
-    """Achieved GFLOP/s of shader forward+backward+Adam on ``points`` points (3x forward FLOPs)."""
+    """Achieved GFLOP/s of shader forward+backward+Adam on ``points`` points (3x forward FLOPs),
+    with the session's own optimizer (fused Adam where torch has it)."""
     sh = NeuralShader()
-    opt = torch.optim.Adam(sh.parameters(), 1e-3)
+    opt = _adam(sh.parameters(), 1e-3)
     n_params = sum(p.numel() for p in sh.parameters())
     x = torch.rand(points, 3) * 2 - 1
     nrm = torch.nn.functional.normalize(torch.randn(points, 3), dim=-1)
@@ -162,7 +163,7 @@ def main() -> None:
                 f"{prec} matmul {mm:.0f} GFLOP/s; ratio matmul/MLP = {mm / mg:.2f}x (goal <= 2)\n"
                 f"  floor: the MLP's own GEMMs alone (exact shapes) {gt * 1e3:.1f} ms = {gg:.0f} GFLOP/s, "
                 f"ratio {mm / gg:.2f}x; everything else (activations, bias, encoding, padding, casts, Adam) "
-                f"{(mt - gt) * 1e3:.1f} ms"
+                f"{(mt - gt) * 1e3:.1f} ms (MLP / its own GEMMs = {mt / gt:.2f}x)"
             )
             summary.append((name, prec, its, 1 / t_iter, projected, mm / mg))
     print(f"\n{'scene':>10} {'precision':>9} {'it/s':>7} {'no remesh':>9} {'@2000':>7} {'matmul/MLP':>11}")
