@@ -23,14 +23,20 @@ Measured 2026-12-16 on this 2-core machine (`--compile`; 2048^2 bf16 matmul 1968
 | 8192 | 26.8 ms, 3.35x of matmul | 25.0 ms, 3.12x (1.07x faster) | 27.1 ms, 3.38x |
 | 16384 | 65.2 ms, 4.07x | 56.3 ms, 3.51x (1.16x) | 46.2 ms, 2.88x (1.41x) |
 
-One 256x256 layer at 8192 points: forward ``X W^T`` 2524 GFLOP/s (with the bias: 2098; fused
+A second run without ``--compile`` (matmul 2005): session 37.5 / 66.8 ms, onednn-fused 31.0 /
+69.7 ms (1.21x / 0.96x); the run-to-run spread on this machine is ~20%, so compare within a run.
+
+One 256x256 layer at 8192 points (first run): forward ``X W^T`` 2524 GFLOP/s (with the bias: 2098; fused
 linear+ReLU 2124), input gradient ``G W`` 1721, weight gradient ``G^T X`` 793 (with ``G^T`` made
-contiguous first 1091, but the copy costs more than it saves); ReLU forward 363 us, its backward
+contiguous first 1091, but the copy costs more than it saves; second run: 2302, 2431, 1067,
+1529; feature-major activations [256, P]: forward 1573, input gradient 1226, weight gradient
+1306, i.e. worse overall); ReLU forward 363 us, its backward
 312 us, the bias-gradient sum 180 us per [8192, 256] bf16 tensor, i.e. each about half of a
-forward GEMM. The weight gradients alone keep the MLP at ~1.5x of matmul throughput before any
-element-wise pass, and PyTorch offers no way to fold the ReLU backward or the bias sum into a
-GEMM: within 2x needs a hand-written fused MLP kernel (tiny-cuda-nn style), not a PyTorch
-composition. Neither variant is used by the session: 7-16% on the MLP is a few percent of an
+forward GEMM. Per 256x256 layer, the three GEMMs at these rates take 1.52x (first run) / 1.21x
+(second) of the time a 2048^2 matmul needs for the same FLOPs, and with the ReLU backward and the
+bias sum, which PyTorch offers no way to fold into a GEMM, 1.82x / 1.55x, before the narrower
+head layers, the encoding, casts and Adam: within 2x needs a hand-written fused MLP kernel (tiny-cuda-nn style), not a PyTorch
+composition. Neither variant is used by the session: 0-21% on the MLP is 0-11% of a DTU
 iteration, for a private oneDNN op; inductor recompiles per point count (~15 s each).
 """
 
@@ -121,7 +127,7 @@ def layer_gemms(P: int) -> list[tuple[str, float]]:
     W = torch.randn(256, 256).to(BF16)
     b = torch.randn(256).to(BF16)
     X, G = torch.randn(P, 256).to(BF16), torch.randn(P, 256).to(BF16)
-    Gt = G.t().contiguous()
+    Gt, Xt = G.t().contiguous(), X.t().contiguous()
     fl = 2 * P * 256 * 256
     rows = [
         ("forward X W^T", median_time(lambda: X @ W.t())),
@@ -130,6 +136,10 @@ def layer_gemms(P: int) -> list[tuple[str, float]]:
         ("input gradient G W", median_time(lambda: G @ W)),
         ("weight gradient G^T X", median_time(lambda: G.t() @ X)),
         ("weight gradient, G^T contiguous", median_time(lambda: Gt @ X)),
+        # feature-major activations ([256, P]): the other layout a hand-written MLP could keep
+        ("feature-major forward W X^T", median_time(lambda: W @ Xt)),
+        ("feature-major input gradient W^T G^T", median_time(lambda: W.t() @ Gt)),
+        ("feature-major weight gradient G^T X", median_time(lambda: Gt @ Xt.t())),
     ]
     out = [(name, fl / t / 1e9) for name, t in rows]
     out += [("ReLU forward (us)", median_time(lambda: torch.relu(X)) * 1e6),
