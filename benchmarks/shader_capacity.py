@@ -190,13 +190,14 @@ def main() -> None:
         cfg_path, state_path = root / "config.json", root / "session.pt"
         for p in (cfg_path, state_path):
             if not p.exists():
-                raise SystemExit(f"{p}: missing (run benchmarks/dtu.py with --out, or reconstruct without --no-state)")
+                raise SystemExit(f"{p}: missing (is {root} a run folder of benchmarks/dtu.py --out or python -m studio reconstruct?)")
         info = json.loads(cfg_path.read_text())
         run = info.get("run", {})
         if not run.get("data") or not Path(run["data"]).exists():
             print(f"{root}: skipped, its dataset {run.get('data')!r} is not here")
             continue
-        ds = load_dataset(Path(run["data"]), holdout=int(run.get("holdout") or 0), pixel_offset=float(run.get("pixel_offset") or 0.0))
+        ds = load_dataset(Path(run["data"]), downscale=float(run.get("downscale") or 1.0), holdout=int(run.get("holdout") or 0),
+                          pixel_offset=float(run.get("pixel_offset") or 0.0))
         ho = ds.heldout
         if ho is None or len(ho) == 0:
             raise SystemExit(f"{root}: the run held no views out (--holdout), nothing unseen to score")
