@@ -52,27 +52,15 @@ import studio  # noqa: E402
 WAIT_POLICY = studio.spin_if_idle()
 
 import argparse  # noqa: E402
-import statistics  # noqa: E402
-import time  # noqa: E402
 
 import torch  # noqa: E402
 import torch.nn as nn  # noqa: E402
 
+from pipeline import median_time  # noqa: E402  (benchmarks/pipeline.py, this script's folder)
 from studio.reconstruct import _adam  # noqa: E402
 from studio.shader import NeuralShader, bf16_supported, shade  # noqa: E402
 
 BF16 = torch.bfloat16
-
-
-def median_time(fn, reps: int = 15, warmup: int = 3) -> float:
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
 
 
 class FusedReluMLP(torch.autograd.Function):

@@ -51,6 +51,18 @@ def load_scene(name: str):
     return load_dataset(name)
 
 
+def median_time(fn, reps: int = 15, warmup: int = 3) -> float:
+    """Median seconds of ``reps`` calls of ``fn`` after ``warmup`` untimed ones."""
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
 def matmul_gflops(dtype: torch.dtype, n: int = 2048, reps: int = 5) -> float:
     a = torch.randn(n, n)
     b = torch.randn(n, n)
@@ -74,15 +86,13 @@ def mlp_gflops(points: int, precision: str, reps: int = 5) -> tuple[float, float
     x = torch.rand(points, 3) * 2 - 1
     nrm = torch.nn.functional.normalize(torch.randn(points, 3), dim=-1)
     vd = torch.nn.functional.normalize(torch.randn(points, 3), dim=-1)
-    ts = []
-    for i in range(reps + 1):
-        t0 = time.perf_counter()
+
+    def step() -> None:
         opt.zero_grad()
         shade(sh, x, nrm, vd, precision).mean().backward()
         opt.step()
-        if i:
-            ts.append(time.perf_counter() - t0)
-    t = statistics.median(ts)
+
+    t = median_time(step, reps, warmup=1)
     return 6 * n_params * points / t / 1e9, t
 
 
@@ -103,14 +113,7 @@ def gemm_floor_gflops(points: int, precision: str, reps: int = 15) -> tuple[floa
             G @ W
             G.t() @ X
 
-    for _ in range(3):
-        gemms()
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        gemms()
-        ts.append(time.perf_counter() - t0)
-    t = statistics.median(ts)
+    t = median_time(gemms, reps, warmup=3)
     flops = 6 * sum(m.in_features * m.out_features for m in lins) * points
     return flops / t / 1e9, t
 

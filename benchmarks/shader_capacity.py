@@ -60,7 +60,7 @@ import torch.nn as nn  # noqa: E402
 from torch import Tensor  # noqa: E402
 
 from studio.data import load_dataset  # noqa: E402
-from studio.evaluation import view_metrics  # noqa: E402
+from studio.evaluation import scored_views  # noqa: E402
 from studio.metrics import psnr  # noqa: E402
 from studio.polish import cosine_lr, gbuffer_samples  # noqa: E402
 from studio.reconstruct import ReconstructionSession, config_from_dict  # noqa: E402
@@ -135,10 +135,9 @@ def heldout_scores(session: ReconstructionSession, shader: nn.Module, ho, gross:
     snap = session.snapshot()
     snap.shader = shader.eval()
     per, se_all = [], []
-    for i in range(len(ho)):
-        pred, img, m = snap.render(ho.cameras[i], light_dir=ho.light_dir(i)), ho.images[i].numpy(), ho.masks[i].numpy()
-        per.append(view_metrics(pred, img, m))
-        se_all.append(((pred["image"] - img) ** 2).mean(-1)[m > 0.5])
+    for i, (pred, view_scores) in enumerate(scored_views(snap, ho)):
+        per.append(view_scores)
+        se_all.append(((pred["image"] - ho.images[i].numpy()) ** 2).mean(-1)[ho.masks[i].numpy() > 0.5])
     shader.train()
     se = np.concatenate(se_all)
     big = se > gross**2

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterator
 from pathlib import Path
 
 import imageio.v3 as iio
@@ -44,6 +45,14 @@ def view_metrics(pred: dict, image: np.ndarray, mask: np.ndarray) -> dict:
 METRIC_KEYS = ("iou", "psnr", "ssim", "ssim_full")
 
 
+def scored_views(snap: RenderSnapshot, views) -> Iterator[tuple[dict, dict]]:
+    """Render every view of the dataset ``views`` shaded, with its own light, and score it against
+    its photo and mask: yields (``RenderSnapshot.render`` result, :func:`view_metrics`) per view."""
+    for i in range(len(views)):
+        pred = snap.render(views.cameras[i], "shaded", light_dir=views.light_dir(i))
+        yield pred, view_metrics(pred, views.images[i].numpy(), views.masks[i].numpy())
+
+
 def fit_and_score(ds, cfg, log_every: int = 250):
     """Reconstruct on ``ds`` (training views) and score its held-out views.
 
@@ -64,9 +73,7 @@ def fit_and_score(ds, cfg, log_every: int = 250):
     session.run(callback=progress)
     wall = time.perf_counter() - t0
     ho = ds.heldout if ds.heldout is not None else ds
-    snap = session.snapshot()
-    per = [view_metrics(snap.render(ho.cameras[i], light_dir=ho.light_dir(i)), ho.images[i].numpy(), ho.masks[i].numpy())
-           for i in range(len(ho))]
+    per = [metrics for _, metrics in scored_views(session.snapshot(), ho)]
     res = {k: float(np.mean([p[k] for p in per])) for k in METRIC_KEYS}
     res.update(seconds=wall, its=cfg.optim.iterations / wall, faces=int(session.faces.shape[0]))
     return session, res
@@ -93,11 +100,10 @@ def evaluate_run(
     views = ds.heldout if ds.heldout is not None else ds
     snap = snapshot_of(run, device)
     per_view, panels = [], []
-    for i in range(len(views)):
-        pred = snap.render(views.cameras[i], "shaded", light_dir=views.light_dir(i))
-        img, m = views.images[i].numpy(), views.masks[i].numpy()
-        per_view.append(view_metrics(pred, img, m))
+    for i, (pred, view_scores) in enumerate(scored_views(snap, views)):
+        per_view.append(view_scores)
         if len(panels) < 8:
+            img, m = views.images[i].numpy(), views.masks[i].numpy()
             panels.append(error_panel(img * (m[..., None] > 0.5), pred["image"], m))
     metrics: dict = {k: float(np.mean([v[k] for v in per_view])) for k in METRIC_KEYS}
     metrics["views"] = len(views)
