@@ -59,10 +59,8 @@ class AppArgs:
 
 def default_data() -> Path:
     """The embedded default scene (rendered once, then cached)."""
-    try:
-        from studio.data.synth import default_scene  # type: ignore[attr-defined]
-    except ImportError:
-        from studio.data.procedural import default_scene
+    from studio.data.procedural import default_scene
+
     return default_scene()
 
 

@@ -82,7 +82,9 @@ def main() -> None:
     if not DATA.exists():
         print(f"skipped: {DATA} not found")
         return
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, OMP_WAIT_POLICY={WAIT_POLICY}, pixel offset {args.pixel_offset}")
+    from studio.precision import cpu_description, resolve_precision
+
+    print(f"machine: {cpu_description()}; {resolve_precision('auto')}, pixel offset {args.pixel_offset}")
     print(f"{'scan':>5} {'preset':>16} {'IoU':>7} {'PSNR':>7} {'SSIM':>6} {'time s':>8} {'it/s':>6} {'faces':>8}")
     rows = []
     for scan in args.scans:

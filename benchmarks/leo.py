@@ -100,7 +100,9 @@ def main() -> None:
     args = ap.parse_args()
     import torch
 
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, OMP_WAIT_POLICY={WAIT_POLICY}")
+    from studio.precision import cpu_description, resolve_precision
+
+    print(f"machine: {cpu_description()}; {resolve_precision('auto')}")
     print("SSIM: LEO's image SSIM (whole frame, black background); SSIMm: inside the true mask only")
     print(f"{'scene':>10} {'preset':>16} {'IoU':>7} {'SSIM':>6} {'SSIMm':>6} {'PSNR':>6} {'Chamfer%':>9} {'F@0.5%':>7} {'F@1%':>6} {'NC':>6} {'time s':>7}")
     rows = []

@@ -141,7 +141,9 @@ def main() -> None:
     ap.add_argument("--points", nargs="+", type=int, default=[8192, 16384])
     ap.add_argument("--compile", action="store_true", help="also time torch.compile(mode='max-autotune') (slow to compile)")
     args = ap.parse_args()
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, OMP_WAIT_POLICY={WAIT_POLICY}")
+    from studio.precision import cpu_description, resolve_precision
+
+    print(f"machine: {cpu_description()}; 'auto' would choose: {resolve_precision('auto')} (this script times bf16 regardless)")
     if not bf16_supported("cpu") or not hasattr(torch.ops.mkldnn, "_linear_pointwise"):
         print("skipped: needs bf16 autocast and oneDNN's fused linear on this CPU")
         return

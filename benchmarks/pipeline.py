@@ -1,6 +1,6 @@
 """Iterations per second and the per-stage breakdown of the default preset (issue 8).
 
-    python benchmarks/pipeline.py [--scenes satellite dtu65] [--iterations 200] [--precision bf16 fp32]
+    python benchmarks/pipeline.py [--scenes satellite dtu65] [--iterations 200] [--precision auto bf16 fp32]
 
 Runs the default preset with its remesh schedule scaled to ``--iterations`` (so the mix of
 mesh sizes matches a full 2000-iteration run), prints it/s, the hierarchical timing table,
@@ -30,8 +30,9 @@ from pathlib import Path
 
 import torch
 
-from studio.reconstruct import ReconstructionSession, _adam, preset, scale_iterations
-from studio.shader import NeuralShader, shade
+from studio.reconstruct import ReconstructionSession, _adam, apply_overrides, preset, scale_iterations
+from studio.precision import cpu_description
+from studio.shader import NeuralShader, ShaderConfig, shade
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -77,10 +78,10 @@ def matmul_gflops(dtype: torch.dtype, n: int = 2048, reps: int = 5) -> float:
     return 2 * n**3 / min(ts) / 1e9
 
 
-def mlp_gflops(points: int, precision: str, reps: int = 5) -> tuple[float, float]:
+def mlp_gflops(points: int, precision: str, reps: int = 5, config: ShaderConfig | None = None) -> tuple[float, float]:
     """Achieved GFLOP/s of shader forward+backward+Adam on ``points`` points (3x forward FLOPs),
     with the session's own optimizer (fused Adam where torch has it)."""
-    sh = NeuralShader()
+    sh = NeuralShader(config)
     opt = _adam(sh.parameters(), 1e-3)
     n_params = sum(p.numel() for p in sh.parameters())
     x = torch.rand(points, 3) * 2 - 1
@@ -89,18 +90,18 @@ def mlp_gflops(points: int, precision: str, reps: int = 5) -> tuple[float, float
 
     def step() -> None:
         opt.zero_grad()
-        shade(sh, x, nrm, vd, precision).mean().backward()
+        shade(sh, x, nrm, vd, precision, light_dir=vd if sh.config.light_input else None).mean().backward()
         opt.step()
 
     t = median_time(step, reps, warmup=1)
     return 6 * n_params * points / t / 1e9, t
 
 
-def gemm_floor_gflops(points: int, precision: str, reps: int = 15) -> tuple[float, float]:
+def gemm_floor_gflops(points: int, precision: str, reps: int = 15, config: ShaderConfig | None = None) -> tuple[float, float]:
     """GFLOP/s of only the shader's matrix products (forward, input and weight gradients, the
     exact layer shapes, no padding, no activations, bias, encoding or Adam): the best any
     implementation of this MLP could reach with this machine's GEMM library."""
-    sh = NeuralShader()
+    sh = NeuralShader(config)
     dt = torch.bfloat16 if precision == "bf16" else torch.float32
     lins = [m for m in sh.modules() if isinstance(m, torch.nn.Linear)]
     Ws = [m.weight.detach().to(dt) for m in lins]
@@ -122,9 +123,11 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenes", nargs="+", default=["satellite", "dtu65"])
     ap.add_argument("--iterations", type=int, default=200)
-    ap.add_argument("--precision", nargs="+", default=["bf16"])
+    ap.add_argument("--preset", default="default")
+    ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", help="override settings, as reconstruct --set")
+    ap.add_argument("--precision", nargs="+", default=["auto"], help="auto (studio.precision: bf16 only where fast), bf16, fp32")
     args = ap.parse_args()
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, OMP_WAIT_POLICY={WAIT_POLICY}")
+    print(f"machine: {cpu_description()}")
     summary = []
     for name in args.scenes:
         ds = load_scene(name)
@@ -132,16 +135,20 @@ def main() -> None:
             print(f"{name}: skipped (data not found)")
             continue
         for prec in args.precision:
-            cfg = scale_iterations(preset("default"), args.iterations)
+            cfg = scale_iterations(apply_overrides(preset(args.preset), args.set), args.iterations)
             cfg.optim.precision = prec
             session = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
+            prec = session.precision  # what "auto" resolved to
+            print(f"{name}: {session.precision_choice}")
             session.step()  # warm-up
             session.profiler.reset()
             n_pts = []
             t0 = time.perf_counter()
             while session.iteration < args.iterations:
                 session.step()
-                n_pts.append(int(session.masks[session.last_views].sum() * session.weights.shading_fraction))
+                w = session.weights
+                n = int(session.masks[session.last_views].sum() * w.shading_fraction)
+                n_pts.append(min(n, w.shading_pixels) if w.shading_pixels > 0 else n)
             wall = time.perf_counter() - t0
             its = (args.iterations - 1) / wall
             t_remesh = session.profiler.totals.get("remeshing", 0.0)
@@ -159,8 +166,8 @@ def main() -> None:
             pts = int(statistics.median(n_pts))
             dt = torch.bfloat16 if prec == "bf16" else torch.float32
             mm = matmul_gflops(dt)
-            mg, mt = mlp_gflops(pts, prec)
-            gg, gt = gemm_floor_gflops(pts, prec)
+            mg, mt = mlp_gflops(pts, prec, config=cfg.shader)
+            gg, gt = gemm_floor_gflops(pts, prec, config=cfg.shader)
             print(
                 f"shading MLP at {pts} points: {mt * 1e3:.1f} ms fwd+bwd+step = {mg:.0f} GFLOP/s; "
                 f"{prec} matmul {mm:.0f} GFLOP/s; ratio matmul/MLP = {mm / mg:.2f}x (goal <= 2)\n"

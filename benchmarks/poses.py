@@ -145,6 +145,9 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("runs/poses-benchmark"))
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
+    from studio.precision import cpu_description
+
+    print(f"machine: {cpu_description()}", flush=True)
     if args.threads:
         torch.set_num_threads(args.threads)
 

@@ -56,7 +56,9 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     args = ap.parse_args()
     dev = torch.device(args.device)
-    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, device {dev}")
+    from studio.precision import cpu_description
+
+    print(f"machine: {cpu_description()}; device {dev}")
     print(f"{'faces':>7} {'res':>8} {'covered px':>11} {'fwd+bwd s (median)':>19} {'min s':>7} {'target s':>9}")
     targets = {(2112, 256): 0.05, (81920, 512): 0.25}
     for nf in (2112, 81920):

@@ -112,7 +112,9 @@ def main(args: Args) -> None:
     n_params = sum(p.numel() for p in NeuralShader().parameters())
     has_bf16 = bf16_supported(device)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or platform.machine()
-    print(f"device {device} ({name}), torch {torch.__version__}, {torch.get_num_threads()} threads")
+    from studio.precision import cpu_description, resolve_precision
+
+    print(f"device {device} ({name}); machine: {cpu_description()}; 'auto' would choose: {resolve_precision('auto', device)}")
     if device.type == "cpu":
         print(f"CPU capability: {torch.backends.cpu.get_cpu_capability()}")
     print(f"NDS shader: {n_params:,} parameters; step FLOPs = 6 x params x points")

@@ -204,7 +204,7 @@ def main() -> None:
         cfg.polish.steps = 0
         session = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
         session.load_state_dict(torch.load(state_path, weights_only=False))
-        precision = cfg.optim.precision
+        precision = session.precision  # what training chose ('auto' resolved for this machine)
 
         ref = {k: [] for k in (3, 5)}
         for i in range(len(ho)):

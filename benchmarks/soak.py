@@ -177,9 +177,12 @@ def server_main(args) -> int:
     s = studio.session
     print(
         f"{data}: {len(ds)} views {ds.width}x{ds.height}, mesh {len(s.faces):,} faces, torch threads "
-        f"{torch.get_num_threads()}, {args.clients} clients x {args.seconds:.0f} s",
+        f"{torch.get_num_threads()}, {args.clients} clients x {args.seconds:.0f} s; {s.precision_choice}",
         flush=True,
     )
+    from studio.precision import cpu_description
+
+    print(f"machine: {cpu_description()}", flush=True)
     for _ in range(3):
         studio.step_once()
 

@@ -119,7 +119,10 @@ def run(args) -> int:
     opts = StudioOptions(autostart=False, eval_every=0)
     studio = Studio(session, ds, port=free_port(), options=opts).start()
     print(f"{data}: {len(ds)} views {ds.width}x{ds.height}, mesh {len(session.faces):,} faces, "
-          f"torch threads {torch.get_num_threads()}, client={args.client}", flush=True)
+          f"torch threads {torch.get_num_threads()}, client={args.client}; {session.precision_choice}", flush=True)
+    from studio.precision import cpu_description
+
+    print(f"machine: {cpu_description()}", flush=True)
     rows = []
     coverage: list[tuple[int, float]] = []  # (pixels, covered fraction) of every view rendered
 

@@ -45,8 +45,9 @@ class Reconstruct:
     """Dataset folder."""
     out: Path = Path("runs/latest")
     """Run folder to write (mesh.ply, shader.pt, config.json, losses.csv, snapshots/)."""
-    preset: Literal["default", "fast", "silhouette-only"] = "default"
-    """Hyperparameter preset: the published NDS defaults, a 3x faster schedule, or LEO's baseline."""
+    preset: Literal["default", "fast", "nds", "silhouette-only"] = "default"
+    """Hyperparameter preset: NDS made fast on CPUs plus the shader polish, a 3x shorter
+    schedule, NDS exactly as published, or LEO's silhouette-only baseline."""
     iterations: int | None = None
     """Override the preset's iteration count (the remesh schedule scales with it)."""
     holdout: int = 0
@@ -64,8 +65,9 @@ class Reconstruct:
     """Mesh file for --init mesh (world units)."""
     hull_resolution: int | None = None
     """Visual hull grid resolution (16, 32, 64)."""
-    precision: Literal["bf16", "fp32"] | None = None
-    """Shader arithmetic (default bf16 where supported)."""
+    precision: Literal["auto", "bf16", "fp32"] | None = None
+    """Shader arithmetic (default auto: bf16 where the hardware computes it natively or a timed
+    probe finds it faster, else fp32; see studio/precision.py)."""
     seed: int = 0
     """Random seed."""
     lighting: Literal["auto", "object"] = "auto"
@@ -180,8 +182,14 @@ class Reconstruct:
         if session.polish_pending:
             save_run(session, out, run_info)  # the NDS result is safe before the polish starts
             bar = tqdm(total=cfg.polish.steps, unit="step", desc="shader polish", dynamic_ncols=True, file=sys.stdout)
+
+            def polish_progress(k: int, loss: float) -> None:
+                bar.total = session.polish_steps  # known once the samples are cached (polish.epochs)
+                bar.update(1)
+                bar.set_postfix_str(f"{cfg.polish.loss.upper()} {loss:.4f}", refresh=False)
+
             try:
-                session.polish(lambda k, loss: (bar.update(1), bar.set_postfix_str(f"L1 {loss:.4f}", refresh=False)))
+                session.polish(polish_progress)
             except KeyboardInterrupt:
                 bar.close()
                 print(f"polish interrupted; {out} holds the shader of iteration {session.iteration} before it")
@@ -192,7 +200,10 @@ class Reconstruct:
         elapsed = time.perf_counter() - t0
         print(f"done: {session.iteration} iterations in {elapsed:.1f} s; mesh {session.faces.shape[0]} faces -> {out}/mesh.ply")
         if self.profile:
+            from studio.precision import cpu_description
+
             session.profiler.save(out / "profile.json")
+            print(f"machine: {cpu_description()}; {session.precision_choice}")
             print(session.profiler.table())
         return 0
 

@@ -17,7 +17,11 @@ from studio.reconstruct import Normalization, RenderSnapshot
 from studio.runio import Run, RunError, atomic_write_bytes, load_run
 
 
-def snapshot_of(run: Run, device: str = "cpu", precision: str = "fp32") -> RenderSnapshot:
+def snapshot_of(run: Run, device: str = "cpu", precision: str | None = None) -> RenderSnapshot:
+    """The run's mesh and shader, ready to render; shading in ``precision`` (default: what the
+    run asked for, ``optim.precision``, resolved for this machine as training resolves it, so
+    that ``evaluate``, ``render`` and the benchmarks score alike)."""
+    precision = run.precision if precision is None else precision
     V = run.norm.to_norm(torch.tensor(run.vertices, dtype=torch.float32)).to(device)
     F = torch.tensor(run.faces, dtype=torch.int64, device=device)
     shader = run.shader.to(device).eval() if run.shader is not None else None
@@ -187,7 +191,7 @@ def render_command(args) -> int:
         print(f"wrote {path} ({len(frames)} frames)")
         return 0
     for i in range(len(ds)):
-        r = snap.render(ds.cameras[i], args.mode)
+        r = snap.render(ds.cameras[i], args.mode, light_dir=ds.light_dir(i))  # each view under its own sun, as evaluate does
         name = ds.names[i]
         if args.mode == "mask":
             iio.imwrite(out / f"{name}.png", (r["mask"] * 255).astype(np.uint8))

@@ -45,6 +45,10 @@ class LossWeights:
     0 there; LEO's sphere baseline used it, as PyTorch3D's mesh-fitting recipe does)."""
     shading_fraction: float = 0.75
     """Fraction of the valid pixels (inside both masks) shaded per iteration, drawn at random."""
+    shading_pixels: int = 0
+    """Most pixels shaded per iteration (a random subset of the ``shading_fraction`` ones; 0: no
+    cap, as in NDS). The shading MLP's cost is proportional to it: at 400x300 NDS's 75 % is ~30k
+    points an iteration."""
 
 
 def mask_loss(

@@ -7,6 +7,8 @@ saw last. The polish caches the G-buffer samples (position, normal, view directi
 colour) of every training view once, then trains the shader on batches drawn across all views
 with a step size that decays to zero (cosine): no rasterization, less gradient noise, a
 converged end. The mesh is not touched. Not part of NDS; ``PolishConfig.steps = 0`` turns it off.
+
+Its length is ``steps``, or with ``epochs`` > 0 that many passes over the cached samples.
 """
 
 from __future__ import annotations
@@ -37,6 +39,12 @@ class PolishConfig:
     """Samples per step, drawn across all training views."""
     max_samples: int = 4_000_000
     """Most G-buffer samples cached (a random subset beyond; ~60 bytes each)."""
+    epochs: float = 0.0
+    """When > 0, the polish's length in passes over the cached samples instead of ``steps``:
+    ``ceil(epochs * samples / batch)`` steps, fixed once the samples are cached. A polish sized
+    by the data: a 50-view 256x256 satellite (0.25M samples) needs far fewer steps than DTU at
+    400x300 (1.7M), which ``steps`` alone would give both (``steps`` still says whether there is
+    a polish at all: 0 turns it off)."""
     loss: Literal["l1", "l2"] = "l2"
     """Colour loss of the polish: "l2" (mean squared error) fits the conditional mean that PSNR
     scores; "l1" is the NDS training loss. dtu_scan65_400, same pre-polish state, 1000 steps:
@@ -92,6 +100,16 @@ def gbuffer_samples(
         pick = torch.randperm(S, generator=generator)[:max_samples].to(dev)
         res = {k: v[pick] for k, v in res.items()}
     return res
+
+
+def polish_step_count(config: PolishConfig, samples: int) -> int:
+    """Steps of a polish over ``samples`` cached samples: ``steps``, or ``ceil(epochs * samples /
+    batch)`` when ``epochs`` > 0; 0 when ``steps`` is 0 (no polish)."""
+    if config.steps <= 0:
+        return 0
+    if config.epochs > 0:
+        return max(1, math.ceil(config.epochs * samples / max(1, config.batch)))
+    return int(config.steps)
 
 
 def cosine_lr(lr: float, step: int, steps: int) -> float:

@@ -31,7 +31,8 @@ from studio.cameras import Cameras
 from studio.geometry import MeshTopology, face_cross, mean_edge_length, safe_remesh, vertex_normals
 from studio.geometry.visual_hull import load_init_mesh, sphere_mesh, visual_hull
 from studio.losses import LossWeights, edge_length_loss, mask_loss, normal_consistency_loss, sample_pixels, shading_loss
-from studio.polish import PolishConfig, cosine_lr, gbuffer_samples
+from studio.polish import PolishConfig, cosine_lr, gbuffer_samples, polish_step_count
+from studio.precision import PrecisionChoice, resolve_precision
 from studio.profiling import Profiler
 from studio.render import antialias, face_neighbors, interpolate_packed, rasterize
 from studio.shader import NeuralShader, ShaderConfig, shade
@@ -64,8 +65,11 @@ class OptimConfig:
     """Adam step size of the neural shader."""
     views_per_iter: int = 1
     """Random views rendered per iteration (NDS: 1)."""
-    precision: Literal["bf16", "fp32"] = "bf16"
-    """Shader arithmetic: bfloat16 autocast (4x faster on CPUs with AMX) or float32."""
+    precision: Literal["auto", "bf16", "fp32"] = "auto"
+    """Shader arithmetic. "auto": bfloat16 autocast where the hardware computes it natively (AMX
+    or AVX512-BF16 CPUs, GPUs from sm_80) or a short timed probe finds it faster, float32
+    otherwise (``studio/precision.py``: emulated bfloat16 on an AVX2 CPU is 7-275x slower);
+    "bf16" / "fp32" force one."""
     cull_backfaces: bool = True
     """Skip back faces when rasterizing (exact for the closed meshes NDS optimizes)."""
 
@@ -88,6 +92,12 @@ class RemeshConfig:
     """Never remesh to more faces than this: NDS ends near 100k triangles; a looser bounding box
     (a larger visual hull) would otherwise give 200k+ and halve the speed for no detail at
     these image resolutions."""
+    min_edge_pixels: float = 0.0
+    """Never remesh to edges shorter than this many pixels, measured in the median training
+    view at the bounding box's centre (0: no limit, as in NDS). Triangles smaller than a
+    pixel cost rasterization, antialiasing and regularizer time in every iteration and add
+    nothing an image can resolve: on the 256x256 satellite NDS's third remesh asks for edges
+    of 0.63 px (34k -> 130k faces)."""
 
 
 @dataclass
@@ -111,15 +121,38 @@ class ReconConfig:
     """Seed of the view sampling, the pixel subsets and the shader initialization."""
 
 
+def _preset_nds() -> ReconConfig:
+    # Neural Deferred Shading as published: the dataclass defaults (NDS's shader, 75 % of the
+    # covered pixels shaded every iteration), without this project's shader polish.
+    c = ReconConfig(preset="nds")
+    c.polish.steps = 0
+    return c
+
+
+def _preset_default() -> ReconConfig:
+    # NDS's schedule and losses, with three measured changes for speed that keep its quality
+    # (README "Performance": the lever table, AVX2 and AMX machines): a 128-wide shader
+    # (NDS: 256; 3.1x fewer FLOPs per point), at most 16k shaded pixels an iteration (NDS's
+    # 75 % is ~30k at 400x300), and the shader polish (not in NDS) on batches of 8k samples.
+    c = ReconConfig(preset="default")
+    c.shader.hidden_features = 128
+    c.weights.shading_pixels = 8192
+    c.remesh.min_edge_pixels = 1.0
+    c.polish.batch = 16384
+    c.polish.epochs = 20.0
+    return c
+
+
 def _preset_fast() -> ReconConfig:
     # A third of the iterations with the same schedule shape, and a 60k-face cap: the last
     # quarter at ~150k faces cost as much as the first three quarters together (dtu_scan65_400,
     # 700 iterations: 138 s = 0.38x of default's time uncapped, 119 s = 0.33x capped) while
     # adding little at 400x300.
-    c = ReconConfig(preset="fast")
+    c = _preset_default()
+    c.preset = "fast"
     c.optim.iterations = 640
     c.remesh.iterations = (160, 320, 480)
-    c.polish.steps = 320  # the same share of the schedule as default's 1000 of 2000
+    c.polish.epochs = 6.4  # the same share of the schedule as default's 20 epochs over 2000 iterations
     c.remesh.max_faces = 60_000
     return c
 
@@ -138,10 +171,13 @@ def _preset_silhouette_only() -> ReconConfig:
 
 
 PRESETS: dict[str, Callable[[], ReconConfig]] = {
-    "default": ReconConfig,
+    "default": _preset_default,
     "fast": _preset_fast,
+    "nds": _preset_nds,
     "silhouette-only": _preset_silhouette_only,
 }
+"""Named configurations: ``default`` (NDS made fast, plus the shader polish), ``fast`` (a third
+of the schedule), ``nds`` (NDS exactly as published) and ``silhouette-only`` (LEO's baseline)."""
 
 
 def preset(name: str) -> ReconConfig:
@@ -157,6 +193,7 @@ def scale_iterations(cfg: ReconConfig, iterations: int) -> ReconConfig:
     cfg.remesh.iterations = tuple(int(round(i * s)) for i in cfg.remesh.iterations)
     if cfg.polish.steps:
         cfg.polish.steps = max(1, int(round(cfg.polish.steps * s)))
+    cfg.polish.epochs *= s
     cfg.optim.iterations = iterations
     return cfg
 
@@ -345,7 +382,12 @@ class ReconstructionSession:
             nb = torch.tensor([[-1.0] * 3, [1.0] * 3], device=self.device) * 1.25  # room for growth
             self.near, self.far = self.cameras.near_far(nb)
             self.centers = self.cameras.centers
+            # normalized-space size of one pixel at the bounding box's centre, median over views
+            self.pixel_footprint = float((self.centers.norm(dim=-1) / self.cameras.K[:, 0, 0]).median())
             self.light_dirs = self._lights(light_dirs)
+            self.precision_choice: PrecisionChoice = resolve_precision(self.config.optim.precision, self.device)
+            self.precision = self.precision_choice.precision  # what every shade() of this session runs in
+        self.log(str(self.precision_choice))
 
         with prof("visual hull"):
             V0, F0 = self._initial_mesh()
@@ -370,6 +412,7 @@ class ReconstructionSession:
         self.pixel_offset = 0.0  # the dataset's pixel convention (load_dataset(pixel_offset=...)), idem
         self.polished_at: int | None = None  # iteration whose mesh the shader was polished on
         self.polish_progress = 0  # polish steps done on the current iteration's mesh
+        self.polish_steps = 0  # steps of the polish in progress (polish.steps, or from polish.epochs once sampled)
         self.polish_history: list[float] = []  # loss of each polish step (polish.loss)
         self._polish_state = None  # (samples, optimizer, generator) while polishing
 
@@ -460,7 +503,7 @@ class ReconstructionSession:
         """A consistent copy of mesh and shader that renders without holding the lock."""
         with self.lock:
             return RenderSnapshot(
-                self.vertices.clone(), self.faces.clone(), copy.deepcopy(self.shader).eval(), self.norm, self.config.optim.precision,
+                self.vertices.clone(), self.faces.clone(), copy.deepcopy(self.shader).eval(), self.norm, self.precision,
                 self.light_camera, self.neighbors,
             )
 
@@ -501,6 +544,10 @@ class ReconstructionSession:
             rc = self.config.remesh
             V = self.vertices
             target = float(mean_edge_length(V, self.faces)) * rc.edge_length_factor
+            floor = rc.min_edge_pixels * self.pixel_footprint
+            if target < floor:
+                self.log(f"iteration {self.iteration}: remesh target edge {target:.4g} is under {rc.min_edge_pixels:g} px; using {floor:.4g}")
+                target = floor
             V2, F2, ok, msg = safe_remesh(V.cpu(), self.faces.cpu(), target, log=lambda m: None, max_faces=rc.max_faces)
             self.log(f"iteration {self.iteration}: {msg}")
             if not ok:
@@ -540,6 +587,8 @@ class ReconstructionSession:
                 cand = inside.nonzero()[:, 0]
                 if len(cand):
                     k = max(1, int(w.shading_fraction * len(cand))) if w.shading_fraction < 1 else len(cand)
+                    if w.shading_pixels > 0:
+                        k = min(k, int(w.shading_pixels))
                     pick = cand[torch.randperm(len(cand), generator=self.generator)[:k].to(self.device)] if k < len(cand) else cand
                     pick = pick.sort().values
                     sub = _subset_fragments(frags, pick)
@@ -555,7 +604,7 @@ class ReconstructionSession:
                 with prof("shading"):
                     view_dir = torch.nn.functional.normalize(self.centers[idx][sub.pix_batch] - p_px, dim=-1)
                     l_px = None if self.light_dirs is None else self.light_dirs[idx][sub.pix_batch]
-                    rgb = shade(self.shader, p_px, n_px, view_dir, self.config.optim.precision, light_dir=l_px)
+                    rgb = shade(self.shader, p_px, n_px, view_dir, self.precision, light_dir=l_px)
                     gt_rgb = self.images[idx].reshape(-1, 3)[sub.pix]
                     out["shading"] = shading_loss(rgb, gt_rgb)
             else:
@@ -677,28 +726,31 @@ class ReconstructionSession:
                     self.polished_at = self.iteration
                     return float("nan")
                 self._polish_state = (samples, _adam(self.shader.parameters(), pc.lr), g)
-                self.log(f"polishing the shader on the final mesh: {pc.steps} steps over {samples['position'].shape[0]} "
-                         f"samples of {self.n_views} views")
+                self.polish_steps = polish_step_count(pc, samples["position"].shape[0])
+                self.log(f"polishing the shader on the final mesh: {self.polish_steps} steps of {pc.batch} over "
+                         f"{samples['position'].shape[0]} samples of {self.n_views} views"
+                         + (f" ({pc.epochs:.3g} epochs)" if pc.epochs > 0 else ""))
             samples, opt, g = self._polish_state
             k = self.polish_progress + 1
             for group in opt.param_groups:
-                group["lr"] = cosine_lr(pc.lr, k - 1, pc.steps)
+                group["lr"] = cosine_lr(pc.lr, k - 1, self.polish_steps)
             S = samples["position"].shape[0]
             idx = torch.randint(S, (min(pc.batch, S),), generator=g).to(self.device)
             with self.profiler("step"):
                 opt.zero_grad(set_to_none=True)
                 rgb = shade(self.shader, samples["position"][idx], samples["normal"][idx], samples["view_dir"][idx],
-                            self.config.optim.precision, light_dir=samples["light_dir"][idx] if "light_dir" in samples else None)
+                            self.precision, light_dir=samples["light_dir"][idx] if "light_dir" in samples else None)
                 loss = shading_loss(rgb, samples["color"][idx], pc.loss)
                 if torch.isfinite(loss):
                     loss.backward()
                     opt.step()
             self.polish_progress = k
             self.polish_history.append(float(loss.detach()))
-            if k >= pc.steps:
+            n = self.polish_steps
+            if k >= n:
                 self.polished_at, self._polish_state = self.iteration, None
-                last = self.polish_history[-min(50, pc.steps):]
-                first = self.polish_history[-pc.steps:][: len(last)]
+                last = self.polish_history[-min(50, n):]
+                first = self.polish_history[-n:][: len(last)]
                 self.log(f"shader polished: {pc.loss.upper()} {sum(first) / len(first):.4f} -> {sum(last) / len(last):.4f} "
                          f"(means of its first and last {len(last)} steps)")
             return self.polish_history[-1]
@@ -781,7 +833,8 @@ class RenderSnapshot:
     faces: Tensor
     shader: NeuralShader
     norm: Normalization
-    precision: str = "bf16"
+    precision: str = "auto"
+    """"auto" (``studio.precision.resolve_precision``), "bf16" or "fp32"."""
     light_camera: Tensor | None = None
     """[3] light direction in camera axes for views without one of their own (shaders with
     ``light_input``; see ``ReconstructionSession.light_camera``)."""

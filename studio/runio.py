@@ -94,7 +94,8 @@ def save_run(session: ReconstructionSession, out: Path, run_info: dict | None = 
         norm = normalization_dict(session)
         save_mesh(out / "mesh.ply", V, F)
         save_shader(session.shader, out / "shader.pt", extra=shader_extra(session, (run_info or {}).get("data")))
-        cfg = {"run": run_info or {}, "iteration": session.iteration, "normalization": norm, "recon": config_to_dict(session.config)}
+        cfg = {"run": run_info or {}, "iteration": session.iteration, "normalization": norm,
+               "precision": session.precision_choice.as_dict(), "recon": config_to_dict(session.config)}
         atomic_write_bytes(out / "config.json", json.dumps(cfg, indent=2).encode())
         write_losses_csv(out / "losses.csv", session.history)
         if state:
@@ -130,6 +131,16 @@ class Run:
     @property
     def downscale(self) -> float:
         return float(self.config.get("run", {}).get("downscale", 1.0) or 1.0)
+
+    @property
+    def precision(self) -> str:
+        """The shader precision the run asked for ("auto" for runs recorded before it existed):
+        resolved again on the machine that renders it (``studio.precision``). Runs written before
+        the choice was recorded (no ``precision`` entry) stored the old default "bf16" whether or
+        not anyone asked for it; they get "auto" too."""
+        if "precision" not in self.config:
+            return "auto"
+        return str(self.config.get("recon", {}).get("optim", {}).get("precision", "auto"))
 
     @property
     def pixel_offset(self) -> float:

@@ -278,7 +278,8 @@ def bf16_supported(device: torch.device | str = "cpu") -> bool:
 
     CUDA: ``torch.cuda.is_bf16_supported()``. CPU: a tiny linear layer is run once under
     ``torch.autocast("cpu", dtype=torch.bfloat16)`` and must produce bfloat16. "Works" is not
-    "fast": CPUs without AVX512-BF16 or AMX emulate it (see ``benchmarks/shader.py``).
+    "fast": CPUs without AVX512-BF16 or AMX emulate it, 7-275x slower than float32; whether to
+    use it is :func:`studio.precision.resolve_precision`'s decision, not this function's.
     """
     dev = torch.device(device)
     key = dev.type
@@ -303,20 +304,26 @@ def shade(
     position: Tensor,  # [P, 3]
     normal: Tensor,  # [P, 3]
     view_dir: Tensor,  # [P, 3]
-    precision: Literal["bf16", "fp32"] = "fp32",
+    precision: Literal["auto", "bf16", "fp32"] = "fp32",
     *,
     light_dir: Tensor | None = None,  # [P, 3] for shaders with light_input
 ) -> Tensor:  # [P, 3] float32
     """Run ``shader`` in the requested precision; the result is always float32.
 
     ``"bf16"`` runs the matrix products under bfloat16 autocast (weights stay float32, Adam
-    updates them in float32); the position encoding stays float32. On this project's CPUs (AMX)
-    this makes forward+backward ~3-5x faster. Where bfloat16 autocast is unsupported it falls
-    back to float32 with a warning. Gradients flow to the inputs and the weights either way.
+    updates them in float32); the position encoding stays float32. On CPUs with AMX this makes
+    forward+backward ~3-5x faster; on CPUs without native bfloat16 it is emulated and several
+    times *slower*, which is why callers pass the precision :func:`studio.precision.resolve_precision`
+    chose (``"auto"`` asks it here). Where bfloat16 autocast is unsupported it falls back to
+    float32 with a warning. Gradients flow to the inputs and the weights either way.
     """
-    if precision not in ("bf16", "fp32"):
-        raise ValueError(f"precision must be 'bf16' or 'fp32', got {precision!r}")
+    if precision not in ("auto", "bf16", "fp32"):
+        raise ValueError(f"precision must be 'auto', 'bf16' or 'fp32', got {precision!r}")
     device = position.device
+    if precision == "auto":
+        from studio.precision import resolve_precision
+
+        precision = resolve_precision("auto", device).precision
     if precision == "bf16":
         if bf16_supported(device):
             # oneDNN builds (and caches, ~40 MB each) bf16 kernels per input shape, and every

@@ -64,15 +64,17 @@ def test_studio_in_headless_chromium(tmp_path):
             assert wait_until(lambda: len(studio.renderers) == 1)
             renderer = next(iter(studio.renderers.values()))
 
-            # 1. the mesh is drawn: the canvas changes when the mesh node is hidden
-            time.sleep(1.0)
+            # 1. the mesh is drawn: the canvas changes when the mesh node is hidden (polled:
+            # software WebGL draws when it gets the CPU)
+            assert wait_until(lambda: canvas_pixels(page).std() > 5, timeout=30)
             with_mesh = canvas_pixels(page)
             studio.mesh_handle.visible = False
-            time.sleep(1.0)
-            without_mesh = canvas_pixels(page)
+
+            def changed() -> float:
+                return float((np.abs(with_mesh - canvas_pixels(page)).max(-1) > 30).mean())
+
+            assert wait_until(lambda: changed() > 0.01, timeout=30), f"only {changed():.4f} of the canvas changed when hiding the mesh"
             studio.mesh_handle.visible = True
-            changed = (np.abs(with_mesh - without_mesh).max(-1) > 30).mean()
-            assert changed > 0.01, f"only {changed:.4f} of the canvas changed when hiding the mesh"
 
             # 2. a loss weight typed into the GUI reaches the session
             field = page.get_by_label("Mask", exact=True)
@@ -87,12 +89,15 @@ def test_studio_in_headless_chromium(tmp_path):
             assert wait_until(lambda: session.iteration > 5)
             page.get_by_role("button", name="Pause").click()
             assert wait_until(lambda: studio.state == "paused")
-            time.sleep(1.0)  # the step in flight, the last status refresh
-            it = session.iteration
             status = page.get_by_text(re.compile(r"iteration \d+ /")).first
-            shown = status.inner_text()
-            time.sleep(1.5)
-            assert session.iteration == it
+            # the step in flight ends and the status line catches up with it
+            assert wait_until(lambda: f"iteration {session.iteration} /" in status.inner_text(), timeout=20), status.inner_text()
+            it, shown = session.iteration, status.inner_text()
+            # paused means nothing moves: watched over 1.5 s (an interval to observe, not a wait)
+            t_end = time.monotonic() + 1.5
+            while time.monotonic() < t_end:
+                assert session.iteration == it
+                time.sleep(0.1)
             assert status.inner_text() == shown and f"iteration {it} /" in shown, shown
             page.get_by_role("button", name="Resume").wait_for(timeout=5000)
 
@@ -101,13 +106,18 @@ def test_studio_in_headless_chromium(tmp_path):
             page.get_by_role("option", name="neural shading").click()
             assert wait_until(lambda: studio.gui_mode.value == "neural shading")
             assert wait_until(lambda: renderer.rendered_full >= 1, timeout=20)
-            before, before_full = renderer.rendered, renderer.rendered_full
-            drag_camera(page, dx=150, dy=30)
-            assert wait_until(lambda: renderer.rendered > before and renderer.rendered_full > before_full, timeout=20)
-            assert renderer.rendered_low >= 1 and renderer.errors == []
-            time.sleep(1.0)
-            neural = canvas_pixels(page)
-            assert neural.std() > 5  # an image arrived, not a blank canvas
+            before, before_full, before_low = renderer.rendered, renderer.rendered_full, renderer.rendered_low
+            # low-resolution previews come while the camera moves, at the render thread's pace:
+            # keep dragging (back and forth) until one came, however slow the machine
+            end, k = time.monotonic() + 60, 0
+            while renderer.rendered_low == before_low and time.monotonic() < end:
+                drag_camera(page, dx=150 * (-1) ** k, dy=30, steps=24)
+                k += 1
+            assert renderer.rendered_low > before_low, "no low-resolution preview while the camera moved"
+            # and the full-resolution view once it is still
+            assert wait_until(lambda: renderer.rendered > before and renderer.rendered_full > before_full, timeout=30)
+            assert renderer.errors == []
+            assert wait_until(lambda: canvas_pixels(page).std() > 5)  # an image arrived, not a blank canvas
 
             shot = os.environ.get("STUDIO_SCREENSHOT")
             if shot:
@@ -117,4 +127,4 @@ def test_studio_in_headless_chromium(tmp_path):
     finally:
         studio.stop()
     assert studio.errors == []
-    assert time.monotonic() - t_start < 90
+    assert time.monotonic() - t_start < 240

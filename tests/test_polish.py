@@ -112,3 +112,29 @@ def test_polish_steps_scale_with_the_iterations_and_zero_turns_it_off():
     cfg = preset("default")
     cfg.polish.steps = 0
     assert scale_iterations(cfg, 200).polish.steps == 0
+
+
+def test_polish_length_in_epochs_follows_the_number_of_samples():
+    from studio.polish import PolishConfig, polish_step_count
+
+    assert polish_step_count(PolishConfig(steps=700), 10**6) == 700  # epochs 0: steps
+    c = PolishConfig(steps=1000, batch=16384, epochs=20.0)
+    assert polish_step_count(c, 1_677_583) == math.ceil(20 * 1_677_583 / 16384)  # DTU at 400x300: 2048 steps
+    assert polish_step_count(c, 254_870) == math.ceil(20 * 254_870 / 16384)  # the satellite: 312
+    assert polish_step_count(PolishConfig(steps=0, epochs=20.0), 10**6) == 0  # steps 0 still turns it off
+    cfg = scale_iterations(preset("default"), 200)
+    assert cfg.polish.epochs == pytest.approx(preset("default").polish.epochs / 10)
+
+
+def test_an_epoch_polish_runs_its_computed_steps_and_decays_to_zero(tmp_path):
+    root, _ = make_scene(tmp_path / "scene", n_views=6, size=32)
+    ds = load_dataset(root)
+    cfg = scale_iterations(preset("default"), 20)
+    cfg.remesh.iterations = ()
+    cfg.polish.batch, cfg.polish.epochs = 512, 1.5
+    s = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
+    s.run()
+    assert not s.polish_pending and s.polished_at == 20
+    S = int(sum(m.sum() for m in ds.masks))  # upper bound: pixels inside the true masks
+    assert 1 <= s.polish_steps <= math.ceil(1.5 * S / 512)
+    assert len(s.polish_history) == s.polish_steps

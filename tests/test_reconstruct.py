@@ -14,7 +14,7 @@ import torch
 from scene_utils import make_scene, render_truth, ring_cameras, dented_sphere
 from studio.data import load_dataset
 from studio.metrics import surface_metrics
-from studio.reconstruct import ReconstructionSession, apply_overrides, config_from_dict, config_to_dict, preset
+from studio.reconstruct import PRESETS, ReconstructionSession, apply_overrides, config_from_dict, config_to_dict, preset
 
 
 def _session(tmp_path, iterations=300, **kw):
@@ -194,3 +194,48 @@ def test_kill_9_mid_run_then_resume_matches_an_uninterrupted_run(tmp_path):
     where = f"the killed run itself differed from the reference from row {differ[0]} (before the kill at row {len(pre)})" \
         if len(differ) else f"the rows before the kill (1-{len(pre)}) match; the difference comes after the resume"
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6, err_msg=where)
+
+
+def test_nds_preset_is_nds_as_published_and_default_differs_only_by_the_measured_levers():
+    from studio.losses import LossWeights
+    from studio.shader import ShaderConfig
+
+    nds = preset("nds")
+    assert nds.preset == "nds" and nds.polish.steps == 0
+    assert nds.shader == ShaderConfig() and (nds.shader.hidden_features, nds.shader.hidden_layers, nds.shader.head_features) == (256, 3, 128)
+    assert nds.weights == LossWeights() and nds.weights.shading_pixels == 0 and nds.weights.shading_fraction == 0.75
+    assert (nds.optim.iterations, nds.optim.lr_vertices, nds.optim.lr_shader) == (2000, 1e-3, 1e-3)
+    assert nds.remesh.iterations == (500, 1000, 1500) and nds.remesh.min_edge_pixels == 0.0
+    assert nds.init.kind == "hull" and nds.init.hull_resolution == 32
+    d = preset("default")
+    changed = {k for k, v in config_to_dict(d).items() if config_to_dict(nds)[k] != v}
+    assert changed <= {"preset", "shader", "weights", "remesh", "polish"}, changed
+    for cfg in (d, nds):  # the CLI and the studio take every preset by name
+        assert cfg.preset in PRESETS
+
+
+def test_a_256_wide_shader_checkpoint_of_an_older_default_still_loads(tmp_path):
+    from studio.shader import NeuralShader, ShaderConfig, load_shader, save_shader
+
+    old = NeuralShader(ShaderConfig(hidden_features=256))
+    save_shader(old, tmp_path / "shader.pt")
+    new = load_shader(tmp_path / "shader.pt")
+    assert new.config.hidden_features == 256
+    x = torch.rand(5, 3)
+    n = torch.nn.functional.normalize(torch.randn(5, 3), dim=-1)
+    torch.testing.assert_close(new(x, n, n), old.eval()(x, n, n))
+
+
+def test_remesh_never_goes_below_the_pixel_floor(tmp_path):
+    s, _, _ = _session(tmp_path, iterations=20, precision="fp32")
+    s.config.remesh.min_edge_pixels = 1.0
+    s.config.remesh.edge_length_factor = 0.01  # asks for edges far below a pixel
+    from studio.geometry import mean_edge_length
+
+    assert s.remesh()
+    # the floor is one pixel of the median view at the box centre (computed here independently)
+    c = s.cameras.centers.norm(dim=-1) / s.cameras.K[:, 0, 0]
+    floor = float(c.median())
+    mel = float(mean_edge_length(s.vertices, s.faces))
+    assert 0.7 * floor < mel < 1.5 * floor, (mel, floor)
+    assert any("under 1 px" in m for m in s.messages)

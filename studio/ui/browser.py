@@ -97,10 +97,8 @@ def screenshot_studio(out: Path, data: str | None, iterations: int, preset: str,
     from studio.ui.server import Studio, StudioOptions
 
     if data is None:
-        try:
-            from studio.data.synth import default_scene  # type: ignore[attr-defined]
-        except ImportError:
-            from studio.data.procedural import default_scene
+        from studio.data.procedural import default_scene
+
         data = str(default_scene())
     ds = load_dataset(data, holdout=8)
     session = ReconstructionSession.from_dataset(ds, make_preset(preset))

@@ -434,7 +434,7 @@ class Studio:
                     for dst, src in zip(buf["shader"].state_dict().values(), s.shader.state_dict().values()):
                         dst.copy_(src)
             # session.vertices is a new tensor every call and faces are replaced, never edited
-            snap = RenderSnapshot(s.vertices, s.faces, buf["module"], s.norm, s.config.optim.precision, s.light_camera, s.neighbors)
+            snap = RenderSnapshot(s.vertices, s.faces, buf["module"], s.norm, s.precision, s.light_camera, s.neighbors)
             key = self._model_version()
         with self._snap_lock:
             self._snap = (key, time.monotonic(), snap)
@@ -1035,7 +1035,7 @@ class Studio:
         ips = self.iterations_per_second() if self.state == "training" else 0.0
         n_faces = len(s.faces)
         polishing = s.polish_pending and self.state == "training"
-        phase = f" · shader polish {s.polish_progress} / {s.config.polish.steps}" if polishing else ""
+        phase = f" · shader polish {s.polish_progress} / {s.polish_steps or s.config.polish.steps}" if polishing else ""
         self.gui_status.content = (
             f"**{self.state}** · iteration **{s.iteration}** / {total} · {ips:.2f} it/s{phase}  \n"
             f"{n_faces:,} faces · {s.remesh_count} remeshes · {len(self.renderers)} browser(s)"

@@ -1,0 +1,153 @@
+"""The precision chooser (studio/precision.py): bfloat16 only where it is fast.
+
+The capability checks are patched both ways, so every branch runs on every machine; one test
+checks the real decision against a measurement made here, independently of the chooser.
+"""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+import torch
+
+from studio import precision as P
+from studio.precision import PrecisionChoice, resolve_precision
+
+
+@pytest.fixture(autouse=True)
+def fresh_cache(monkeypatch):
+    monkeypatch.setattr(P, "_CACHE", {})
+    for var in ("ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA", "ATEN_CPU_CAPABILITY"):
+        monkeypatch.delenv(var, raising=False)
+
+
+def _cpu(monkeypatch, amx: bool, avx512bf16: bool, probe=None):
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512bf16)
+    calls = []
+
+    def fake_probe(device="cpu", rows=256, reps=3):
+        calls.append(device)
+        if probe is None:
+            raise AssertionError("the timed probe should not run here")
+        return probe
+
+    monkeypatch.setattr(P, "bf16_probe", fake_probe)
+    return calls
+
+
+@pytest.mark.parametrize("amx,avx512bf16", [(True, False), (False, True), (True, True)])
+def test_native_bf16_cpu_chooses_bf16_without_probing(monkeypatch, amx, avx512bf16):
+    _cpu(monkeypatch, amx, avx512bf16, probe=None)
+    c = resolve_precision("auto", "cpu")
+    assert c.precision == "bf16" and c.requested == "auto"
+    assert ("AMX" if amx else "AVX512-BF16") in c.reason
+
+
+def test_cpu_without_native_bf16_probes_and_keeps_fp32_when_bf16_is_slower(monkeypatch):
+    calls = _cpu(monkeypatch, False, False, probe=(0.002, 0.035))  # the AVX2 machine's figures
+    c = resolve_precision("auto", "cpu")
+    assert c.precision == "fp32"
+    assert calls == [torch.device("cpu")]
+    assert "no AMX or AVX512-BF16" in c.reason and "probe" in c.reason
+
+
+def test_cpu_without_the_flags_takes_bf16_when_the_probe_finds_it_clearly_faster(monkeypatch):
+    _cpu(monkeypatch, False, False, probe=(0.010, 0.004))
+    assert resolve_precision("auto", "cpu").precision == "bf16"
+
+
+def test_probe_needs_a_clear_margin(monkeypatch):
+    _cpu(monkeypatch, False, False, probe=(0.010, 0.0095))  # 5 % faster: noise, not a reason
+    assert resolve_precision("auto", "cpu").precision == "fp32"
+
+
+@pytest.mark.parametrize("var,value", [("ONEDNN_MAX_CPU_ISA", "AVX2"), ("ONEDNN_MAX_CPU_ISA", "avx512_core"),
+                                       ("DNNL_MAX_CPU_ISA", "AVX2"), ("ATEN_CPU_CAPABILITY", "avx2")])
+def test_emulation_variables_override_the_cpuid_flags(monkeypatch, var, value):
+    # _is_amx_tile_supported() reads CPUID and stays True under these variables
+    monkeypatch.setenv(var, value)
+    calls = _cpu(monkeypatch, True, True, probe=(0.002, 0.035))
+    c = resolve_precision("auto", "cpu")
+    assert c.precision == "fp32" and calls, c
+    assert var in c.reason
+
+
+@pytest.mark.parametrize("value", ["AVX512_CORE_AMX", "ALL", "avx512_core_bf16"])
+def test_isa_limits_that_still_allow_bf16(monkeypatch, value):
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", value)
+    _cpu(monkeypatch, True, False, probe=None)
+    assert resolve_precision("auto", "cpu").precision == "bf16"
+
+
+def test_forced_precisions_pass_through_and_bad_ones_are_refused(monkeypatch):
+    _cpu(monkeypatch, False, False, probe=None)
+    assert resolve_precision("bf16") == PrecisionChoice("bf16", "bf16", "forced")
+    assert resolve_precision("fp32").precision == "fp32"
+    with pytest.raises(ValueError, match="auto"):
+        resolve_precision("fp16")
+
+
+def test_decision_is_cached_per_device_type(monkeypatch):
+    calls = _cpu(monkeypatch, False, False, probe=(0.002, 0.035))
+    a, b = resolve_precision("auto"), resolve_precision("auto", torch.device("cpu"))
+    assert a is b and len(calls) == 1
+
+
+@pytest.mark.parametrize("capability,expected", [((8, 0), "bf16"), ((9, 0), "bf16"), ((7, 5), "fp32")])
+def test_cuda_bf16_by_compute_capability(monkeypatch, capability, expected):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda d=None: capability)
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda d=None: "Test GPU")
+    c = resolve_precision("auto", "cuda")
+    assert c.precision == expected and "Test GPU" in c.reason
+
+
+def test_real_decision_agrees_with_a_measurement_made_here():
+    """Independent of the chooser: time a 512-row, 256-wide matmul chain in both precisions;
+    where bfloat16 is more than 3x slower (emulated), "auto" must not choose it."""
+    a = torch.randn(512, 256)
+    w = torch.randn(256, 256)
+
+    def t(dtype) -> float:
+        x, m = a.to(dtype), w.to(dtype)
+        (x @ m) @ m
+        t0 = time.perf_counter()
+        for _ in range(3):
+            (x @ m) @ m
+        return time.perf_counter() - t0
+
+    t32, t16 = t(torch.float32), t(torch.bfloat16)
+    c = resolve_precision("auto", "cpu")
+    if t16 > 3 * t32:
+        assert c.precision == "fp32", (c, t32, t16)
+    assert c.precision in ("fp32", "bf16")
+
+
+def test_session_and_run_folder_record_the_request_the_choice_and_the_reason(tmp_path, monkeypatch):
+    import json
+
+    from studio.data import load_dataset
+    from studio.reconstruct import ReconstructionSession, preset, scale_iterations
+    from studio.runio import load_run, save_run
+    from scene_utils import make_scene
+
+    _cpu(monkeypatch, False, False, probe=(0.002, 0.035))
+    ds = load_dataset(make_scene(tmp_path / "data", n_views=4, size=32)[0])
+    cfg = scale_iterations(preset("default"), 2)
+    logs: list[str] = []
+    s = ReconstructionSession.from_dataset(ds, cfg, log=logs.append)
+    assert s.precision == "fp32" and s.precision_choice.requested == "auto"
+    assert any(m.startswith("precision fp32 (requested auto") for m in logs)
+    s.step()
+    save_run(s, tmp_path / "run", {"data": "x"}, state=False)
+    rec = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert rec["precision"]["requested"] == "auto" and rec["precision"]["precision"] == "fp32"
+    assert "probe" in rec["precision"]["reason"]
+    assert load_run(tmp_path / "run").precision == "auto"
+    # a run folder from before the choice was recorded stored "bf16" as a plain default
+    del rec["precision"]
+    rec["recon"]["optim"]["precision"] = "bf16"
+    (tmp_path / "run" / "config.json").write_text(json.dumps(rec))
+    assert load_run(tmp_path / "run").precision == "auto"
