@@ -85,7 +85,7 @@ def test_polish_predicts_heldout_views_better_and_leaves_the_mesh(trained):
     ds, s = trained
     before = _heldout_psnr(s, ds)
     V0, F0 = s.vertices.clone(), s.faces.clone()
-    s.config.polish.steps, s.config.polish.batch = 150, 4096
+    s.config.polish.steps, s.config.polish.batch, s.config.polish.epochs = 150, 4096, 0.0  # a length in steps
     assert s.polish_pending
     seen = []
     s.polish(lambda k, loss: seen.append((k, loss)))

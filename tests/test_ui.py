@@ -35,7 +35,7 @@ def make_session(ds) -> ReconstructionSession:
     cfg.init.kind = "sphere"
     cfg.init.sphere_subdivisions = 2
     cfg.optim.iterations = 10_000
-    cfg.polish.steps, cfg.polish.batch = 15, 2048  # a short shader polish whenever training completes
+    cfg.polish.steps, cfg.polish.batch, cfg.polish.epochs = 15, 2048, 0.0  # a short shader polish (15 steps) whenever training completes
     return ReconstructionSession.from_dataset(ds, cfg, profile=True)
 
 
