@@ -17,7 +17,9 @@ goes through it:
   256-wide layers, forward and backward, ~0.1-0.3 s once per process) picks bfloat16 only if
   it beats float32 by 20 %.
 
-The decision is cached per device type for the process.
+The decision is cached per device type for the process. ``STUDIO_PRECISION=bf16|fp32`` in the
+environment makes "auto" mean that precision everywhere (to check a float32 machine's results
+in bfloat16, or the reverse, e.g. ``STUDIO_PRECISION=bf16 python -m pytest``).
 """
 
 from __future__ import annotations
@@ -128,6 +130,11 @@ def resolve_precision(requested: str = "auto", device: torch.device | str = "cpu
         raise ValueError(f"precision must be 'auto', 'bf16' or 'fp32', got {requested!r}")
     if requested != "auto":
         return PrecisionChoice(requested, requested, "forced")  # type: ignore[arg-type]
+    env = os.environ.get("STUDIO_PRECISION", "").strip().lower()
+    if env in ("bf16", "fp32"):
+        return PrecisionChoice("auto", env, f"STUDIO_PRECISION={env}")  # type: ignore[arg-type]
+    if env and env != "auto":
+        raise ValueError(f"STUDIO_PRECISION={env!r}: expected auto, bf16 or fp32")
     dev = torch.device(device)
     key = dev.type
     if key not in _CACHE:

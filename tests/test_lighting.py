@@ -136,6 +136,8 @@ def test_session_with_the_light_predicts_held_out_views_that_object_lighting_can
     _, err_cos = _fit_shader(root, ds, "auto", cosines=True)
     obj, err_obj = _fit_shader(root, ds, "object")
     assert sun.config.shader.light_input and not obj.config.shader.light_input
+    print(f"measured: held-out L1 light {err_sun:.4f}, +cosines {err_cos:.4f}, object {err_obj:.4f} "
+          f"(ratios {err_sun / err_obj:.3f} limit 0.75, {err_cos / err_obj:.3f} limit 0.4)")
     assert err_sun < 0.75 * err_obj, (err_sun, err_obj)
     assert err_cos < 0.4 * err_obj, (err_cos, err_obj)
     # the same held-out view under another view's light is far from its photo
@@ -188,6 +190,7 @@ def test_studio_renders_novel_views_under_the_users_sun(random_sun_scene):
         right = st.render_view(cam, "shaded")["image"]
         st.gui_sun[0].value = -90.0
         left = st.render_view(cam, "shaded")["image"]
+        print(f"measured: sun slider changes the view by {np.abs(right - left).mean():.4f} (limit 0.01)")
         assert np.abs(right - left).mean() > 0.01  # the sun slider changes the picture
         assert st.errors == []
     finally:

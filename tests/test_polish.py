@@ -94,6 +94,7 @@ def test_polish_predicts_heldout_views_better_and_leaves_the_mesh(trained):
     assert not s.polish_pending and s.polished_at == s.iteration
     assert torch.equal(s.vertices, V0) and torch.equal(s.faces, F0)
     assert np.mean([l for _, l in seen[-20:]]) < np.mean([l for _, l in seen[:20]])
+    print(f"measured: held-out PSNR {before:.2f} -> {after:.2f} dB (+{after - before:.2f}, limit +1.0)")
     assert after > before + 1.0, (before, after)  # measured +4.6 dB
     assert any("polished" in m for m in s.messages)
     # the polish state survives a save / load; more training makes a polish pending again

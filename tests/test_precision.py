@@ -18,7 +18,7 @@ from studio.precision import PrecisionChoice, resolve_precision
 @pytest.fixture(autouse=True)
 def fresh_cache(monkeypatch):
     monkeypatch.setattr(P, "_CACHE", {})
-    for var in ("ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA", "ATEN_CPU_CAPABILITY"):
+    for var in ("ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA", "ATEN_CPU_CAPABILITY", "STUDIO_PRECISION"):
         monkeypatch.delenv(var, raising=False)
 
 
@@ -151,3 +151,14 @@ def test_session_and_run_folder_record_the_request_the_choice_and_the_reason(tmp
     rec["recon"]["optim"]["precision"] = "bf16"
     (tmp_path / "run" / "config.json").write_text(json.dumps(rec))
     assert load_run(tmp_path / "run").precision == "auto"
+
+
+def test_studio_precision_environment_variable_sets_what_auto_means(monkeypatch):
+    _cpu(monkeypatch, True, True, probe=None)
+    monkeypatch.setenv("STUDIO_PRECISION", "fp32")
+    c = resolve_precision("auto")
+    assert c.precision == "fp32" and "STUDIO_PRECISION" in c.reason
+    assert resolve_precision("bf16").precision == "bf16"  # a forced request still wins
+    monkeypatch.setenv("STUDIO_PRECISION", "half")
+    with pytest.raises(ValueError, match="STUDIO_PRECISION"):
+        resolve_precision("auto")

@@ -47,6 +47,7 @@ def test_optimization_reduces_surface_distance_from_the_visual_hull(tmp_path):
     assert s.faces.shape[0] > s.initial_mesh[1].shape[0]
     hist = s.history["mask"]
     assert np.mean(hist[-30:]) < np.mean(hist[:30])
+    print(f"measured: chamfer {before:.4g} -> {after:.4g} (ratio {after / before:.3f}, limit 0.6)")
     assert after < 0.6 * before, (before, after)
 
 
