@@ -180,7 +180,7 @@ def test_studio_renders_novel_views_under_the_users_sun(random_sun_scene):
     cfg = preset("fast")
     cfg.init.kind, cfg.init.mesh = "mesh", root / "gt_mesh.ply"
     session = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
-    session.run(60)
+    session.run(150)  # long enough that the head has learnt the sun (difference 0.0117 in bf16 after 60)
     st = Studio(session, ds, port=free_port(), options=StudioOptions(autostart=False, eval_every=0)).start()
     try:
         assert st.gui_sun is not None  # sliders only for a light-aware shader

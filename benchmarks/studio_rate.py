@@ -1,0 +1,112 @@
+"""The studio's training rate against the CLI's, on the same mesh (issue 19: >= 80 %).
+
+    python benchmarks/studio_rate.py [--data DIR] [--iterations 300] [--seconds 20] [--client browser|none]
+
+Both sides run the default preset on the same dataset from the same state: ``--iterations``
+steps first (the remesh schedule scaled to twice that, so the mesh is mid-run), then
+
+- *CLI*: a fresh process, started like ``python -m studio reconstruct`` (the wait policy
+  ``spin_if_idle`` picks), steps the session for ``--seconds``;
+- *studio*: a fresh process, started like ``app.py`` (the studio's wait policy), serves the
+  session with one headless Chromium connected in "neural shading" mode and the camera still
+  (``--client none``: no browser), and reads the studio's own rate (its status line's it/s)
+  over ``--seconds``.
+
+Prints both rates and their ratio, and what each process ran on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+CHILD = r'''
+import json, sys, time
+sys.path.insert(0, {root!r})
+mode, data, iterations, seconds, client = {args!r}
+import studio
+if mode == "cli":
+    studio.spin_if_idle()
+import os
+from studio.data import load_dataset
+from studio.precision import cpu_description
+from studio.reconstruct import ReconstructionSession, preset, scale_iterations
+ds = load_dataset(data, holdout=8)
+cfg = scale_iterations(preset("default"), 2 * iterations)
+cfg.optim.iterations = 10**6  # never completes here
+s = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
+s.config.remesh.iterations = tuple(i for i in s.config.remesh.iterations if i <= iterations)
+while s.iteration < iterations:
+    s.step()
+s.config.remesh.iterations = ()
+out = {{"machine": cpu_description(), "faces": int(s.faces.shape[0]), "policy": os.environ.get("OMP_WAIT_POLICY")}}
+if mode == "cli":
+    for _ in range(5):
+        s.step()
+    t0, n0 = time.perf_counter(), s.iteration
+    while time.perf_counter() - t0 < seconds:
+        s.step()
+    out["rate"] = (s.iteration - n0) / (time.perf_counter() - t0)
+else:
+    from net_utils import free_port
+    from studio.ui import Studio, StudioOptions
+    st = Studio(s, ds, port=free_port(), options=StudioOptions(autostart=True, eval_every=100)).start()
+    try:
+        if client == "browser":
+            from studio.ui.browser import chromium, open_studio
+            with chromium(1000, 700) as (_, page):
+                open_studio(page, st.url)
+                page.get_by_label("Render mode").click()
+                page.get_by_role("option", name="neural shading").click()
+                time.sleep(8.0)  # the first full-resolution view, then a still camera
+                t0, n0 = time.perf_counter(), st.steps_done
+                time.sleep(seconds)
+                out["rate"] = (st.steps_done - n0) / (time.perf_counter() - t0)
+                out["status_rate"] = st.iterations_per_second()
+        else:
+            time.sleep(5.0)
+            t0, n0 = time.perf_counter(), st.steps_done
+            time.sleep(seconds)
+            out["rate"] = (st.steps_done - n0) / (time.perf_counter() - t0)
+            out["status_rate"] = st.iterations_per_second()
+    finally:
+        st.stop()
+print("RESULT " + json.dumps(out))
+'''
+
+
+def child(mode: str, data: str, iterations: int, seconds: float, client: str) -> dict:
+    code = CHILD.format(root=str(ROOT), args=(mode, data, iterations, seconds, client))
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT / "tests", capture_output=True, text=True)
+    line = next((l for l in p.stdout.splitlines() if l.startswith("RESULT ")), None)
+    if line is None:
+        raise SystemExit(f"{mode} child failed:\n{p.stderr[-3000:]}")
+    return json.loads(line[7:])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", default=None, help="dataset (default: the embedded satellite)")
+    ap.add_argument("--iterations", type=int, default=300)
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--client", choices=["browser", "none"], default="browser")
+    args = ap.parse_args()
+    data = args.data or subprocess.run([sys.executable, "-c", "from studio.data.procedural import default_scene; print(default_scene())"],
+                                       cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1]
+    cli = child("cli", data, args.iterations, args.seconds, args.client)
+    st = child("studio", data, args.iterations, args.seconds, args.client)
+    print(f"machine: {cli['machine']}")
+    print(f"{data}: {cli['faces']} faces after {args.iterations} iterations")
+    print(f"{'':>8} {'policy':>8} {'it/s':>7}")
+    print(f"{'CLI':>8} {cli['policy']:>8} {cli['rate']:>7.2f}")
+    print(f"{'studio':>8} {st['policy']:>8} {st['rate']:>7.2f}  (status line {st['status_rate']:.2f}; client {args.client})")
+    print(f"studio / CLI = {100 * st['rate'] / cli['rate']:.0f}%  (goal >= 80%)")
+
+
+if __name__ == "__main__":
+    main()
