@@ -9,7 +9,7 @@ steps first (the remesh schedule scaled to twice that, so the mesh is mid-run), 
   ``spin_if_idle`` picks), steps the session for ``--seconds``;
 - *studio*: a fresh process, started like ``app.py`` (the studio's wait policy), serves the
   session with one headless Chromium connected in "neural shading" mode and the camera still
-  (``--client none``: no browser), and reads the studio's own rate (its status line's it/s)
+  (``--client none``: no browser; ``browser-mesh``: the browser in "mesh only" mode), and reads the studio's own rate (its status line's it/s)
   over ``--seconds``.
 
 Prints both rates and their ratio, and what each process ran on.
@@ -57,12 +57,12 @@ else:
     from studio.ui import Studio, StudioOptions
     st = Studio(s, ds, port=free_port(), options=StudioOptions(autostart=True, eval_every=100)).start()
     try:
-        if client == "browser":
+        if client in ("browser", "browser-mesh"):
             from studio.ui.browser import chromium, open_studio
             with chromium(1000, 700) as (_, page):
                 open_studio(page, st.url)
                 page.get_by_label("Render mode").click()
-                page.get_by_role("option", name="neural shading").click()
+                page.get_by_role("option", name="neural shading" if client == "browser" else "mesh only").click()
                 time.sleep(8.0)  # the first full-resolution view, then a still camera
                 t0, n0 = time.perf_counter(), st.steps_done
                 time.sleep(seconds)
@@ -80,9 +80,11 @@ print("RESULT " + json.dumps(out))
 '''
 
 
-def child(mode: str, data: str, iterations: int, seconds: float, client: str) -> dict:
+def child(mode: str, data: str, iterations: int, seconds: float, client: str, env: dict | None = None) -> dict:
+    import os
+
     code = CHILD.format(root=str(ROOT), args=(mode, data, iterations, seconds, client))
-    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT / "tests", capture_output=True, text=True)
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT / "tests", capture_output=True, text=True, env={**os.environ, **(env or {})})
     line = next((l for l in p.stdout.splitlines() if l.startswith("RESULT ")), None)
     if line is None:
         raise SystemExit(f"{mode} child failed:\n{p.stderr[-3000:]}")
@@ -94,17 +96,19 @@ def main() -> None:
     ap.add_argument("--data", default=None, help="dataset (default: the embedded satellite)")
     ap.add_argument("--iterations", type=int, default=300)
     ap.add_argument("--seconds", type=float, default=20.0)
-    ap.add_argument("--client", choices=["browser", "none"], default="browser")
+    ap.add_argument("--client", choices=["browser", "browser-mesh", "none"], default="browser")
+    ap.add_argument("--studio-env", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="environment of the studio process only, e.g. OMP_WAIT_POLICY=ACTIVE or GOMP_SPINCOUNT=20000")
     args = ap.parse_args()
     data = args.data or subprocess.run([sys.executable, "-c", "from studio.data.procedural import default_scene; print(default_scene())"],
                                        cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1]
     cli = child("cli", data, args.iterations, args.seconds, args.client)
-    st = child("studio", data, args.iterations, args.seconds, args.client)
+    st = child("studio", data, args.iterations, args.seconds, args.client, dict(a.split("=", 1) for a in args.studio_env))
     print(f"machine: {cli['machine']}")
     print(f"{data}: {cli['faces']} faces after {args.iterations} iterations")
     print(f"{'':>8} {'policy':>8} {'it/s':>7}")
     print(f"{'CLI':>8} {cli['policy']:>8} {cli['rate']:>7.2f}")
-    print(f"{'studio':>8} {st['policy']:>8} {st['rate']:>7.2f}  (status line {st['status_rate']:.2f}; client {args.client})")
+    print(f"{'studio':>8} {st['policy'] + (' ' + ' '.join(args.studio_env) if args.studio_env else ''):>8} {st['rate']:>7.2f}  (status line {st['status_rate']:.2f}; client {args.client})")
     print(f"studio / CLI = {100 * st['rate'] / cli['rate']:.0f}%  (goal >= 80%)")
 
 
