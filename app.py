@@ -45,6 +45,9 @@ class AppArgs:
     400x300; see studio/data/loaders.py)."""
     device: str = "cpu"
     """Where to optimize: cpu or cuda."""
+    precision: Literal["auto", "bf16", "fp32"] = "auto"
+    """Shader arithmetic: auto picks bf16 only where the hardware computes it natively or a timed
+    probe finds it faster (studio/precision.py); bf16 / fp32 force one."""
     paused: bool = False
     """Wait for "Start" instead of training at once."""
     run_dir: Path | None = None
@@ -103,6 +106,7 @@ def main(args: AppArgs) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     cfg = preset(args.preset)
+    cfg.optim.precision = args.precision
     if args.iterations is not None:
         scale_iterations(cfg, int(args.iterations))  # the remesh schedule scales along
     print(f"{data}: {len(ds)} training views of {ds.width}x{ds.height} ({ds.format})"
