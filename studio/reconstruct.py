@@ -130,10 +130,10 @@ def _preset_nds() -> ReconConfig:
 
 
 def _preset_default() -> ReconConfig:
-    # NDS's schedule and losses, with three measured changes for speed that keep its quality
-    # (README "Performance": the lever table, AVX2 and AMX machines): a 128-wide shader
-    # (NDS: 256; 3.1x fewer FLOPs per point), at most 16k shaded pixels an iteration (NDS's
-    # 75 % is ~30k at 400x300), and the shader polish (not in NDS) on batches of 8k samples.
+    # NDS's schedule and losses with four changes, each measured for time and held-out quality
+    # (README "Performance", the lever table): a 128-wide shader (NDS: 256; 3.1x fewer FLOPs a
+    # point), at most 8192 shaded pixels an iteration (NDS's 75 % is ~30k at 400x300), no remesh
+    # to edges under a pixel, and the shader polish (not in NDS), 20 passes over the samples.
     c = ReconConfig(preset="default")
     c.shader.hidden_features = 128
     c.weights.shading_pixels = 8192
@@ -144,10 +144,10 @@ def _preset_default() -> ReconConfig:
 
 
 def _preset_fast() -> ReconConfig:
-    # A third of the iterations with the same schedule shape, and a 60k-face cap: the last
-    # quarter at ~150k faces cost as much as the first three quarters together (dtu_scan65_400,
-    # 700 iterations: 138 s = 0.38x of default's time uncapped, 119 s = 0.33x capped) while
-    # adding little at 400x300.
+    # The default's settings over a third of the iterations with the same schedule shape, and a
+    # 60k-face cap: with the earlier default (256-wide shader, every NDS pixel) the last quarter
+    # at ~150k faces cost as much as the first three quarters together (dtu_scan65_400, 700
+    # iterations: 138 s = 0.38x of default's time uncapped, 119 s = 0.33x capped).
     c = _preset_default()
     c.preset = "fast"
     c.optim.iterations = 640
