@@ -75,6 +75,10 @@ class Reconstruct:
     light_dirs.txt), the shader takes it as an input; object: NDS's object-fixed lighting."""
     snapshot_every: int = 500
     """Write snapshots/mesh_NNNNN.ply and session.pt every N iterations (0: never)."""
+    checkpoint_seconds: float = 60.0
+    """Also write the run folder and session.pt (atomically) after each remesh and whenever this
+    many seconds of wall time passed since the last write (0: by --snapshot-every only), so a
+    killed run loses at most about this much work, however slow the machine."""
     resume: bool = False
     """Continue from OUT/session.pt."""
     profile: bool = False
@@ -160,6 +164,7 @@ class Reconstruct:
 
         signal.signal(signal.SIGTERM, _terminate)
         bar = tqdm(total=n, initial=session.iteration, unit="it", dynamic_ncols=True, file=sys.stdout)
+        last_save = time.monotonic()
         try:
             while session.iteration < n:
                 r = session.step()
@@ -173,6 +178,10 @@ class Reconstruct:
                     V, F = session.mesh_world()
                     save_mesh(out / "snapshots" / f"mesh_{session.iteration:05d}.ply", V, F)
                     save_run(session, out, run_info)
+                    last_save = time.monotonic()
+                elif session.iteration < n and (r.remeshed or (self.checkpoint_seconds > 0 and time.monotonic() - last_save >= self.checkpoint_seconds)):
+                    save_run(session, out, run_info)
+                    last_save = time.monotonic()
         except KeyboardInterrupt:
             bar.close()
             save_run(session, out, run_info)

@@ -240,3 +240,28 @@ def test_remesh_never_goes_below_the_pixel_floor(tmp_path):
     mel = float(mean_edge_length(s.vertices, s.faces))
     assert 0.7 * floor < mel < 1.5 * floor, (mel, floor)
     assert any("under 1 px" in m for m in s.messages)
+
+
+def test_cli_checkpoints_by_wall_time_so_an_early_kill_can_be_resumed(tmp_path):
+    """Before any --snapshot-every iteration: session.pt appears by wall time, and --resume finishes the run."""
+    import os
+    import signal
+    import time
+
+    root, _ = make_scene(tmp_path / "scene", n_views=8, size=48)
+    base = [sys.executable, "-m", "studio", "reconstruct", str(root), "--iterations", "400", "--hull-resolution", "16",
+            "--precision", "fp32", "--snapshot-every", "500", "--checkpoint-seconds", "1", "--set", "polish.steps=0"]
+    out = tmp_path / "run"
+    p = subprocess.Popen(base + ["--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t0 = time.time()
+    while not (out / "session.pt").exists():
+        assert p.poll() is None and time.time() - t0 < 240, "run ended before any checkpoint"
+        time.sleep(0.05)
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    it = torch.load(out / "session.pt", weights_only=False)["iteration"]
+    assert 0 < it < 400
+    r = subprocess.run(base + ["--out", str(out), "--resume"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert f"resumed from {out / 'session.pt'} at iteration {it}" in r.stdout
+    assert json.loads((out / "config.json").read_text())["iteration"] == 400
