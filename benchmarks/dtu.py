@@ -82,9 +82,9 @@ def main() -> None:
     if not DATA.exists():
         print(f"skipped: {DATA} not found")
         return
-    from studio.precision import cpu_description, resolve_precision
+    from studio.precision import machine_line
 
-    print(f"machine: {cpu_description()}; {resolve_precision('auto')}, pixel offset {args.pixel_offset}")
+    print(f"machine: {machine_line()}, pixel offset {args.pixel_offset}")
     print(f"{'scan':>5} {'preset':>16} {'IoU':>7} {'PSNR':>7} {'SSIM':>6} {'time s':>8} {'it/s':>6} {'faces':>8}")
     rows = []
     for scan in args.scans:

@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from rate import machine_line  # benchmarks/rate.py, this script's folder
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
@@ -43,9 +44,7 @@ def main() -> None:
         return
     tmp = tempfile.TemporaryDirectory()
     out = args.out or Path(tmp.name) / "run"
-    # the machine line comes from a child: torch loaded here with spinning threads would slow the timed run
-    print(subprocess.run([sys.executable, "-c", "from studio.precision import cpu_description; print('machine:', cpu_description())"],
-                         cwd=ROOT, capture_output=True, text=True).stdout.strip(), flush=True)
+    print(f"machine: {machine_line()}", flush=True)  # from a child: torch stays unloaded here until the run is timed
     cmd = [sys.executable, "-m", "studio", "reconstruct", str(data), "--out", str(out), "--holdout", "8",
            "--pixel-offset", "0.375", "--preset", args.preset] + (["--set", *args.set] if args.set else [])
     wall = float("nan")

@@ -100,9 +100,9 @@ def main() -> None:
     args = ap.parse_args()
     import torch
 
-    from studio.precision import cpu_description, resolve_precision
+    from studio.precision import machine_line
 
-    print(f"machine: {cpu_description()}; {resolve_precision('auto')}")
+    print(f"machine: {machine_line()}")
     print("SSIM: LEO's image SSIM (whole frame, black background); SSIMm: inside the true mask only")
     print(f"{'scene':>10} {'preset':>16} {'IoU':>7} {'SSIM':>6} {'SSIMm':>6} {'PSNR':>6} {'Chamfer%':>9} {'F@0.5%':>7} {'F@1%':>6} {'NC':>6} {'time s':>7}")
     rows = []

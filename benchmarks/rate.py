@@ -31,6 +31,25 @@ SCENES = {
 }
 
 
+def in_child(code: str) -> str:
+    """The last line a fresh ``python -c code`` prints: asks torch-loading questions (the machine,
+    the embedded scene's path) without loading torch here, where spinning OpenMP threads of an
+    idle parent would slow the timed children (measured: the satellite's t(230) 43 s -> 89 s)."""
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    if p.returncode:
+        raise SystemExit(f"python -c {code!r} failed:\n{p.stderr[-2000:]}")
+    return p.stdout.strip().splitlines()[-1]
+
+
+def machine_line() -> str:
+    return in_child("from studio.precision import machine_line; print(machine_line())")
+
+
+def default_scene_path() -> Path:
+    """The embedded satellite scene (rendered and cached on first use)."""
+    return Path(in_child("from studio.data.procedural import default_scene; print(default_scene())"))
+
+
 def timed_run(data: Path, out: Path, iterations: int, holdout: int, pixel_offset: float, preset: str, sets: list[str]) -> tuple[float, str]:
     cmd = [sys.executable, "-m", "studio", "reconstruct", str(data), "--out", str(out), "--holdout", str(holdout),
            "--pixel-offset", str(pixel_offset), "--iterations", str(iterations), "--preset", preset]
@@ -52,22 +71,18 @@ def main() -> None:
     ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE")
     args = ap.parse_args()
 
-    # This process must not load torch: with OMP_WAIT_POLICY=ACTIVE its idle OpenMP threads would
-    # spin beside the timed child for good (measured: the satellite's t(230) 43 s -> 89 s).
+    # This process must not load torch (see in_child).
     sys.path.insert(0, str(ROOT))
     import studio
 
     os.environ["OMP_WAIT_POLICY"] = studio.spin_if_idle()  # the children inherit it, as a user's shell would pass it
-    probe = subprocess.run([sys.executable, "-c", "from studio.precision import cpu_description, resolve_precision; "
-                            "print(f'{cpu_description()}; {resolve_precision()}')"], cwd=ROOT, capture_output=True, text=True)
-    print(f"machine: {probe.stdout.strip() or probe.stderr.strip()}")
+    print(f"machine: {machine_line()}")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.scenes:
             data, holdout, offset = SCENES[name]
-            if data is None:  # the embedded scene, rendered and cached on first use, found by a child process
-                data = Path(subprocess.run([sys.executable, "-c", "from studio.data.procedural import default_scene; print(default_scene())"],
-                                           cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1])
+            if data is None:
+                data = default_scene_path()
             elif not data.exists():
                 print(f"{name}: skipped ({data} not found)")
                 continue

@@ -23,6 +23,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from rate import default_scene_path  # benchmarks/rate.py, this script's folder
+
 ROOT = Path(__file__).resolve().parents[1]
 
 CHILD = r'''
@@ -100,8 +102,7 @@ def main() -> None:
     ap.add_argument("--studio-env", nargs="*", default=[], metavar="KEY=VALUE",
                     help="environment of the studio process only, e.g. OMP_WAIT_POLICY=ACTIVE or GOMP_SPINCOUNT=20000")
     args = ap.parse_args()
-    data = args.data or subprocess.run([sys.executable, "-c", "from studio.data.procedural import default_scene; print(default_scene())"],
-                                       cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1]
+    data = args.data or str(default_scene_path())
     cli = child("cli", data, args.iterations, args.seconds, args.client)
     st = child("studio", data, args.iterations, args.seconds, args.client, dict(a.split("=", 1) for a in args.studio_env))
     print(f"machine: {cli['machine']}")

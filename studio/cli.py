@@ -174,12 +174,14 @@ class Reconstruct:
                     f"faces {session.faces.shape[0]}",
                     refresh=False,
                 )
-                if self.snapshot_every and session.iteration % self.snapshot_every == 0 and session.iteration < n:
+                if session.iteration >= n:
+                    break  # the final write follows the loop
+                snapshot = bool(self.snapshot_every) and session.iteration % self.snapshot_every == 0
+                overdue = self.checkpoint_seconds > 0 and time.monotonic() - last_save >= self.checkpoint_seconds
+                if snapshot:
                     V, F = session.mesh_world()
                     save_mesh(out / "snapshots" / f"mesh_{session.iteration:05d}.ply", V, F)
-                    save_run(session, out, run_info)
-                    last_save = time.monotonic()
-                elif session.iteration < n and (r.remeshed or (self.checkpoint_seconds > 0 and time.monotonic() - last_save >= self.checkpoint_seconds)):
+                if snapshot or overdue or r.remeshed:
                     save_run(session, out, run_info)
                     last_save = time.monotonic()
         except KeyboardInterrupt:

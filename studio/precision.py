@@ -31,9 +31,7 @@ from typing import Literal
 
 import torch
 
-__all__ = ["PrecisionChoice", "resolve_precision", "cpu_bf16_native", "bf16_probe", "cpu_description"]
-
-Precision = Literal["auto", "bf16", "fp32"]
+__all__ = ["PrecisionChoice", "resolve_precision", "cpu_bf16_native", "bf16_probe", "cpu_description", "machine_line"]
 
 # oneDNN ISA names in increasing order (oneDNN's `dnnl_cpu_isa_t`); bfloat16 dot products are
 # native from AVX512_CORE_BF16 on (AVX2_VNNI_2 only converts).
@@ -77,10 +75,16 @@ def _isa_limit() -> str | None:
     return None
 
 
-def cpu_bf16_native() -> tuple[bool, str]:
-    """Whether this CPU computes bfloat16 natively and may use it; and a reason."""
+def _cpu_bf16_flags() -> tuple[bool, bool]:
+    """(AMX, AVX512-BF16) as torch reads them from CPUID (False where this torch cannot tell)."""
     amx = bool(getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)())
     avx512bf16 = bool(getattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)())
+    return amx, avx512bf16
+
+
+def cpu_bf16_native() -> tuple[bool, str]:
+    """Whether this CPU computes bfloat16 natively and may use it; and a reason."""
+    amx, avx512bf16 = _cpu_bf16_flags()
     if not (amx or avx512bf16):
         return False, "no AMX or AVX512-BF16 on this CPU"
     limit = _isa_limit()
@@ -177,10 +181,15 @@ def cpu_description() -> str:
 
         model = platform.processor() or platform.machine()
     cap = torch.backends.cpu.get_cpu_capability()
-    amx = bool(getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)())
-    bf16 = bool(getattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)())
+    amx, bf16 = _cpu_bf16_flags()
     limits = [f"{v}={os.environ[v]}" for v in ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "MKL_ENABLE_INSTRUCTIONS") if os.environ.get(v)]
     return (f"{model}, torch {torch.__version__} capability {cap}, AMX {'yes' if amx else 'no'}, "
             f"AVX512-BF16 {'yes' if bf16 else 'no'}, {torch.get_num_threads()} threads, "
             f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}"
             + (f", emulating: {' '.join(limits)}" if limits else ""))
+
+
+def machine_line(device: torch.device | str = "cpu") -> str:
+    """:func:`cpu_description` and what ``auto`` resolves to on ``device``: the first line every
+    benchmark prints."""
+    return f"{cpu_description()}; {resolve_precision('auto', device)}"

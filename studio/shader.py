@@ -40,6 +40,7 @@ import torch
 from torch import Tensor, nn
 
 import studio.numerics  # noqa: F401  (MKL VML set up from one thread; see the module)
+from studio.precision import resolve_precision
 
 __all__ = [
     "ShaderConfig",
@@ -321,8 +322,6 @@ def shade(
         raise ValueError(f"precision must be 'auto', 'bf16' or 'fp32', got {precision!r}")
     device = position.device
     if precision == "auto":
-        from studio.precision import resolve_precision
-
         precision = resolve_precision("auto", device).precision
     if precision == "bf16":
         if bf16_supported(device):
