@@ -1,10 +1,11 @@
-"""The reconstruction studio: ``python app.py [DATA] [--port 8080] [--preset fast] ...``.
+"""The reconstruction studio: ``python app.py [DATA | RUN_DIR] [--port 8080] [--preset fast] ...``.
 
 Loads a multi-view dataset (the embedded satellite scene when DATA is not given), starts the
 NDS optimization in a background thread and serves the viser studio: the live mesh, the
 cameras, neural novel views, the controls, plots and exports. Open the printed URL. Images with
 masks but no cameras (``views/*.png`` RGBA or ``images/`` + ``masks/``) first go through pose
-recovery from the silhouettes, with the frusta converging live in the browser.
+recovery from the silhouettes, with the frusta converging live in the browser. A run folder
+(``reconstruct``'s, or one saved by the studio) opens for inspection, without training.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from typing import Literal
 
 import tyro
 
-from studio.reconstruct import PRESETS
+from studio.config import PRESETS
 
 PresetName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
 
@@ -27,13 +28,16 @@ class AppArgs:
     """Serve the reconstruction studio in the browser."""
 
     data: tyro.conf.Positional[Path | None] = None
-    """Dataset folder (NDS, IDR/NeuS, NeRF-synthetic or COLMAP layout); the embedded satellite when omitted."""
+    """Dataset folder (NDS, IDR/NeuS, NeRF-synthetic or COLMAP layout), or a run folder to inspect;
+    the embedded satellite when omitted."""
+    dataset: Path | None = None
+    """For a run folder: its dataset, when the one recorded in its config.json has moved."""
     port: int = 8080
     """Port of the web server (the next free one if it is taken)."""
     host: str = "127.0.0.1"
     """Interface to listen on (0.0.0.0 to serve other machines)."""
     preset: PresetName = "default"
-    """Reconstruction preset (see studio.reconstruct.PRESETS)."""
+    """Reconstruction preset (see studio.config.PRESETS)."""
     iterations: int | None = None
     """Total iterations (default: the preset's)."""
     holdout: int = 8
@@ -62,16 +66,57 @@ class AppArgs:
 
 def default_data() -> Path:
     """The embedded default scene (rendered once, then cached)."""
-    from studio.data.procedural import default_scene
+    from studio.data.default_scene import default_scene
 
     return default_scene()
 
 
-def main(args: AppArgs) -> int:
-    from studio.data import DatasetError, load_dataset
-    from studio.reconstruct import ReconstructionError, ReconstructionSession, preset, scale_iterations
-    from studio.ui import Studio, StudioOptions
+def serve(studio) -> int:
+    print(f"studio running at {studio.url}  (Ctrl+C to stop)", flush=True)
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        studio.stop()
+    return 0
 
+
+def inspect(args: AppArgs) -> int:
+    """Serve a finished run folder: mesh, frusta, comparisons and novel views; no training."""
+    from studio.data import DatasetError
+    from studio.runio import RunError
+    from studio.ui import Studio, StudioOptions
+    from studio.ui.inspect import open_run
+
+    try:
+        session, ds, info = open_run(args.data, args.dataset, args.device, log=lambda m: print(m, flush=True))
+    except (RunError, DatasetError, ValueError, FileNotFoundError) as e:
+        print("error: " + " ".join(str(e).split()), file=sys.stderr)
+        return 2
+    print(f"{args.data}: run at iteration {session.iteration}, {session.faces.shape[0]} faces; "
+          f"{len(ds)} training views" + (f", {len(ds.heldout)} held out" if ds.heldout is not None else ""), flush=True)
+    opts = StudioOptions(autostart=False, eval_every=0)
+    studio = Studio(session, ds, host=args.host, port=args.port, options=opts, info=info, run_dir=args.data,
+                    training=False).start()
+    if ds.heldout is not None:  # score the held-out views once, in the background
+        import threading
+
+        threading.Thread(target=studio.runner.evaluate_heldout, name="studio-eval-once", daemon=True).start()
+    return serve(studio)
+
+
+def main(args: AppArgs) -> int:
+    from studio.config import preset, scale_iterations
+    from studio.data import DatasetError, load_dataset
+    from studio.reconstruct import ReconstructionError, ReconstructionSession
+    from studio.runio import RunInfo
+    from studio.ui import Studio, StudioOptions
+    from studio.ui.inspect import is_run_folder
+
+    if args.data is not None and is_run_folder(args.data):
+        return inspect(args)
     data = args.data
     if data is None:
         print("no dataset given: using the embedded satellite scene (rendered on first use) ...", flush=True)
@@ -119,18 +164,11 @@ def main(args: AppArgs) -> int:
     except ValueError as e:  # e.g. an empty visual hull, with its diagnosis
         print(f"error: {e}", file=sys.stderr)
         return 2
-    session.holdout = args.holdout if ds.heldout is not None else 0  # recorded in saved runs
+    info = RunInfo(str(Path(data).resolve()), args.holdout if ds.heldout is not None else 0, args.downscale,
+                   args.pixel_offset, args.device, " ".join(sys.argv))
     opts = StudioOptions(autostart=not args.paused, eval_every=args.eval_every)
-    studio = Studio(session, ds, host=args.host, port=args.port, options=opts, dataset_path=data, run_dir=args.run_dir).start(server)
-    print(f"studio running at {studio.url}  (Ctrl+C to stop)", flush=True)
-    try:
-        while True:
-            time.sleep(1.0)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        studio.stop()
-    return 0
+    studio = Studio(session, ds, host=args.host, port=args.port, options=opts, info=info, run_dir=args.run_dir).start(server)
+    return serve(studio)
 
 
 if __name__ == "__main__":

@@ -34,7 +34,7 @@ import torch
 
 from studio.data import load_dataset
 from studio.evaluation import fit_and_score
-from studio.reconstruct import apply_overrides, preset, scale_iterations
+from studio.config import apply_overrides, preset, scale_iterations
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 # The 400x300 folders were resized from 1600x1200 originals with PIL's centre-aligned filters
@@ -59,10 +59,10 @@ def run(scan: str, preset_name: str, iterations: int | None, holdout: int, out: 
     session, res = fit_and_score(ds, cfg)
     res.update(scan=scan, preset=preset_name)
     if out is not None:
-        from studio.runio import save_run
+        from studio.runio import RunInfo, save_run
 
-        save_run(session, out / f"scan{scan}_{preset_name}", {"data": str(DATA / f"dtu_scan{scan}_400"), "holdout": holdout,
-                                                                "pixel_offset": pixel_offset})
+        save_run(session, out / f"scan{scan}_{preset_name}",
+                 RunInfo(str(DATA / f"dtu_scan{scan}_400"), holdout=holdout, pixel_offset=pixel_offset))
     return res
 
 

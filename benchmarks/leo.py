@@ -40,14 +40,14 @@ import trimesh
 from studio.data import load_dataset
 from studio.evaluation import fit_and_score
 from studio.metrics import surface_metrics
-from studio.reconstruct import apply_overrides, preset, scale_iterations
+from studio.config import apply_overrides, preset, scale_iterations
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
 def scene_dir(name: str) -> Path | None:
     from studio.data.synth import SynthConfig, synthesize
-    from studio.data.procedural import default_cache_dir, default_scene
+    from studio.data.default_scene import default_cache_dir, default_scene
 
     if name == "satellite":
         return default_scene()
@@ -79,9 +79,9 @@ def run(root: Path, preset_name: str, iterations: int | None, holdout: int, save
     res.update(surface_metrics(V, F, np.asarray(gt.vertices), np.asarray(gt.faces), 100_000))
     res.update(preset=preset_name, lighting=lighting, light_input=cfg.shader.light_input)
     if save is not None:
-        from studio.runio import save_run
+        from studio.runio import RunInfo, save_run
 
-        save_run(session, save / f"{root.name}_{preset_name}_{lighting}", {"data": str(root), "holdout": holdout})
+        save_run(session, save / f"{root.name}_{preset_name}_{lighting}", RunInfo(str(root), holdout=holdout))
     return res
 
 

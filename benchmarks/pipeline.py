@@ -30,7 +30,9 @@ from pathlib import Path
 
 import torch
 
-from studio.reconstruct import ReconstructionSession, _adam, apply_overrides, preset, scale_iterations
+from studio.config import apply_overrides, preset, scale_iterations
+
+from studio.reconstruct import ReconstructionSession, _adam
 from studio.precision import cpu_description
 from studio.shader import NeuralShader, ShaderConfig, shade
 
@@ -41,7 +43,7 @@ def load_scene(name: str):
     from studio.data import load_dataset
 
     if name == "satellite":
-        from studio.data.procedural import default_scene
+        from studio.data.default_scene import default_scene
 
         return load_dataset(default_scene())
     if name == "dtu65":

@@ -50,7 +50,7 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
 def scene_dir(name: str, views: int, resolution: int, seed: int) -> Path | None:
-    from studio.data.procedural import default_cache_dir
+    from studio.data.default_scene import default_cache_dir
     from studio.data.synth import SynthConfig, synthesize
 
     out = default_cache_dir().parent / f"poses-{name}-{views}-{resolution}-s{seed}"
@@ -107,7 +107,8 @@ def reconstruct(data: Path, gt_path: Path, args, sim: dict | None) -> tuple[floa
     """Chamfer (relative to the gt diagonal) of an NDS run on ``data``, in the truth's frame."""
     from studio.data import load_dataset
     from studio.metrics import surface_metrics
-    from studio.reconstruct import ReconstructionSession, preset, scale_iterations
+    from studio.config import preset, scale_iterations
+    from studio.reconstruct import ReconstructionSession
 
     ds = load_dataset(data)
     cfg = preset(args.recon_preset)

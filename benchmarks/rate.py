@@ -47,7 +47,7 @@ def machine_line() -> str:
 
 def default_scene_path() -> Path:
     """The embedded satellite scene (rendered and cached on first use)."""
-    return Path(in_child("from studio.data.procedural import default_scene; print(default_scene())"))
+    return Path(in_child("from studio.data.default_scene import default_scene; print(default_scene())"))
 
 
 def timed_run(data: Path, out: Path, iterations: int, holdout: int, pixel_offset: float, preset: str, sets: list[str]) -> tuple[float, str]:

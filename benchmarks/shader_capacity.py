@@ -63,7 +63,8 @@ from studio.data import load_dataset  # noqa: E402
 from studio.evaluation import scored_views  # noqa: E402
 from studio.metrics import psnr  # noqa: E402
 from studio.polish import cosine_lr, gbuffer_samples  # noqa: E402
-from studio.reconstruct import ReconstructionSession, config_from_dict  # noqa: E402
+from studio.config import config_from_dict  # noqa: E402
+from studio.reconstruct import ReconstructionSession
 from studio.shader import NeuralShader, shade  # noqa: E402
 
 

@@ -155,7 +155,8 @@ def server_main(args) -> int:
     import torch
 
     from studio.data import load_dataset
-    from studio.reconstruct import ReconstructionSession, preset
+    from studio.config import preset
+    from studio.reconstruct import ReconstructionSession
     from studio.ui import Studio, StudioOptions
 
     thread_errors: list[str] = []
@@ -163,7 +164,7 @@ def server_main(args) -> int:
 
     data = args.data
     if data is None:
-        from studio.data.procedural import default_scene
+        from studio.data.default_scene import default_scene
 
         data = default_scene()
     ds = load_dataset(data, holdout=8)
@@ -184,10 +185,10 @@ def server_main(args) -> int:
 
     print(f"machine: {cpu_description()}", flush=True)
     for _ in range(3):
-        studio.step_once()
+        studio.runner.step_once()
 
     def solo(seconds: float) -> float:
-        studio.resume()
+        studio.runner.resume()
         time.sleep(0.7)
         i0, t0 = s.iteration, time.perf_counter()
         time.sleep(seconds)
@@ -199,11 +200,11 @@ def server_main(args) -> int:
     threads_before = threading.active_count()
     threads_names_before = {t.name for t in threading.enumerate()}
 
-    radius = 0.75 * float(np.median(np.linalg.norm(ds.cameras.centers.double().numpy() - studio.center, axis=1)))
+    radius = 0.75 * float(np.median(np.linalg.norm(ds.cameras.centers.double().numpy() - studio.scene.center, axis=1)))
     cmd = [
         sys.executable, __file__, "--client-worker", "--port", str(studio.port), "--clients", str(args.clients),
         "--seconds", str(args.seconds), "--fov", str(float(ds.cameras.fov_y[0])), "--radius", str(radius),
-        "--center", *map(str, studio.center), "--up", *map(str, studio.up),
+        "--center", *map(str, studio.scene.center), "--up", *map(str, studio.scene.up),
     ]  # fmt: skip
     env = dict(os.environ, OMP_NUM_THREADS="1")
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)

@@ -78,14 +78,14 @@ class ScriptedClient:
 
 def orbit(studio, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     c = studio.dataset.cameras.centers.double().numpy()
-    radius = 0.75 * float(np.median(np.linalg.norm(c - studio.center, axis=1)))
-    up = studio.up
+    radius = 0.75 * float(np.median(np.linalg.norm(c - studio.scene.center, axis=1)))
+    up = studio.scene.up
     a = np.cross(up, [1.0, 0, 0]) if abs(up[0]) < 0.9 else np.cross(up, [0, 1.0, 0])
     a /= np.linalg.norm(a)
     b = np.cross(up, a)
     az, el = 0.6 * t, 0.3 * math.sin(0.4 * t)
     d = math.cos(el) * (math.cos(az) * a + math.sin(az) * b) + math.sin(el) * up
-    return studio.center + radius * d, studio.center, up
+    return studio.scene.center + radius * d, studio.scene.center, up
 
 
 def lag_stats(pushes: list[dict], t_from: float) -> tuple[float, float, int]:
@@ -99,15 +99,14 @@ def run(args) -> int:
     import torch
 
     from studio.data import load_dataset
-    from studio.reconstruct import ReconstructionSession, preset
+    from studio.config import preset
+    from studio.reconstruct import ReconstructionSession
     from studio.ui import ClientRenderer, Studio, StudioOptions
 
     data = args.data
     if data is None:
-        try:
-            from studio.data.synth import default_scene  # type: ignore[attr-defined]
-        except ImportError:
-            from studio.data.procedural import default_scene
+        from studio.data.default_scene import default_scene
+
         data = default_scene()
     ds = load_dataset(data, holdout=8)
     cfg = preset(args.preset)
@@ -137,11 +136,11 @@ def run(args) -> int:
 
     try:
         for _ in range(5):
-            studio.step_once()
+            studio.runner.step_once()
         s = studio.session
 
         def rate_while(action, seconds: float) -> float:
-            studio.resume()
+            studio.runner.resume()
             time.sleep(0.7)  # settle
             i0, t0 = s.iteration, time.perf_counter()
             action(seconds)
@@ -207,9 +206,9 @@ def run(args) -> int:
         # the renderer idles in "mesh only" during the baselines
         for k in range(args.rounds):
             if args.client == "sim":
-                studio.gui_mode.value = "mesh only"
+                studio.panels.view.mode.value = "mesh only"
                 base_rates.append(rate_while(time.sleep, args.seconds / args.rounds))
-                studio.gui_mode.value = "neural shading"
+                studio.panels.view.mode.value = "neural shading"
             move_rates.append(rate_while(move_for, args.seconds / args.rounds))
             print(f"round {k}: baseline {base_rates[-1]:.2f} it/s, moving {move_rates[-1]:.2f} it/s", flush=True)
         base, moving_rate = float(np.mean(base_rates)), float(np.mean(move_rates))
@@ -234,7 +233,7 @@ def run(args) -> int:
         full_render, latencies = stops()
         full_render_fn = [t for n, t in render_only[n_before:] if n >= 512 * 512 * 0.9]
         lag_max, lag_p95, n_push = lag_stats(studio.mesh_pushes, t_moving)
-        studio.pause()
+        studio.runner.pause()
         time.sleep(0.5)
         n_before = len(render_only)
         full_alone, _ = stops()

@@ -37,7 +37,8 @@ if mode == "cli":
 import os
 from studio.data import load_dataset
 from studio.precision import cpu_description
-from studio.reconstruct import ReconstructionSession, preset, scale_iterations
+from studio.config import preset, scale_iterations
+from studio.reconstruct import ReconstructionSession
 ds = load_dataset(data, holdout=8)
 cfg = scale_iterations(preset("default"), 2 * iterations)
 cfg.optim.iterations = 10**6  # never completes here
@@ -66,16 +67,16 @@ else:
                 page.get_by_label("Render mode").click()
                 page.get_by_role("option", name="neural shading" if client == "browser" else "mesh only").click()
                 time.sleep(8.0)  # the first full-resolution view, then a still camera
-                t0, n0 = time.perf_counter(), st.steps_done
+                t0, n0 = time.perf_counter(), st.runner.steps_done
                 time.sleep(seconds)
-                out["rate"] = (st.steps_done - n0) / (time.perf_counter() - t0)
-                out["status_rate"] = st.iterations_per_second()
+                out["rate"] = (st.runner.steps_done - n0) / (time.perf_counter() - t0)
+                out["status_rate"] = st.runner.iterations_per_second()
         else:
             time.sleep(5.0)
-            t0, n0 = time.perf_counter(), st.steps_done
+            t0, n0 = time.perf_counter(), st.runner.steps_done
             time.sleep(seconds)
-            out["rate"] = (st.steps_done - n0) / (time.perf_counter() - t0)
-            out["status_rate"] = st.iterations_per_second()
+            out["rate"] = (st.runner.steps_done - n0) / (time.perf_counter() - t0)
+            out["status_rate"] = st.runner.iterations_per_second()
     finally:
         st.stop()
 print("RESULT " + json.dumps(out))

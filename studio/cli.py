@@ -88,7 +88,7 @@ class Reconstruct:
     shader.encoding=gaussian weights.laplacian=20 optim.lr_shader=2e-3 (see config.json)."""
 
     def config(self):
-        from studio.reconstruct import apply_overrides, preset, scale_iterations
+        from studio.config import apply_overrides, preset, scale_iterations
 
         cfg = preset(self.preset)
         if self.iterations is not None:
@@ -115,7 +115,7 @@ class Reconstruct:
 
         from studio.data import load_dataset
         from studio.reconstruct import ReconstructionSession
-        from studio.runio import save_mesh, save_run
+        from studio.runio import RunInfo, load_session_state, save_mesh, save_run
 
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise ValueError("--device cuda: no CUDA device is available")
@@ -134,20 +134,11 @@ class Reconstruct:
         session.profiler.totals["reading data"] = t_read
         session.profiler.counts["reading data"] = 1
         out = Path(self.out)
-        run_info = {
-            "data": str(Path(self.data).resolve()),
-            "holdout": self.holdout,
-            "downscale": self.downscale,
-            "pixel_offset": self.pixel_offset,
-            "device": self.device,
-            "command": " ".join(sys.argv),
-        }
+        run_info = RunInfo(str(Path(self.data).resolve()), self.holdout, self.downscale, self.pixel_offset, self.device,
+                           " ".join(sys.argv))
         if self.resume:
-            sp = out / "session.pt"
-            if not sp.exists():
-                raise ValueError(f"{sp}: nothing to resume from")
-            session.load_state_dict(torch.load(sp, map_location=self.device, weights_only=False))
-            log(f"resumed from {sp} at iteration {session.iteration}")
+            session.load_state_dict(load_session_state(out, self.device))
+            log(f"resumed from {out / 'session.pt'} at iteration {session.iteration}")
         out.mkdir(parents=True, exist_ok=True)
         print(
             f"{ds.format} dataset {self.data}: {len(ds)} training views"

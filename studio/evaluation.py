@@ -13,7 +13,7 @@ import torch
 
 from studio.cameras import Cameras
 from studio.metrics import mask_iou, psnr, ssim, surface_metrics
-from studio.reconstruct import Normalization, RenderSnapshot
+from studio.snapshot import Normalization, RenderSnapshot
 from studio.runio import Run, RunError, atomic_write_bytes, load_run
 
 

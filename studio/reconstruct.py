@@ -15,296 +15,27 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import math
 import threading
-import typing
 import time
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Callable, Literal
+from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from studio.cameras import Cameras
+from studio.config import ReconConfig, config_to_dict
 from studio.geometry import MeshTopology, face_cross, mean_edge_length, safe_remesh, vertex_normals
 from studio.geometry.visual_hull import load_init_mesh, sphere_mesh, visual_hull
-from studio.losses import LossWeights, edge_length_loss, mask_loss, normal_consistency_loss, sample_pixels, shading_loss
-from studio.polish import PolishConfig, cosine_lr, gbuffer_samples, polish_step_count
+from studio.losses import LossWeights, edge_length_loss, mask_loss, normal_consistency_loss, shading_loss
+from studio.polish import cosine_lr, gbuffer_samples, polish_step_count
 from studio.precision import PrecisionChoice, resolve_precision
 from studio.profiling import Profiler
 from studio.render import antialias, face_neighbors, interpolate_packed, rasterize
-from studio.shader import NeuralShader, ShaderConfig, shade
+from studio.shader import NeuralShader, shade
+from studio.snapshot import HEADLIGHT, LOSS_TERMS, Normalization, RenderSnapshot
 
-
-# ---------------------------------------------------------------------------------- configs
-@dataclass
-class InitConfig:
-    """Initial mesh."""
-
-    kind: Literal["hull", "sphere", "mesh"] = "hull"
-    """Visual hull of the masks (NDS), an icosphere inscribed in the bounding box, or a mesh file."""
-    hull_resolution: int = 32
-    """Grid points per axis of the visual hull (NDS: 32; 16 and 64 as options)."""
-    sphere_subdivisions: int = 3
-    """Icosphere subdivisions for ``kind=sphere`` (3: 1280 faces)."""
-    mesh: Path | None = None
-    """Mesh file (any trimesh-readable format, world units) for ``kind=mesh``."""
-
-
-@dataclass
-class OptimConfig:
-    """Gradient descent (NDS Sec. 4 of the supplementary: Adam, 1e-3 for both)."""
-
-    iterations: int = 2000
-    """Total iterations."""
-    lr_vertices: float = 1e-3
-    """Adam step size of the vertex offsets (normalized units)."""
-    lr_shader: float = 1e-3
-    """Adam step size of the neural shader."""
-    views_per_iter: int = 1
-    """Random views rendered per iteration (NDS: 1)."""
-    precision: Literal["auto", "bf16", "fp32"] = "auto"
-    """Shader arithmetic. "auto": bfloat16 autocast where the hardware computes it natively (AMX
-    or AVX512-BF16 CPUs, GPUs from sm_80) or a short timed probe finds it faster, float32
-    otherwise (``studio/precision.py``: emulated bfloat16 on an AVX2 CPU is 7-275x slower);
-    "bf16" / "fp32" force one."""
-    cull_backfaces: bool = True
-    """Skip back faces when rasterizing (exact for the closed meshes NDS optimizes)."""
-
-
-@dataclass
-class RemeshConfig:
-    """Coarse-to-fine remeshing (NDS: at 500/1000/1500, half the mean edge length)."""
-
-    iterations: tuple[int, ...] = (500, 1000, 1500)
-    """Iterations at which to remesh."""
-    edge_length_factor: float = 0.5
-    """Target edge length as a fraction of the current mean edge length."""
-    laplacian_factor: float = 4.0
-    """Laplacian weight multiplier after each remesh."""
-    normal_factor: float = 4.0
-    """Normal-consistency weight multiplier after each remesh."""
-    lr_vertices_factor: float = 0.75
-    """Vertex step size multiplier after each remesh."""
-    max_faces: int = 150_000
-    """Never remesh to more faces than this: NDS ends near 100k triangles; a looser bounding box
-    (a larger visual hull) would otherwise give 200k+ and halve the speed for no detail at
-    these image resolutions."""
-    min_edge_pixels: float = 0.0
-    """Never remesh to edges shorter than this many pixels, measured in the median training
-    view at the bounding box's centre (0: no limit, as in NDS). Triangles smaller than a
-    pixel cost rasterization, antialiasing and regularizer time in every iteration and add
-    nothing an image can resolve: on the 256x256 satellite NDS's third remesh asks for edges
-    of 0.63 px (34k -> 130k faces)."""
-
-
-@dataclass
-class ReconConfig:
-    """Everything a reconstruction needs; saved as ``config.json`` with each run."""
-
-    preset: str = "default"
-    """Name of the preset these values came from."""
-    init: InitConfig = field(default_factory=InitConfig)
-    optim: OptimConfig = field(default_factory=OptimConfig)
-    remesh: RemeshConfig = field(default_factory=RemeshConfig)
-    weights: LossWeights = field(default_factory=LossWeights)
-    shader: ShaderConfig = field(default_factory=ShaderConfig)
-    polish: PolishConfig = field(default_factory=PolishConfig)
-    lighting: Literal["auto", "object"] = "auto"
-    """"auto": when the dataset records each view's light direction (a sunlit satellite from
-    ``studio synth``, or a ``light_dirs.txt``), the shader takes it as an input
-    (``shader.light_input``), so that a light moving relative to the object is not mistaken
-    for geometry; otherwise, and always with "object", NDS's lighting fixed to the object."""
-    seed: int = 0
-    """Seed of the view sampling, the pixel subsets and the shader initialization."""
-
-
-def _preset_nds() -> ReconConfig:
-    # Neural Deferred Shading as published: the dataclass defaults (NDS's shader, 75 % of the
-    # covered pixels shaded every iteration), without this project's shader polish.
-    c = ReconConfig(preset="nds")
-    c.polish.steps = 0
-    return c
-
-
-def _preset_default() -> ReconConfig:
-    # NDS's schedule and losses with four changes, each measured for time and held-out quality
-    # (README "Performance", the lever table): a 128-wide shader (NDS: 256; 3.1x fewer FLOPs a
-    # point), at most 8192 shaded pixels an iteration (NDS's 75 % is ~30k at 400x300), no remesh
-    # to edges under a pixel, and the shader polish (not in NDS), 20 passes over the samples.
-    c = ReconConfig(preset="default")
-    c.shader.hidden_features = 128
-    c.weights.shading_pixels = 8192
-    c.remesh.min_edge_pixels = 1.0
-    c.polish.batch = 16384
-    c.polish.epochs = 20.0
-    return c
-
-
-def _preset_fast() -> ReconConfig:
-    # The default's settings over a third of the iterations with the same schedule shape, and a
-    # 60k-face cap: with the earlier default (256-wide shader, every NDS pixel) the last quarter
-    # at ~150k faces cost as much as the first three quarters together (dtu_scan65_400, 700
-    # iterations: 138 s = 0.38x of default's time uncapped, 119 s = 0.33x capped).
-    c = _preset_default()
-    c.preset = "fast"
-    c.optim.iterations = 640
-    c.remesh.iterations = (160, 320, 480)
-    c.polish.epochs = 6.4  # the same share of the schedule as default's 20 epochs over 2000 iterations
-    c.remesh.max_faces = 60_000
-    return c
-
-
-def _preset_silhouette_only() -> ReconConfig:
-    # LEO's baseline: one sphere (no remeshing) deformed by a silhouette loss with smoothness and
-    # edge-length regularizers only (LEO Sec. 3.3; PyTorch3D's mesh-fitting recipe, edge weight 1).
-    # Kept from NDS: Adam and 2000 iterations (LEO: SGD lr 1.2, 15,000 iterations).
-    c = ReconConfig(preset="silhouette-only")
-    c.init.kind = "sphere"
-    c.init.sphere_subdivisions = 4
-    c.weights.shading = 0.0
-    c.weights.edge = 1.0
-    c.remesh.iterations = ()
-    return c
-
-
-PRESETS: dict[str, Callable[[], ReconConfig]] = {
-    "default": _preset_default,
-    "fast": _preset_fast,
-    "nds": _preset_nds,
-    "silhouette-only": _preset_silhouette_only,
-}
-"""Named configurations: ``default`` (NDS made fast, plus the shader polish), ``fast`` (a third
-of the schedule), ``nds`` (NDS exactly as published) and ``silhouette-only`` (LEO's baseline)."""
-
-
-def preset(name: str) -> ReconConfig:
-    if name not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
-    return PRESETS[name]()
-
-
-def scale_iterations(cfg: ReconConfig, iterations: int) -> ReconConfig:
-    """Set the iteration count and scale the remesh schedule (same mix of mesh sizes) and the
-    shader polish's steps with it."""
-    s = iterations / cfg.optim.iterations
-    cfg.remesh.iterations = tuple(int(round(i * s)) for i in cfg.remesh.iterations)
-    if cfg.polish.steps:
-        cfg.polish.steps = max(1, int(round(cfg.polish.steps * s)))
-    cfg.polish.epochs *= s
-    cfg.optim.iterations = iterations
-    return cfg
-
-
-def apply_overrides(cfg: ReconConfig, assignments: list[str]) -> ReconConfig:
-    """Set fields from ``section.field=value`` strings (``shader.encoding=gaussian``, ``seed=1``).
-
-    Values are Python literals (``True``, ``2e-3``, ``(500, 1000)``); anything else is taken as a
-    string. An unknown name is a ``ValueError`` that names it.
-    """
-    import ast
-
-    for a in assignments:
-        key, sep, value = a.partition("=")
-        *path, name = key.strip().split(".")
-        obj = cfg
-        for p in path:
-            obj = getattr(obj, p, None)
-            if not dataclasses.is_dataclass(obj):
-                break
-        is_field = dataclasses.is_dataclass(obj) and name in {f.name for f in dataclasses.fields(obj)}
-        if not (sep and value and is_field) or dataclasses.is_dataclass(getattr(obj, name)):
-            raise ValueError(f"{a!r}: no such setting (use section.field=value, e.g. shader.encoding=gaussian or seed=1)")
-        try:
-            v = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            v = value
-        old = getattr(obj, name)
-        if isinstance(old, tuple) and isinstance(v, (int, float)):
-            v = (v,)
-        elif isinstance(old, float) and isinstance(v, int) and not isinstance(v, bool):
-            v = float(v)
-        elif old is not None and not isinstance(v, type(old)) and not (isinstance(old, Path) and isinstance(v, str)):
-            raise ValueError(f"{a!r}: {key} takes a {type(old).__name__}, got {v!r}")
-        hint = typing.get_type_hints(type(obj)).get(name)
-        choices = typing.get_args(hint) if typing.get_origin(hint) is typing.Literal else ()
-        if choices and v not in choices:
-            raise ValueError(f"{a!r}: {key} is one of {', '.join(map(str, choices))}")
-        setattr(obj, name, Path(v) if isinstance(old, Path) else v)
-        if hasattr(obj, "__post_init__"):  # the section's own checks (e.g. ShaderConfig's)
-            try:
-                obj.__post_init__()
-            except ValueError:
-                setattr(obj, name, old)
-                raise
-    return cfg
-
-
-def config_to_dict(cfg: ReconConfig) -> dict:
-    def conv(x):
-        if isinstance(x, Path):
-            return str(x)
-        if isinstance(x, tuple):
-            return list(x)
-        if isinstance(x, dict):
-            return {k: conv(v) for k, v in x.items()}
-        return x
-
-    return conv(dataclasses.asdict(cfg))
-
-
-def config_from_dict(d: dict) -> ReconConfig:
-    cfg = ReconConfig()
-    for section, cls in (("init", InitConfig), ("optim", OptimConfig), ("remesh", RemeshConfig), ("weights", LossWeights), ("shader", ShaderConfig),
-                         ("polish", PolishConfig)):
-        vals = dict(d.get(section, {}))
-        known = {f.name for f in dataclasses.fields(cls)}
-        vals = {k: v for k, v in vals.items() if k in known}
-        if section == "remesh" and "iterations" in vals:
-            vals["iterations"] = tuple(vals["iterations"])
-        if section == "init" and vals.get("mesh"):
-            vals["mesh"] = Path(vals["mesh"])
-        setattr(cfg, section, cls(**vals))
-    cfg.preset = d.get("preset", "default")
-    cfg.seed = int(d.get("seed", 0))
-    cfg.lighting = d.get("lighting", "auto")
-    return cfg
-
-
-# ------------------------------------------------------------------------------ normalization
-LOSS_TERMS = ("total", "mask", "shading", "laplacian", "normal", "edge")
-"""Objective terms recorded per iteration in ``ReconstructionSession.history``."""
-
-
-@dataclass
-class Normalization:
-    """World <-> normalized space: ``X_world = scale * X_norm + center``."""
-
-    center: Tensor  # [3]
-    scale: float
-
-    @staticmethod
-    def from_bbox(bbox: Tensor) -> "Normalization":
-        bbox = bbox.double()
-        return Normalization(((bbox[0] + bbox[1]) / 2).float(), float((bbox[1] - bbox[0]).max() / 2))
-
-    def to_world(self, V: Tensor) -> Tensor:
-        return V * self.scale + self.center.to(V)
-
-    def to_norm(self, V: Tensor) -> Tensor:
-        return (V - self.center.to(V)) / self.scale
-
-    def cameras(self, cams: Cameras) -> Cameras:
-        """The same cameras seeing normalized points: ``t' = (R c + t) / s``."""
-        c = self.center.to(cams.t)
-        t = (cams.R @ c + cams.t) / self.scale
-        return Cameras(cams.K, cams.R, t, cams.width, cams.height)
-
-
-HEADLIGHT = (0.0, 0.0, -1.0)
-"""Camera-axes light direction towards the viewer (the fallback of light-aware shaders)."""
 
 _GOOD_STATE_EVERY = 50  # iterations between copies of the last good state (for roll-backs)
 
@@ -362,7 +93,8 @@ class ReconstructionSession:
         profile: bool = True,
         light_dirs: Tensor | None = None,
     ) -> None:
-        self.config = config if config is not None else ReconConfig()
+        # the session's own copy: GUI edits and the light switch never reach the caller's config
+        self.config = copy.deepcopy(config) if config is not None else ReconConfig()
         self.device = torch.device(device)
         self.lock = threading.RLock()
         self.messages: list[str] = []
@@ -395,7 +127,9 @@ class ReconstructionSession:
         self.generator = torch.Generator().manual_seed(self.config.seed)
         torch.manual_seed(self.config.seed)
         self.shader = NeuralShader(self.config.shader).to(self.device)
-        self.shader_optimizer = _adam(self.shader.parameters(), self.config.optim.lr_shader)
+        self.lr_shader = self.config.optim.lr_shader  # running step size (halved by a roll-back), like lr_vertices
+        self.shader_optimizer = _adam(self.shader.parameters(), self.lr_shader)
+        self.topology_version = 0  # +1 with every new face list (remesh, reset, resume)
         self._set_mesh(V0, F0)
         self.iteration = 0
         self.weights = copy.deepcopy(self.config.weights)  # running weights (x4 after remeshing)
@@ -405,11 +139,8 @@ class ReconstructionSession:
         self.last_views: list[int] = []
         self.last_step_seconds = 0.0
         self.remesh_count = 0
-        self.topology_version = 0
         self.rollbacks = 0
         self._last_good = None
-        self.holdout = 0  # every k-th view of the dataset was held out (metadata for run folders)
-        self.pixel_offset = 0.0  # the dataset's pixel convention (load_dataset(pixel_offset=...)), idem
         self.polished_at: int | None = None  # iteration whose mesh the shader was polished on
         self.polish_progress = 0  # polish steps done on the current iteration's mesh
         self.polish_steps = 0  # steps of the polish in progress (polish.steps, or from polish.epochs once sampled)
@@ -420,7 +151,6 @@ class ReconstructionSession:
     def from_dataset(cls, ds, config: ReconConfig | None = None, **kwargs) -> "ReconstructionSession":
         """A session on the training views of a :class:`~studio.data.Dataset` (its lights included)."""
         s = cls(ds.images, ds.masks, ds.cameras, ds.bbox, config, light_dirs=ds.light_dirs, **kwargs)
-        s.pixel_offset = float(getattr(ds, "pixel_offset", 0.0))
         if s.light_dirs is not None:
             s.log(f"lighting: each view's sun direction (from {ds.light_source}) is a shader input")
         return s
@@ -481,7 +211,7 @@ class ReconstructionSession:
         self.topology = MeshTopology(self.faces, self.base_vertices.shape[0])
         self.neighbors = face_neighbors(self.faces)
         self.offsets = torch.zeros_like(self.base_vertices, requires_grad=True)
-        self.topology_version = getattr(self, "topology_version", 0) + 1
+        self.topology_version += 1
 
     def _new_vertex_optimizer(self) -> None:
         self.vertex_optimizer = _adam([self.offsets], self.lr_vertices)
@@ -514,9 +244,9 @@ class ReconstructionSession:
                 for g in self.vertex_optimizer.param_groups:
                     g["lr"] = self.lr_vertices
             if shader is not None:
-                self.config.optim.lr_shader = float(shader)
+                self.lr_shader = float(shader)
                 for g in self.shader_optimizer.param_groups:
-                    g["lr"] = float(shader)
+                    g["lr"] = self.lr_shader
 
     def reset(self) -> None:
         """Back to the initial mesh and a fresh shader (iteration 0)."""
@@ -524,7 +254,8 @@ class ReconstructionSession:
             torch.manual_seed(self.config.seed)
             self.generator = torch.Generator().manual_seed(self.config.seed)
             self.shader = NeuralShader(self.config.shader).to(self.device)
-            self.shader_optimizer = _adam(self.shader.parameters(), self.config.optim.lr_shader)
+            self.lr_shader = self.config.optim.lr_shader
+            self.shader_optimizer = _adam(self.shader.parameters(), self.lr_shader)
             self._set_mesh(*self.initial_mesh)
             self.weights = copy.deepcopy(self.config.weights)
             self.lr_vertices = self.config.optim.lr_vertices
@@ -684,12 +415,12 @@ class ReconstructionSession:
         else:
             with torch.no_grad():
                 self.offsets.zero_()
-        self.set_lr(vertices=self.lr_vertices * 0.5, shader=self.config.optim.lr_shader * 0.5)
+        self.set_lr(vertices=self.lr_vertices * 0.5, shader=self.lr_shader * 0.5)
         self._new_vertex_optimizer()
-        self.shader_optimizer = _adam(self.shader.parameters(), self.config.optim.lr_shader)
+        self.shader_optimizer = _adam(self.shader.parameters(), self.lr_shader)
         self.log(
             f"iteration {self.iteration}: non-finite loss or gradient; rolled back to the last good state "
-            f"and halved the step sizes (vertices {self.lr_vertices:.2g}, shader {self.config.optim.lr_shader:.2g})"
+            f"and halved the step sizes (vertices {self.lr_vertices:.2g}, shader {self.lr_shader:.2g})"
         )
         return False
 
@@ -781,7 +512,7 @@ class ReconstructionSession:
                 "vertex_optimizer": self.vertex_optimizer.state_dict(),
                 "weights": dataclasses.asdict(self.weights),
                 "lr_vertices": self.lr_vertices,
-                "lr_shader": self.config.optim.lr_shader,
+                "lr_shader": self.lr_shader,
                 "remesh_count": self.remesh_count,
                 "history": {k: list(v) for k, v in self.history.items()},
                 "polished_at": self.polished_at,
@@ -803,7 +534,7 @@ class ReconstructionSession:
             self._new_vertex_optimizer()
             self.vertex_optimizer.load_state_dict(s["vertex_optimizer"])
             self.weights = LossWeights(**s["weights"])
-            self.config.optim.lr_shader = s["lr_shader"]
+            self.lr_shader = float(s["lr_shader"])
             self.iteration = int(s["iteration"])
             self.remesh_count = int(s["remesh_count"])
             self.history = {k: list(v) for k, v in s["history"].items()}
@@ -822,90 +553,3 @@ def _subset_fragments(frags, pick: Tensor):
     return dataclasses.replace(
         frags, pix=frags.pix[pick], pix_face=frags.pix_face[pick], pix_bary=frags.pix_bary[pick], pix_depth=frags.pix_depth[pick]
     )
-
-
-# ---------------------------------------------------------------------------- rendering
-@dataclass
-class RenderSnapshot:
-    """Mesh (normalized space) + shader, frozen for rendering novel views from any thread."""
-
-    vertices: Tensor
-    faces: Tensor
-    shader: NeuralShader
-    norm: Normalization
-    precision: str = "auto"
-    """"auto" (``studio.precision.resolve_precision``), "bf16" or "fp32"."""
-    light_camera: Tensor | None = None
-    """[3] light direction in camera axes for views without one of their own (shaders with
-    ``light_input``; see ``ReconstructionSession.light_camera``)."""
-    neighbors: Tensor | None = None
-    """[F, 3] face adjacency (``face_neighbors``) for antialiasing; built on first use."""
-
-    @torch.no_grad()
-    def render(
-        self, camera: Cameras, mode: str = "shaded", background: float = 0.0, light_dir: Tensor | None = None,
-        antialiased: bool = True,
-    ) -> dict[str, np.ndarray]:
-        """Render one world-unit camera.
-
-        Args:
-            camera: 1 camera (world units); its width/height set the resolution.
-            mode: "shaded" (neural shader), "normals" (world normals as colours), "mask", or
-                "depth" (camera z, world units, 0 on background).
-            light_dir: [3] unit direction towards the light, world axes, for a shader with
-                ``light_input`` (a held-out view's own light); default: ``light_camera`` turned
-                with this camera (the light keeps its place relative to the viewer).
-            antialiased: blend the image across silhouette and occlusion edges by the edge's
-                position inside the pixel (:func:`studio.render.antialias`, the same filter
-                the mask loss uses). A photo's edge pixels mix object and background; on
-                dtu_scan65_400's held-out views this took PSNR inside the mask from 24.34 to
-                24.97 dB with the same mesh and shader (the 2-pixel band along the silhouette,
-                4% of the pixels, held 17-51% of the squared error unantialiased).
-
-        Returns:
-            {"image": [H, W, 3] float32 in [0, 1], "mask": [H, W] bool (pixel centres
-            covered; not antialiased), "depth": [H, W] float32 world-unit camera depth (0 on
-            background)}.
-        """
-        cam = self.norm.cameras(camera.to(self.vertices.device, torch.float32))
-        V, F = self.vertices, self.faces
-        near, far = cam.near_far(torch.stack([V.min(0).values, V.max(0).values]), margin=0.05)
-        pos = cam.project_clip(V, near, far)
-        frags = rasterize(pos, F, (cam.height, cam.width), cull_backfaces=False)
-        H, W = cam.height, cam.width
-        mask = frags.mask[0]
-        depth = (frags.depth[0] * self.norm.scale).float()
-        img = torch.full((H * W, 3), float(background), device=V.device)
-        if len(frags.pix):
-            vn = vertex_normals(V, F)
-            if mode == "shaded":
-                g = interpolate_packed(torch.cat([V, vn], -1), frags, F)
-                vd = torch.nn.functional.normalize(cam.centers[0] - g[:, :3], dim=-1)
-                ld = None
-                if self.shader.config.light_input:
-                    if light_dir is None:
-                        lc = self.light_camera if self.light_camera is not None else torch.tensor(HEADLIGHT)
-                        light_dir = cam.R[0].T @ lc.to(cam.R)
-                    ld = torch.nn.functional.normalize(torch.as_tensor(light_dir).to(vd).reshape(1, 3), dim=-1).expand_as(vd)
-                img[frags.pix] = shade(self.shader, g[:, :3], g[:, 3:], vd, self.precision, light_dir=ld).clamp(0, 1)
-            elif mode == "normals":
-                n = torch.nn.functional.normalize(interpolate_packed(vn, frags, F), dim=-1)
-                img[frags.pix] = n * 0.5 + 0.5
-            elif mode == "mask":
-                img[frags.pix] = 1.0
-            elif mode == "depth":
-                d = frags.pix_depth
-                dn = (d - d.min()) / (d.max() - d.min()).clamp(min=1e-8)
-                img[frags.pix] = (1 - dn)[:, None].expand(-1, 3)
-            else:
-                raise ValueError(f"unknown render mode {mode!r}; use shaded, normals, mask or depth")
-        img = img.reshape(1, H, W, 3)
-        if antialiased and len(frags.pix):
-            if self.neighbors is None:
-                self.neighbors = face_neighbors(F)
-            img = antialias(img, frags, pos, F, self.neighbors).clamp(0, 1)
-        return {
-            "image": img[0].cpu().numpy(),
-            "mask": mask.cpu().numpy(),
-            "depth": depth.cpu().numpy(),
-        }

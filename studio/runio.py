@@ -1,30 +1,74 @@
-"""Run folders: what ``reconstruct`` writes and ``evaluate`` / ``render`` / the studio read.
+"""Run folders: the one reader and writer. ``reconstruct``, the studio's "Save run" and
+"Resume", ``evaluate``, ``render``, ``app.py RUN_DIR`` and the benchmarks all go through here.
 
 Layout of ``DIR``::
 
     mesh.ply        the reconstructed mesh, world units (the dataset's own)
-    shader.pt       self-describing shader checkpoint; extra = {"normalization": {...}}
-    config.json     everything needed to rerun: data path, options, the full ReconConfig
+    shader.pt       self-describing shader checkpoint; extra = {"normalization": {...}, ...}
+    config.json     {"run": RunInfo, "iteration", "normalization", "precision", "running",
+                     "recon": the full ReconConfig}: everything needed to rerun or score it
     losses.csv      per-iteration loss terms
-    snapshots/      mesh_NNNNN.ply every N iterations
-    session.pt      full session state for --resume (atomic)
+    snapshots/      mesh_NNNNN.ply every N iterations (``reconstruct --snapshot-every``)
+    session.pt      full session state for ``--resume`` and the studio's Resume (atomic)
+
+Every file is written atomically (a temporary file in the same folder, then a rename), so a
+run killed at any moment leaves the previous complete version of each file.
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
+import io
 import json
 import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import torch
 import trimesh
 
-from studio.reconstruct import Normalization, ReconstructionSession, config_to_dict
+from studio.config import config_to_dict
 from studio.shader import NeuralShader, load_shader, read_shader_checkpoint, save_shader
+from studio.snapshot import LOSS_TERMS, Normalization
+
+if TYPE_CHECKING:
+    from studio.reconstruct import ReconstructionSession
+
+MeshFormat = Literal["ply", "obj", "glb"]
+
+
+@dataclass
+class RunInfo:
+    """Where a run's training views came from: what ``evaluate`` and ``render`` need to load the
+    same views again (``config.json``'s ``run`` entry)."""
+
+    data: str | None = None
+    """Dataset folder (absolute), or None for views that came from memory."""
+    holdout: int = 0
+    """Every k-th view was held out of training (0: none)."""
+    downscale: float = 1.0
+    """The views were loaded at 1/downscale of their resolution."""
+    pixel_offset: float = 0.0
+    """The dataset's pixel convention (``load_dataset(pixel_offset=...)``)."""
+    device: str = "cpu"
+    """Torch device it trained on."""
+    command: str = ""
+    """The command line that started it (empty for the studio)."""
+
+    @staticmethod
+    def from_dict(d: dict | None) -> "RunInfo":
+        known = {f.name for f in dataclasses.fields(RunInfo)}
+        vals = {k: v for k, v in (d or {}).items() if k in known}
+        if vals.get("data") is not None:
+            vals["data"] = str(vals["data"])
+        return RunInfo(**vals)
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -44,9 +88,15 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         raise
 
 
-def mesh_bytes(V: np.ndarray, F: np.ndarray, file_type: str = "ply") -> bytes:
-    m = trimesh.Trimesh(vertices=np.asarray(V, dtype=np.float64), faces=np.asarray(F), process=False)
-    return m.export(file_type=file_type)
+def mesh_bytes(V: np.ndarray, F: np.ndarray, fmt: MeshFormat = "ply") -> bytes:
+    """A triangle mesh (V [V, 3], F [F, 3]) encoded as a PLY (binary), OBJ or GLB file."""
+    assert V.ndim == 2 and V.shape[1] == 3, V.shape
+    assert F.ndim == 2 and F.shape[1] == 3, F.shape
+    if fmt not in ("ply", "obj", "glb"):
+        raise ValueError(f"unknown mesh format {fmt!r}; use ply, obj or glb")
+    m = trimesh.Trimesh(vertices=np.asarray(V, dtype=np.float64), faces=np.asarray(F, np.int64), process=False)
+    data = m.export(file_type=fmt)
+    return data.encode() if isinstance(data, str) else bytes(data)
 
 
 def save_mesh(path: Path, V: np.ndarray, F: np.ndarray) -> None:
@@ -54,11 +104,9 @@ def save_mesh(path: Path, V: np.ndarray, F: np.ndarray) -> None:
 
 
 def write_losses_csv(path: Path, history: dict[str, list[float]]) -> None:
-    keys = ["iteration", "total", "mask", "shading", "laplacian", "normal", "edge"]
+    keys = ["iteration", *LOSS_TERMS]
     n = len(history["iteration"])
     rows = zip(*[history.get(k, [0.0] * n) for k in keys])
-    import io
-
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(keys)
@@ -67,12 +115,12 @@ def write_losses_csv(path: Path, history: dict[str, list[float]]) -> None:
     atomic_write_bytes(Path(path), buf.getvalue().encode())
 
 
-def normalization_dict(session: ReconstructionSession) -> dict:
+def normalization_dict(session: "ReconstructionSession") -> dict:
     """``{"center": [x, y, z], "scale": s}`` with ``X_world = scale * X_norm + center``."""
     return {"center": [float(c) for c in session.norm.center.cpu().tolist()], "scale": float(session.norm.scale)}
 
 
-def shader_extra(session: ReconstructionSession, dataset_path: str | os.PathLike | None = None) -> dict:
+def shader_extra(session: "ReconstructionSession", dataset_path: str | os.PathLike | None = None) -> dict:
     """The ``extra`` of a run's shader checkpoint: the scene normalization, the iteration, the
     dataset, and for light-aware shaders the default light of novel views (camera axes)."""
     extra = {
@@ -85,25 +133,54 @@ def shader_extra(session: ReconstructionSession, dataset_path: str | os.PathLike
     return extra
 
 
-def save_run(session: ReconstructionSession, out: Path, run_info: dict | None = None, state: bool = True) -> None:
-    """Write mesh.ply, shader.pt, config.json, losses.csv (and session.pt) for ``session``."""
+def shader_bytes(session: "ReconstructionSession", info: RunInfo | None = None) -> bytes:
+    """The shader checkpoint (``save_shader`` format, as in ``shader.pt``) as bytes, for a download."""
+    with session.lock, tempfile.TemporaryDirectory() as tmp:
+        path = save_shader(session.shader, Path(tmp) / "shader.pt", extra=shader_extra(session, (info or RunInfo()).data))
+        return path.read_bytes()
+
+
+def save_run(session: "ReconstructionSession", out: str | os.PathLike, info: RunInfo | None = None,
+             state: bool = True) -> Path:
+    """Write mesh.ply, shader.pt, config.json, losses.csv (and session.pt) for ``session``.
+
+    The files are taken under ``session.lock`` (one consistent iteration) and each is written
+    atomically. Returns the folder.
+    """
     out = Path(out)
+    info = info if info is not None else RunInfo()
     out.mkdir(parents=True, exist_ok=True)
     with session.lock:
         V, F = session.mesh_world()
-        norm = normalization_dict(session)
         save_mesh(out / "mesh.ply", V, F)
-        save_shader(session.shader, out / "shader.pt", extra=shader_extra(session, (run_info or {}).get("data")))
-        cfg = {"run": run_info or {}, "iteration": session.iteration, "normalization": norm,
-               "precision": session.precision_choice.as_dict(), "recon": config_to_dict(session.config)}
+        save_shader(session.shader, out / "shader.pt", extra=shader_extra(session, info.data))
+        cfg = {
+            "run": info.as_dict(),
+            "iteration": int(session.iteration),
+            "normalization": normalization_dict(session),
+            "precision": session.precision_choice.as_dict(),
+            "running": {"weights": dataclasses.asdict(session.weights), "lr_vertices": float(session.lr_vertices),
+                        "lr_shader": float(session.lr_shader)},
+            "recon": config_to_dict(session.config),
+        }
         atomic_write_bytes(out / "config.json", json.dumps(cfg, indent=2).encode())
         write_losses_csv(out / "losses.csv", session.history)
         if state:
-            import io
-
             buf = io.BytesIO()
             torch.save(session.state_dict(), buf)
             atomic_write_bytes(out / "session.pt", buf.getvalue())
+    return out
+
+
+def load_session_state(root: str | os.PathLike, device: str | torch.device = "cpu") -> dict:
+    """``session.pt`` of a run folder, for ``ReconstructionSession.load_state_dict``."""
+    path = Path(root) / "session.pt"
+    if not path.is_file():
+        raise RunError(f"{path}: nothing to resume from (no saved session; save a run or run `studio reconstruct` first)")
+    try:
+        return torch.load(path, map_location=device, weights_only=False)
+    except Exception as e:  # noqa: BLE001 - torch raises many kinds on a corrupt file
+        raise RunError(f"{path}: unreadable session state ({type(e).__name__}: {e})") from None
 
 
 class RunError(ValueError):
@@ -112,6 +189,8 @@ class RunError(ValueError):
 
 @dataclass
 class Run:
+    """A finished (or checkpointed) run folder, read back by :func:`load_run`."""
+
     root: Path
     vertices: np.ndarray  # [V, 3] world units
     faces: np.ndarray  # [F, 3]
@@ -121,16 +200,21 @@ class Run:
     light_camera: torch.Tensor | None = None  # [3] default light of novel views (light-aware shaders)
 
     @property
+    def info(self) -> RunInfo:
+        """Where its training views came from (``config.json``'s ``run``)."""
+        return RunInfo.from_dict(self.config.get("run"))
+
+    @property
     def data(self) -> str | None:
-        return self.config.get("run", {}).get("data")
+        return self.info.data
 
     @property
     def holdout(self) -> int:
-        return int(self.config.get("run", {}).get("holdout", 0) or 0)
+        return int(self.info.holdout or 0)
 
     @property
     def downscale(self) -> float:
-        return float(self.config.get("run", {}).get("downscale", 1.0) or 1.0)
+        return float(self.info.downscale or 1.0)
 
     @property
     def precision(self) -> str:
@@ -145,7 +229,7 @@ class Run:
     @property
     def pixel_offset(self) -> float:
         """The pixel convention the run's data was loaded with (``load_dataset(pixel_offset=...)``)."""
-        return float(self.config.get("run", {}).get("pixel_offset", 0.0) or 0.0)
+        return float(self.info.pixel_offset or 0.0)
 
 
 def load_run(root: Path, need_shader: bool = True) -> Run:

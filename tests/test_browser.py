@@ -41,7 +41,8 @@ def canvas_pixels(page) -> np.ndarray:
 
 
 def test_studio_in_headless_chromium(tmp_path):
-    from studio.reconstruct import ReconstructionSession, preset
+    from studio.config import preset
+    from studio.reconstruct import ReconstructionSession
     from studio.ui import Studio, StudioOptions
     from studio.ui.browser import chromium, dismiss_notifications, drag_camera, open_studio
     from studio.ui.demo import sphere_dataset
@@ -68,13 +69,13 @@ def test_studio_in_headless_chromium(tmp_path):
             # software WebGL draws when it gets the CPU)
             assert wait_until(lambda: canvas_pixels(page).std() > 5, timeout=30)
             with_mesh = canvas_pixels(page)
-            studio.mesh_handle.visible = False
+            studio.scene.mesh.visible = False
 
             def changed() -> float:
                 return float((np.abs(with_mesh - canvas_pixels(page)).max(-1) > 30).mean())
 
             assert wait_until(lambda: changed() > 0.01, timeout=30), f"only {changed():.4f} of the canvas changed when hiding the mesh"
-            studio.mesh_handle.visible = True
+            studio.scene.mesh.visible = True
 
             # 2. a loss weight typed into the GUI reaches the session
             field = page.get_by_label("Mask", exact=True)
@@ -88,7 +89,7 @@ def test_studio_in_headless_chromium(tmp_path):
             page.get_by_role("button", name="Start").click()
             assert wait_until(lambda: session.iteration > 5)
             page.get_by_role("button", name="Pause").click()
-            assert wait_until(lambda: studio.state == "paused")
+            assert wait_until(lambda: studio.runner.state == "paused")
             status = page.get_by_text(re.compile(r"iteration \d+ /")).first
             # the step in flight ends and the status line catches up with it
             assert wait_until(lambda: f"iteration {session.iteration} /" in status.inner_text(), timeout=20), status.inner_text()
@@ -104,7 +105,7 @@ def test_studio_in_headless_chromium(tmp_path):
             # 4. a camera drag brings a neural novel view rendered for this client
             page.get_by_label("Render mode").click()
             page.get_by_role("option", name="neural shading").click()
-            assert wait_until(lambda: studio.gui_mode.value == "neural shading")
+            assert wait_until(lambda: studio.panels.view.mode.value == "neural shading")
             assert wait_until(lambda: renderer.rendered_full >= 1, timeout=20)
             before, before_full, before_low = renderer.rendered, renderer.rendered_full, renderer.rendered_low
             # low-resolution previews come while the camera moves, at the render thread's pace:

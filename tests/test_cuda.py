@@ -18,7 +18,8 @@ ITERATIONS = 40  # before the first remesh of the scaled schedule below
 
 
 def _run(ds, device: str):
-    from studio.reconstruct import ReconstructionSession, preset
+    from studio.config import preset
+    from studio.reconstruct import ReconstructionSession
 
     cfg = preset("default")
     cfg.optim.iterations = 1000

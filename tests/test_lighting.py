@@ -12,7 +12,8 @@ import torch
 
 from scene_utils import dented_sphere, render_truth, ring_cameras, write_nds
 from studio.data import DatasetError, load_dataset
-from studio.reconstruct import ReconstructionError, ReconstructionSession, preset
+from studio.config import preset
+from studio.reconstruct import ReconstructionError, ReconstructionSession
 from studio.shader import NeuralShader, ShaderConfig, light_features, load_shader, save_shader, shade
 
 
@@ -161,7 +162,7 @@ def test_light_input_without_lights_is_a_clear_error(tmp_path):
 
 
 def test_studio_sun_angles_round_trip():
-    from studio.ui.server import sun_angles, sun_vector
+    from studio.ui.panels.view import sun_angles, sun_vector
 
     np.testing.assert_allclose(sun_vector(0, 0), [0, 0, -1], atol=1e-12)  # behind the viewer
     np.testing.assert_allclose(sun_vector(90, 0), [1, 0, 0], atol=1e-12)  # to the right
@@ -174,7 +175,7 @@ def test_studio_renders_novel_views_under_the_users_sun(random_sun_scene):
     pytest.importorskip("viser")
     from net_utils import free_port
     from studio.ui import Studio, StudioOptions
-    from studio.ui.server import sun_vector
+    from studio.ui.panels.view import sun_vector
 
     root, ds = random_sun_scene
     cfg = preset("fast")
@@ -183,12 +184,12 @@ def test_studio_renders_novel_views_under_the_users_sun(random_sun_scene):
     session.run(150)  # long enough that the head has learnt the sun (difference 0.0117 in bf16 after 60)
     st = Studio(session, ds, port=free_port(), options=StudioOptions(autostart=False, eval_every=0)).start()
     try:
-        assert st.gui_sun is not None  # sliders only for a light-aware shader
+        assert st.panels.view.sun is not None  # sliders only for a light-aware shader
         cam = ds.heldout.cameras[0]
-        st.gui_sun[0].value, st.gui_sun[1].value = 90.0, 0.0  # sun to the viewer's right
+        st.panels.view.sun[0].value, st.panels.view.sun[1].value = 90.0, 0.0  # sun to the viewer's right
         torch.testing.assert_close(st.novel_light(cam), cam.R[0].T @ torch.tensor(sun_vector(90, 0), dtype=torch.float32))
         right = st.render_view(cam, "shaded")["image"]
-        st.gui_sun[0].value = -90.0
+        st.panels.view.sun[0].value = -90.0
         left = st.render_view(cam, "shaded")["image"]
         print(f"measured: sun slider changes the view by {np.abs(right - left).mean():.4f} (limit 0.01)")
         assert np.abs(right - left).mean() > 0.01  # the sun slider changes the picture

@@ -14,7 +14,8 @@ from scene_utils import dented_sphere, make_scene, ring_cameras
 from studio.data import load_dataset
 from studio.metrics import psnr
 from studio.polish import cosine_lr, gbuffer_samples
-from studio.reconstruct import ReconstructionSession, preset, scale_iterations
+from studio.config import preset, scale_iterations
+from studio.reconstruct import ReconstructionSession
 
 
 def test_samples_are_the_first_surface_hits_of_the_pixel_rays():

@@ -31,18 +31,17 @@ from studio.poses import (
     recover_poses,
     select_sequence,
 )
-from studio.poses_math import (
+from studio.poses.rotations import (
     Similarity,
     align_trajectory,
-    dice_loss,
     geodesic_deg,
     pose_errors,
     so3_exp,
     so3_log,
     super_fibonacci,
-    tversky_loss,
     umeyama,
 )
+from studio.poses.silhouettes import dice_loss, tversky_loss
 
 N_VIEWS, SIZE, FOV = 12, 64, 25.0
 # Measured on this scene (true shape as the model, settings of the `recovered` fixture): mean geodesic

@@ -129,8 +129,9 @@ def test_session_and_run_folder_record_the_request_the_choice_and_the_reason(tmp
     import json
 
     from studio.data import load_dataset
-    from studio.reconstruct import ReconstructionSession, preset, scale_iterations
-    from studio.runio import load_run, save_run
+    from studio.config import preset, scale_iterations
+    from studio.reconstruct import ReconstructionSession
+    from studio.runio import RunInfo, load_run, save_run
     from scene_utils import make_scene
 
     _cpu(monkeypatch, False, False, probe=(0.002, 0.035))
@@ -141,7 +142,7 @@ def test_session_and_run_folder_record_the_request_the_choice_and_the_reason(tmp
     assert s.precision == "fp32" and s.precision_choice.requested == "auto"
     assert any(m.startswith("precision fp32 (requested auto") for m in logs)
     s.step()
-    save_run(s, tmp_path / "run", {"data": "x"}, state=False)
+    save_run(s, tmp_path / "run", RunInfo("x"), state=False)
     rec = json.loads((tmp_path / "run" / "config.json").read_text())
     assert rec["precision"]["requested"] == "auto" and rec["precision"]["precision"] == "fp32"
     assert "probe" in rec["precision"]["reason"]

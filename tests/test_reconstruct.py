@@ -14,7 +14,8 @@ import torch
 from scene_utils import make_scene, render_truth, ring_cameras, dented_sphere
 from studio.data import load_dataset
 from studio.metrics import surface_metrics
-from studio.reconstruct import PRESETS, ReconstructionSession, apply_overrides, config_from_dict, config_to_dict, preset
+from studio.config import PRESETS, apply_overrides, config_from_dict, config_to_dict, preset
+from studio.reconstruct import ReconstructionSession
 
 
 def _session(tmp_path, iterations=300, **kw):

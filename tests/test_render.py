@@ -223,7 +223,7 @@ def test_antialias_coverage_is_area_like():
 def test_rendered_views_are_antialiased_like_pixel_area_coverage():
     """RenderSnapshot.render blends edge pixels by the covered part of the pixel (a box filter),
     in every mode, while its "mask" (used for IoU) stays the binary pixel-centre coverage."""
-    from studio.reconstruct import Normalization, RenderSnapshot
+    from studio.snapshot import Normalization, RenderSnapshot
     from studio.shader import NeuralShader, ShaderConfig
 
     H = W = 16

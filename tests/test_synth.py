@@ -13,11 +13,15 @@ import pytest
 import torch
 import trimesh
 
+from studio import cli
 from studio.cameras import Cameras, intrinsics_from_fov
-from studio.data import synth
-from studio.data.procedural import default_scene, satellite, satellite_parts
-from studio.data.synth import Shading, SynthConfig, load_parts, merge_parts, render, run_synth, synthesize
+from studio.data.default_scene import default_scene
+from studio.data.motion import trajectory
+from studio.data.procedural import satellite, satellite_parts
+from studio.data.scene_parts import load_parts, merge_parts
+from studio.data.synth import SynthConfig, SynthError, run_synth, synthesize
 from studio.data.textures import foil_texture, sample_texture, solar_cell_texture
+from studio.data.truth_render import Shading, render
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 HUBBLE = SHARED_DATA / "hubble" / "hubble.glb"
@@ -232,7 +236,7 @@ def test_subdivision_is_conforming_and_does_not_change_the_picture():
         e = tm.edges_sorted[trimesh.grouping.group_rows(tm.edges_sorted, require_count=1)]
         return np.linalg.norm(tm.vertices[e[:, 0]] - tm.vertices[e[:, 1]], axis=1).sum()
     assert abs(boundary_length(fine) - boundary_length(plain)) < 1e-4
-    motion = synth.trajectory("orbit", 2, np.zeros(3), 20.0)
+    motion = trajectory("orbit", 2, np.zeros(3), 20.0)
     cam = Cameras(intrinsics_from_fov(25, 48, 48).expand(2, 3, 3), motion.R, motion.t, 48, 48)
     light = torch.from_numpy(motion.light_dirs).float()
     a, ca = render(plain, cam, light, supersample=1)
@@ -255,7 +259,7 @@ def _rotation_angle(R: np.ndarray) -> np.ndarray:
 def test_trajectories_move_at_constant_rates(kind):
     n, dist = 24, 30.0
     center = np.array([0.3, -1.0, 2.0])
-    m = synth.trajectory(kind, n, center, dist, seed=3)
+    m = trajectory(kind, n, center, dist, seed=3)
     R, t = m.R, m.t
     np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
     np.testing.assert_allclose(np.linalg.det(R), 1, atol=1e-12)
@@ -357,19 +361,59 @@ def test_hubble_glb_loads_with_textures_and_renders(tmp_path):
     assert img[..., 2][a].mean() > 30  # blue solar panels and lit metal
 
 
-def test_run_synth_reports_unreadable_meshes_in_one_line(tmp_path, capsys):
+def test_run_synth_raises_on_bad_input(tmp_path):
     missing = tmp_path / "nope.glb"
-    assert run_synth(SynthConfig(mesh=missing, out=tmp_path / "o1")) == 1
-    err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and str(missing) in err
+    with pytest.raises(SynthError, match="mesh file not found"):
+        run_synth(SynthConfig(mesh=missing, out=tmp_path / "o1"))
+    with pytest.raises(SynthError, match="satellite"):
+        run_synth(SynthConfig(procedural="teapot", out=tmp_path / "o3"))
+    with pytest.raises(SynthError, match="exactly one"):
+        run_synth(SynthConfig(out=tmp_path / "o4"))  # neither mesh nor procedural
+    assert not any(tmp_path.iterdir())  # nothing written
+
+
+def _cli_exit(argv: list[str], capsys) -> tuple[int, str]:
+    """Run ``python -m studio ARGV`` in-process: (exit code, stderr)."""
+    with pytest.raises(SystemExit) as e:
+        cli.main(argv)
+    return e.value.code, capsys.readouterr().err
+
+
+def test_synth_cli_reports_bad_input_in_one_line_with_exit_code_2(tmp_path, capsys):
     junk = tmp_path / "junk.glb"
     junk.write_bytes(b"this is not a gltf file")
-    assert run_synth(SynthConfig(mesh=junk, out=tmp_path / "o2")) == 1
-    err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and str(junk) in err
-    assert run_synth(SynthConfig(procedural="teapot", out=tmp_path / "o3")) == 1
-    assert "satellite" in capsys.readouterr().err
-    assert run_synth(SynthConfig(out=tmp_path / "o4")) == 1  # neither mesh nor procedural
+    cases = [
+        ([str(tmp_path / "nope.glb")], str(tmp_path / "nope.glb")),
+        ([str(junk)], str(junk)),
+        (["--procedural", "nosuch"], "satellite"),  # names the objects available
+        ([], "--procedural"),  # neither mesh nor procedural
+    ]
+    for args, expect in cases:
+        code, err = _cli_exit(["synth", *args, "--out", str(tmp_path / "out")], capsys)
+        assert code == 2, (args, err)
+        assert err.startswith("error: ") and err.strip().count("\n") == 0 and expect in err, (args, err)
+    assert not (tmp_path / "out").exists()
+
+
+def test_procedural_and_synth_do_not_import_each_other():
+    """procedural builds meshes only; synth imports it; default_scene sits above both."""
+    import ast
+
+    import studio.data.procedural as procedural
+    import studio.data.synth as synth_module
+
+    def imported(module) -> set[str]:
+        names = set()
+        for node in ast.walk(ast.parse(Path(module.__file__).read_text())):  # functions' bodies too
+            if isinstance(node, ast.ImportFrom) and node.module:
+                names.add(node.module)
+            elif isinstance(node, ast.Import):
+                names.update(a.name for a in node.names)
+        return names
+
+    assert not {"studio.data.synth", "studio.data.default_scene"} & imported(procedural)
+    assert "studio.data.procedural" in imported(synth_module)
+    assert "studio.data.default_scene" not in imported(synth_module)
 
 
 def test_default_scene_is_cached(tmp_path):

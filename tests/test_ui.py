@@ -15,9 +15,13 @@ import torch
 
 pytest.importorskip("viser")
 
-from studio.reconstruct import ReconstructionSession, config_from_dict, preset  # noqa: E402
+from studio.config import config_from_dict, preset  # noqa: E402
+
+from studio.reconstruct import ReconstructionSession
 from studio.shader import load_shader, read_shader_checkpoint  # noqa: E402
-from studio.ui import RenderOptions, Studio, StudioOptions, camera_from_viser, mesh_bytes, save_run  # noqa: E402
+from studio.runio import RunInfo, mesh_bytes, save_run  # noqa: E402
+from studio.ui import RenderOptions, Studio, StudioOptions, camera_from_viser  # noqa: E402
+from studio.ui.runner import parse_schedule  # noqa: E402
 from studio.ui.demo import sphere_dataset  # noqa: E402
 from studio.ui.render_thread import VISER_MAX_DEPTH, ClientRenderer, background_depth  # noqa: E402
 
@@ -81,16 +85,16 @@ def test_background_depth_marks_background_far_and_gives_up_beyond_viser_range()
 def test_gui_weights_and_learning_rates_reach_the_session(studio):
     s = studio.session
     for key, value in (("mask", 3.5), ("shading", 0.25), ("laplacian", 12.0), ("normal", 0.05), ("shading_fraction", 0.4)):
-        studio.gui_weights[key].value = value
+        studio.panels.weights.weights[key].value = value
         assert getattr(s.weights, key) == pytest.approx(value), key
-    studio.gui_lr_vertices.value = 5e-4
-    studio.gui_lr_shader.value = 2e-3
+    studio.panels.weights.lr_vertices.value = 5e-4
+    studio.panels.weights.lr_shader.value = 2e-3
     assert s.lr_vertices == pytest.approx(5e-4)
     assert all(g["lr"] == pytest.approx(5e-4) for g in s.vertex_optimizer.param_groups)
-    assert s.config.optim.lr_shader == pytest.approx(2e-3)
+    assert s.lr_shader == pytest.approx(2e-3) and s.config.optim.lr_shader == pytest.approx(1e-3)
     assert all(g["lr"] == pytest.approx(2e-3) for g in s.shader_optimizer.param_groups)
     # the next step uses the new weights: the total is the weighted sum with them
-    studio.step_once()
+    studio.runner.step_once()
     h = s.history
     w = s.weights
     total = w.mask * h["mask"][-1] + w.shading * h["shading"][-1] + w.laplacian * h["laplacian"][-1] + w.normal * h["normal"][-1]
@@ -99,61 +103,61 @@ def test_gui_weights_and_learning_rates_reach_the_session(studio):
 
 def test_gui_remesh_controls_and_iterations(studio):
     s = studio.session
-    studio.gui_schedule.value = "30, 10 20"
+    studio.panels.remesh.schedule.value = "30, 10 20"
     assert s.config.remesh.iterations == (10, 20, 30)
-    studio.gui_schedule.value = "10, banana"  # rejected: the schedule stays and the text reverts
+    studio.panels.remesh.schedule.value = "10, banana"  # rejected: the schedule stays and the text reverts
     assert s.config.remesh.iterations == (10, 20, 30)
-    assert studio.gui_schedule.value == "10, 20, 30"
-    studio.gui_edge_factor.value = 0.7
+    assert studio.panels.remesh.schedule.value == "10, 20, 30"
+    studio.panels.remesh.edge_factor.value = 0.7
     assert s.config.remesh.edge_length_factor == pytest.approx(0.7)
-    studio.gui_iterations.value = 123
+    studio.panels.run.iterations.value = 123
     assert s.config.optim.iterations == 123
     with pytest.raises(ValueError, match="-5"):
-        Studio.parse_schedule("-5")
+        parse_schedule("-5")
 
 
 def test_gui_shows_weights_the_session_changed_itself(studio):
     s = studio.session
     lap = s.weights.laplacian
-    assert studio.remesh_now()
+    assert studio.runner.remesh_now()
     assert s.weights.laplacian == pytest.approx(lap * s.config.remesh.laplacian_factor)
-    assert wait_until(lambda: studio.gui_weights["laplacian"].value == pytest.approx(s.weights.laplacian))
-    assert wait_until(lambda: studio.gui_lr_vertices.value == pytest.approx(s.lr_vertices))
+    assert wait_until(lambda: studio.panels.weights.weights["laplacian"].value == pytest.approx(s.weights.laplacian))
+    assert wait_until(lambda: studio.panels.weights.lr_vertices.value == pytest.approx(s.lr_vertices))
 
 
 # ------------------------------------------------------------------------- run control
 def test_pause_stops_iterations_and_resume_goes_on(studio):
     s = studio.session
-    assert studio.gui_run.label == "Start"
-    studio.gui_run.value = True  # the button's callbacks, as a click
-    assert studio.state == "training"
+    assert studio.panels.run.button.label == "Start"
+    studio.panels.run.button.value = True  # the button's callbacks, as a click
+    assert studio.runner.state == "training"
     assert wait_until(lambda: s.iteration >= 3)
-    assert studio.gui_run.label == "Pause"
-    studio.gui_run.value = True
-    assert studio.state == "paused"
+    assert studio.panels.run.button.label == "Pause"
+    studio.panels.run.button.value = True
+    assert studio.runner.state == "paused"
     time.sleep(0.3)  # a step in flight may finish
     it = s.iteration
     time.sleep(0.5)
     assert s.iteration == it
-    assert studio.gui_run.label == "Resume"
-    studio.resume()
+    assert studio.panels.run.button.label == "Resume"
+    studio.runner.resume()
     assert wait_until(lambda: s.iteration > it + 2)
-    studio.pause()
+    studio.runner.pause()
 
 
 def test_training_completes_at_the_iteration_count(studio):
     s = studio.session
-    studio.gui_iterations.value = 4
-    studio.resume()
-    assert wait_until(lambda: studio.state == "completed")
+    studio.panels.run.iterations.value = 4
+    studio.runner.resume()
+    assert wait_until(lambda: studio.runner.state == "completed")
     assert s.iteration == 4
     assert s.polished_at == 4 and len(s.polish_history) == 15  # the shader polish ran before "completed"
     assert any("shader polished" in m for m in s.messages)
-    studio.resume()  # nothing more to do
-    assert studio.state == "completed"
-    studio.gui_iterations.value = 6
-    studio.resume()
-    assert wait_until(lambda: studio.state == "completed" and s.iteration == 6)
+    studio.runner.resume()  # nothing more to do
+    assert studio.runner.state == "completed"
+    studio.panels.run.iterations.value = 6
+    studio.runner.resume()
+    assert wait_until(lambda: studio.runner.state == "completed" and s.iteration == 6)
     assert s.polished_at == 6 and len(s.polish_history) == 30  # polished again on the new mesh
 
 
@@ -161,56 +165,56 @@ def test_step_once_and_reset_restore_the_initial_mesh(studio):
     s = studio.session
     V0, F0 = s.mesh_world()
     for _ in range(3):
-        studio.step_once()
-    assert s.iteration == 3 and studio.state == "paused"
+        studio.runner.step_once()
+    assert s.iteration == 3 and studio.runner.state == "paused"
     V1, _ = s.mesh_world()
     assert np.abs(V1 - V0).max() > 0
-    assert wait_until(lambda: np.allclose(studio.mesh_handle.vertices, V1))  # the browser's copy follows
-    studio.reset()
+    assert wait_until(lambda: np.allclose(studio.scene.mesh.vertices, V1))  # the browser's copy follows
+    studio.runner.reset()
     assert s.iteration == 0
     V2, F2 = s.mesh_world()
     np.testing.assert_allclose(V2, V0, atol=1e-6)
     np.testing.assert_array_equal(F2, F0)
-    assert wait_until(lambda: np.allclose(studio.mesh_handle.vertices, V0, atol=1e-6))
+    assert wait_until(lambda: np.allclose(studio.scene.mesh.vertices, V0, atol=1e-6))
 
 
 def test_remesh_replaces_the_browser_mesh(studio):
     s = studio.session
     n_faces = len(s.faces)
-    studio.gui_edge_factor.value = 0.5
-    studio.gui_remesh.value = True
+    studio.panels.remesh.edge_factor.value = 0.5
+    studio.panels.remesh.button.value = True
     assert len(s.faces) > n_faces
-    assert wait_until(lambda: len(studio.mesh_handle.faces) == len(s.faces)), (len(studio.mesh_handle.faces), studio.errors)
+    assert wait_until(lambda: len(studio.scene.mesh.faces) == len(s.faces)), (len(studio.scene.mesh.faces), studio.errors)
     assert any(p["full"] for p in studio.mesh_pushes)
 
 
 def test_frustum_highlight_follows_the_sampled_view(studio):
-    studio.step_once()
+    studio.runner.step_once()
     (v,) = studio.session.last_views
-    assert wait_until(lambda: tuple(studio.frusta[v].color) != tuple(studio.frusta[(v + 1) % len(studio.frusta)].color))
+    assert wait_until(lambda: tuple(studio.scene.frusta[v].color) != tuple(studio.scene.frusta[(v + 1) % len(studio.scene.frusta)].color))
 
 
 # ------------------------------------------------------------------------- panels
 def test_plots_timings_and_heldout_metrics(studio):
     for _ in range(3):
-        studio.step_once()
-    assert wait_until(lambda: len(studio.gui_loss_plot.data[0]) == 3)
-    assert "rasterization" in studio.gui_timings.content
-    rows = studio.timing_rows()
+        studio.runner.step_once()
+    assert wait_until(lambda: len(studio.panels.plots.loss.data[0]) == 3)
+    assert "rasterization" in studio.panels.plots.timings.content
+    rows = studio.runner.timing_rows()
     it = next(r for r in rows if r["stage"] == "iteration")
     assert it["window_ms"] > 0
-    res = studio.evaluate_heldout()
+    res = studio.runner.evaluate_heldout()
     assert 0 <= res["iou"] <= 1 and math.isfinite(res["psnr"])
-    assert wait_until(lambda: len(studio.gui_eval_plot.data[0]) == 1)
+    assert wait_until(lambda: len(studio.panels.plots.eval.data[0]) == 1)
     click = type("Event", (), {"client": None})()
     studio._frustum_click_handler("heldout", 1)(click)
-    assert "held-out view" in studio.gui_compare_text.content
-    assert not studio.heldout_frusta[1].visible  # the camera sits in it: its thumbnail would cover the view
+    assert "held-out view" in studio.panels.view.compare_text.content
+    assert not studio.scene.heldout_frusta[1].visible  # the camera sits in it: its thumbnail would cover the view
     studio._frustum_click_handler("train", 2)(click)
-    assert studio.heldout_frusta[1].visible and not studio.frusta[2].visible
+    assert studio.scene.heldout_frusta[1].visible and not studio.scene.frusta[2].visible
     stats = studio.show_comparison("train", 0)
     assert 0 <= stats["iou"] <= 1
-    img = studio.gui_compare.image
+    img = studio.panels.view.compare.image
     assert img.shape[1] > 3 * img.shape[0] - 1  # photo | render | error side by side
 
 
@@ -218,7 +222,7 @@ def test_eval_thread_runs_every_n_iterations(dataset):
     opts = StudioOptions(autostart=True, eval_every=3)
     st = Studio(make_session(dataset), dataset, port=free_port(), options=opts).start()
     try:
-        assert wait_until(lambda: len(st.eval_history["iteration"]) >= 2, timeout=20)
+        assert wait_until(lambda: len(st.runner.eval_history["iteration"]) >= 2, timeout=20)
     finally:
         st.stop()
     assert st.errors == []
@@ -288,58 +292,58 @@ def test_render_thread_low_res_while_moving_full_res_when_still(dataset):
 
 
 def test_studio_snapshot_does_not_wait_for_training(studio):
-    with studio.render_snapshot():
+    with studio.runner.render_snapshot():
         pass
-    studio.resume()
+    studio.runner.resume()
     assert wait_until(lambda: studio.session.iteration > 2)
     with studio.session.lock:  # as if a long step were running
         t0 = time.perf_counter()
-        with studio.render_snapshot() as snap:
+        with studio.runner.render_snapshot() as snap:
             assert time.perf_counter() - t0 < 0.05
     assert snap is not None
-    studio.pause()
+    studio.runner.pause()
 
 
 def test_priority_render_holds_training_back(studio, dataset):
     s = studio.session
     studio.options.priority_wait = 5.0
-    studio.resume()
+    studio.runner.resume()
     assert wait_until(lambda: s.iteration > 1)
-    with studio._priority_cv:
-        studio._priority_renders += 1  # a still view is being rendered
+    with studio.runner._priority_cv:
+        studio.runner._priority_renders += 1  # a still view is being rendered
     time.sleep(0.3)  # the step in flight ends
     it = s.iteration
     time.sleep(0.4)
     assert s.iteration == it
-    with studio._priority_cv:
-        studio._priority_renders -= 1
-        studio._priority_cv.notify_all()
+    with studio.runner._priority_cv:
+        studio.runner._priority_renders -= 1
+        studio.runner._priority_cv.notify_all()
     assert wait_until(lambda: s.iteration > it)
     pose = dataset.cameras.viser_poses()[0]
     cam = camera_from_viser(pose["wxyz"], pose["position"], pose["fov"], 1.0, 32)
     assert studio.render_view(cam, "shaded", priority=True)["image"].shape == (32, 32, 3)
-    assert studio._priority_renders == 0
-    studio.pause()
+    assert studio.runner._priority_renders == 0
+    studio.runner.pause()
 
 
 def test_snapshot_pool_never_overwrites_a_shader_in_use(studio):
-    with studio.render_snapshot() as held:
+    with studio.runner.render_snapshot() as held:
         frozen = [p.detach().clone() for p in held.shader.parameters()]
         for _ in range(3):
-            studio.step_once()
-            with studio.render_snapshot() as newer:  # paused: a current snapshot at once
+            studio.runner.step_once()
+            with studio.runner.render_snapshot() as newer:  # paused: a current snapshot at once
                 assert newer.shader is not held.shader
         for a, b in zip(frozen, held.shader.parameters()):
             torch.testing.assert_close(a, b)  # untouched while in use
     # the newest snapshot equals the session's shader and shades like it; the pool stays small
-    with studio.render_snapshot() as snap:
+    with studio.runner.render_snapshot() as snap:
         for a, b in zip(snap.shader.parameters(), studio.session.shader.parameters()):
             torch.testing.assert_close(a, b.detach())
         x = torch.rand(1500, 3)
         n = torch.nn.functional.normalize(torch.randn(1500, 3), dim=-1)
         with torch.no_grad():
             torch.testing.assert_close(snap.shader(x, n, -n), studio.session.shader(x, n, -n))
-    assert len(studio._shader_pool) <= 3
+    assert len(studio.runner._shader_pool) <= 3
 
 
 # ------------------------------------------------------------------------- export and server
@@ -358,8 +362,8 @@ def test_mesh_bytes_round_trip():
 def test_save_run_writes_a_loadable_run_folder(studio, tmp_path):
     import trimesh
 
-    studio.step_once()
-    out = save_run(studio.session, "/data/sphere", tmp_path / "run")
+    studio.runner.step_once()
+    out = save_run(studio.session, tmp_path / "run", RunInfo("/data/sphere", holdout=4))
     V, F = studio.session.mesh_world()
     m = trimesh.load(out / "mesh.ply", process=False)
     np.testing.assert_allclose(m.vertices, V, atol=1e-5)  # world units
@@ -372,18 +376,18 @@ def test_save_run_writes_a_loadable_run_folder(studio, tmp_path):
     for a, b in zip(shader.state_dict().values(), studio.session.shader.state_dict().values()):
         torch.testing.assert_close(a, b.cpu())
     cfg_dict = json.loads((out / "config.json").read_text())
-    assert cfg_dict["dataset"].endswith("sphere") and cfg_dict["iteration"] == 1
-    cfg = config_from_dict(cfg_dict)
+    assert cfg_dict["run"]["data"].endswith("sphere") and cfg_dict["run"]["holdout"] == 4 and cfg_dict["iteration"] == 1
+    cfg = config_from_dict(cfg_dict["recon"])
     assert cfg.remesh.iterations == studio.session.config.remesh.iterations
     # the GUI's button writes the same layout into the folder typed in the run folder field,
     # resolved inside the runs root (the fixture's run_dir is tmp_path / "run")
     assert studio.runs_root == tmp_path.resolve()
-    studio.gui_run_dir.value = "run2"
-    studio.gui_save.value = True
+    studio.panels.export.run_dir.value = "run2"
+    studio.panels.export.save.value = True
     assert (tmp_path / "run2" / "shader.pt").is_file() and (tmp_path / "run2" / "mesh.ply").is_file()
     for outside in ("../escaped", "/tmp/studio-escaped-run"):
-        studio.gui_run_dir.value = outside
-        studio.gui_save.value = True
+        studio.panels.export.run_dir.value = outside
+        studio.panels.export.save.value = True
     assert len(studio.save_errors) == 2 and "outside" in studio.save_errors[0]
     assert not (tmp_path.parent / "escaped").exists() and not Path("/tmp/studio-escaped-run").exists()
 
@@ -398,7 +402,7 @@ def test_headless_server_starts_and_stops(dataset):
             assert b"<html" in resp.read(2000).lower()
     finally:
         st.stop()
-    assert not any(t.is_alive() for t in st._threads)
+    assert len(st.threads) == 3 and not any(t.is_alive() for t in st.threads)
     with pytest.raises(OSError):
         urllib.request.urlopen(f"http://127.0.0.1:{port}", timeout=2)
 
@@ -453,7 +457,7 @@ def test_a_run_saved_in_the_studio_is_evaluated_and_resumed_by_the_cli(studio, d
     from studio.cli import Evaluate, run_command
 
     for _ in range(3):
-        studio.step_once()
+        studio.runner.step_once()
     from scene_utils import make_scene
 
     out = studio.save_run(tmp_path / "saved")
@@ -466,11 +470,11 @@ def test_a_run_saved_in_the_studio_is_evaluated_and_resumed_by_the_cli(studio, d
 
 def test_resume_button_restores_a_saved_session(studio, tmp_path):
     for _ in range(4):
-        studio.step_once()
+        studio.runner.step_once()
     studio.save_run(tmp_path / "ckpt")
     V_saved = studio.session.vertices.clone()
     for _ in range(3):
-        studio.step_once()
+        studio.runner.step_once()
     assert studio.session.iteration == 7
     assert studio.resume_from("ckpt") == 4
     assert torch.equal(studio.session.vertices, V_saved)

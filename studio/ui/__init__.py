@@ -3,7 +3,6 @@
 Nothing in the library imports this package; it imports the library. Entry point: ``app.py``.
 """
 
-from studio.ui.export import mesh_bytes, save_run, shader_bytes
 from studio.ui.render_thread import RENDER_MODES, ClientRenderer, RenderBudget, RenderOptions, camera_from_viser
 from studio.ui.server import Studio, StudioOptions
 
@@ -15,7 +14,4 @@ __all__ = [
     "Studio",
     "StudioOptions",
     "camera_from_viser",
-    "mesh_bytes",
-    "save_run",
-    "shader_bytes",
 ]

@@ -93,16 +93,16 @@ def screenshot_studio(out: Path, data: str | None, iterations: int, preset: str,
     """Train the studio on a dataset for ``iterations`` steps, open it and save a screenshot."""
     from studio.data import load_dataset
     from studio.reconstruct import ReconstructionSession
-    from studio.reconstruct import preset as make_preset
+    from studio.config import preset as make_preset
     from studio.ui.server import Studio, StudioOptions
 
     if data is None:
-        from studio.data.procedural import default_scene
+        from studio.data.default_scene import default_scene
 
         data = str(default_scene())
     ds = load_dataset(data, holdout=8)
     session = ReconstructionSession.from_dataset(ds, make_preset(preset))
-    studio = Studio(session, ds, port=8097, options=StudioOptions(eval_every=50), dataset_path=data).start()
+    studio = Studio(session, ds, port=8097, options=StudioOptions(eval_every=50)).start()
     try:
         while session.iteration < iterations:
             time.sleep(0.5)

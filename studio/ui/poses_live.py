@@ -80,11 +80,12 @@ class PoseStage:
     def _thumbnail(self, i: int) -> np.ndarray:
         import imageio.v3 as iio
 
-        from studio.ui.server import StudioOptions, _thumbnail
+        from studio.ui.scene import thumbnail
+        from studio.ui.server import StudioOptions
 
         img = iio.imread(self.seq.image_files[i])
         img = img[..., :3] if img.ndim == 3 else np.repeat(img[..., None], 3, -1)
-        return _thumbnail(img / float(np.iinfo(img.dtype).max if img.dtype.kind in "ui" else 1.0), StudioOptions().thumbnail)
+        return thumbnail(img / float(np.iinfo(img.dtype).max if img.dtype.kind in "ui" else 1.0), StudioOptions().thumbnail)
 
     def show(self, R: np.ndarray, t: np.ndarray, stage: str) -> None:
         """Move the frusta to cameras ``R`` [N, 3, 3], ``t`` [N, 3] (x_cam = R X + t)."""

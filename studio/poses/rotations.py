@@ -1,4 +1,4 @@
-"""Rotations, the Dice loss, trajectory alignment and pose errors for ``studio.poses``.
+"""Rotations, trajectory alignment and pose errors: the maths of :mod:`studio.poses`.
 
 Pure functions. Torch functions keep the inputs' device and dtype and are differentiable; the
 numpy functions are for evaluation and selection (no gradients).
@@ -23,54 +23,17 @@ __all__ = [
     "Similarity",
     "align_trajectory",
     "centers",
-    "dice_loss",
     "geodesic_deg",
     "hat",
     "pose_errors",
     "project_to_so3",
     "so3_exp",
+    "so3_exp_np",
     "so3_log",
+    "so3_log_np",
     "super_fibonacci",
-    "tversky_loss",
     "umeyama",
 ]
-
-
-# ------------------------------------------------------------------------------ losses
-def dice_loss(
-    pred: Tensor,  # [B, H, W] rendered (antialiased) coverage in [0, 1]
-    target: Tensor,  # [B, H, W] true mask in [0, 1]
-    eps: float = 1.0,
-) -> Tensor:
-    """[B] Dice loss per view: ``1 - (2 sum(p g) + eps) / (sum(p) + sum(g) + eps)``.
-
-    ``eps`` (in pixels) keeps two empty masks at loss 0 and the gradient finite (Milletari et al.
-    2016, V-Net, eq. 1 with the usual smoothing term).
-    """
-    assert pred.dim() == 3 and pred.shape == target.shape, (pred.shape, target.shape)
-    g = target.to(pred.dtype)
-    inter = (pred * g).flatten(1).sum(1)
-    total = pred.flatten(1).sum(1) + g.flatten(1).sum(1)
-    return 1 - (2 * inter + eps) / (total + eps)
-
-
-def tversky_loss(
-    pred: Tensor,  # [B, H, W] rendered coverage in [0, 1]
-    target: Tensor,  # [B, H, W] true mask in [0, 1]
-    fp_weight: float = 0.5,
-    eps: float = 1.0,
-) -> Tensor:
-    """[B] Tversky loss ``1 - (TP + eps) / (TP + a FP + (1 - a) FN + eps)`` (Salehi et al. 2017).
-
-    ``a = fp_weight``; at 0.5 it equals the Dice loss (with ``eps`` halved). Below 0.5, pixels the
-    model covers outside the mask cost less than mask pixels it misses.
-    """
-    assert pred.dim() == 3 and pred.shape == target.shape, (pred.shape, target.shape)
-    g = target.to(pred.dtype)
-    tp = (pred * g).flatten(1).sum(1)
-    fp = (pred * (1 - g)).flatten(1).sum(1)
-    fn = ((1 - pred) * g).flatten(1).sum(1)
-    return 1 - (tp + eps) / (tp + fp_weight * fp + (1 - fp_weight) * fn + eps)
 
 
 # --------------------------------------------------------------------------- rotations
@@ -118,6 +81,22 @@ def so3_log(R: Tensor) -> Tensor:
     small = sin2 < 1e-10
     factor = torch.where(small, 1 + sin2 / 6, th / sn)  # th / sin(th) -> 1 + th^2 / 6
     return factor[..., None] * s
+
+
+def so3_log_np(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices [..., 3, 3] -> axis-angle [..., 3] (radians, scipy: any angle)."""
+    from scipy.spatial.transform import Rotation
+
+    sh = R.shape[:-2]
+    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(*sh, 3)
+
+
+def so3_exp_np(w: np.ndarray) -> np.ndarray:
+    """Axis-angle [..., 3] (radians) -> rotation matrices [..., 3, 3] (scipy)."""
+    from scipy.spatial.transform import Rotation
+
+    sh = w.shape[:-1]
+    return Rotation.from_rotvec(w.reshape(-1, 3)).as_matrix().reshape(*sh, 3, 3)
 
 
 def project_to_so3(M: np.ndarray) -> np.ndarray:

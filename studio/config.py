@@ -1,0 +1,252 @@
+"""Reconstruction settings: the dataclass configs (parsed by tyro), the named presets, the
+``--set section.field=value`` overrides and the ``config.json`` round trip.
+
+Nothing here imports the training loop: run folders, the studio and the benchmarks read and
+write configs without it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Literal
+
+from studio.losses import LossWeights
+from studio.polish import PolishConfig
+from studio.shader import ShaderConfig
+
+
+@dataclass
+class InitConfig:
+    """Initial mesh."""
+
+    kind: Literal["hull", "sphere", "mesh"] = "hull"
+    """Visual hull of the masks (NDS), an icosphere inscribed in the bounding box, or a mesh file."""
+    hull_resolution: int = 32
+    """Grid points per axis of the visual hull (NDS: 32; 16 and 64 as options)."""
+    sphere_subdivisions: int = 3
+    """Icosphere subdivisions for ``kind=sphere`` (3: 1280 faces)."""
+    mesh: Path | None = None
+    """Mesh file (any trimesh-readable format, world units) for ``kind=mesh``."""
+
+
+@dataclass
+class OptimConfig:
+    """Gradient descent (NDS Sec. 4 of the supplementary: Adam, 1e-3 for both)."""
+
+    iterations: int = 2000
+    """Total iterations."""
+    lr_vertices: float = 1e-3
+    """Adam step size of the vertex offsets (normalized units)."""
+    lr_shader: float = 1e-3
+    """Adam step size of the neural shader."""
+    views_per_iter: int = 1
+    """Random views rendered per iteration (NDS: 1)."""
+    precision: Literal["auto", "bf16", "fp32"] = "auto"
+    """Shader arithmetic. "auto": bfloat16 autocast where the hardware computes it natively (AMX
+    or AVX512-BF16 CPUs, GPUs from sm_80) or a short timed probe finds it faster, float32
+    otherwise (``studio/precision.py``: emulated bfloat16 on an AVX2 CPU is 7-275x slower);
+    "bf16" / "fp32" force one."""
+    cull_backfaces: bool = True
+    """Skip back faces when rasterizing (exact for the closed meshes NDS optimizes)."""
+
+
+@dataclass
+class RemeshConfig:
+    """Coarse-to-fine remeshing (NDS: at 500/1000/1500, half the mean edge length)."""
+
+    iterations: tuple[int, ...] = (500, 1000, 1500)
+    """Iterations at which to remesh."""
+    edge_length_factor: float = 0.5
+    """Target edge length as a fraction of the current mean edge length."""
+    laplacian_factor: float = 4.0
+    """Laplacian weight multiplier after each remesh."""
+    normal_factor: float = 4.0
+    """Normal-consistency weight multiplier after each remesh."""
+    lr_vertices_factor: float = 0.75
+    """Vertex step size multiplier after each remesh."""
+    max_faces: int = 150_000
+    """Never remesh to more faces than this: NDS ends near 100k triangles; a looser bounding box
+    (a larger visual hull) would otherwise give 200k+ and halve the speed for no detail at
+    these image resolutions."""
+    min_edge_pixels: float = 0.0
+    """Never remesh to edges shorter than this many pixels, measured in the median training
+    view at the bounding box's centre (0: no limit, as in NDS). Triangles smaller than a
+    pixel cost rasterization, antialiasing and regularizer time in every iteration and add
+    nothing an image can resolve: on the 256x256 satellite NDS's third remesh asks for edges
+    of 0.63 px (34k -> 130k faces)."""
+
+
+@dataclass
+class ReconConfig:
+    """Everything a reconstruction needs; saved as ``config.json`` with each run."""
+
+    preset: str = "default"
+    """Name of the preset these values came from."""
+    init: InitConfig = field(default_factory=InitConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    remesh: RemeshConfig = field(default_factory=RemeshConfig)
+    weights: LossWeights = field(default_factory=LossWeights)
+    shader: ShaderConfig = field(default_factory=ShaderConfig)
+    polish: PolishConfig = field(default_factory=PolishConfig)
+    lighting: Literal["auto", "object"] = "auto"
+    """"auto": when the dataset records each view's light direction (a sunlit satellite from
+    ``studio synth``, or a ``light_dirs.txt``), the shader takes it as an input
+    (``shader.light_input``), so that a light moving relative to the object is not mistaken
+    for geometry; otherwise, and always with "object", NDS's lighting fixed to the object."""
+    seed: int = 0
+    """Seed of the view sampling, the pixel subsets and the shader initialization."""
+
+
+def _preset_nds() -> ReconConfig:
+    # Neural Deferred Shading as published: the dataclass defaults (NDS's shader, 75 % of the
+    # covered pixels shaded every iteration), without this project's shader polish.
+    c = ReconConfig(preset="nds")
+    c.polish.steps = 0
+    return c
+
+
+def _preset_default() -> ReconConfig:
+    # NDS's schedule and losses with four changes, each measured for time and held-out quality
+    # (README "Performance", the lever table): a 128-wide shader (NDS: 256; 3.1x fewer FLOPs a
+    # point), at most 8192 shaded pixels an iteration (NDS's 75 % is ~30k at 400x300), no remesh
+    # to edges under a pixel, and the shader polish (not in NDS), 20 passes over the samples.
+    c = ReconConfig(preset="default")
+    c.shader.hidden_features = 128
+    c.weights.shading_pixels = 8192
+    c.remesh.min_edge_pixels = 1.0
+    c.polish.batch = 16384
+    c.polish.epochs = 20.0
+    return c
+
+
+def _preset_fast() -> ReconConfig:
+    # The default's settings over a third of the iterations with the same schedule shape, and a
+    # 60k-face cap: with the earlier default (256-wide shader, every NDS pixel) the last quarter
+    # at ~150k faces cost as much as the first three quarters together (dtu_scan65_400, 700
+    # iterations: 138 s = 0.38x of default's time uncapped, 119 s = 0.33x capped).
+    c = _preset_default()
+    c.preset = "fast"
+    c.optim.iterations = 640
+    c.remesh.iterations = (160, 320, 480)
+    c.polish.epochs = 6.4  # the same share of the schedule as default's 20 epochs over 2000 iterations
+    c.remesh.max_faces = 60_000
+    return c
+
+
+def _preset_silhouette_only() -> ReconConfig:
+    # LEO's baseline: one sphere (no remeshing) deformed by a silhouette loss with smoothness and
+    # edge-length regularizers only (LEO Sec. 3.3; PyTorch3D's mesh-fitting recipe, edge weight 1).
+    # Kept from NDS: Adam and 2000 iterations (LEO: SGD lr 1.2, 15,000 iterations).
+    c = ReconConfig(preset="silhouette-only")
+    c.init.kind = "sphere"
+    c.init.sphere_subdivisions = 4
+    c.weights.shading = 0.0
+    c.weights.edge = 1.0
+    c.remesh.iterations = ()
+    return c
+
+
+PRESETS: dict[str, Callable[[], ReconConfig]] = {
+    "default": _preset_default,
+    "fast": _preset_fast,
+    "nds": _preset_nds,
+    "silhouette-only": _preset_silhouette_only,
+}
+"""Named configurations: ``default`` (NDS made fast, plus the shader polish), ``fast`` (a third
+of the schedule), ``nds`` (NDS exactly as published) and ``silhouette-only`` (LEO's baseline)."""
+
+
+def preset(name: str) -> ReconConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
+    return PRESETS[name]()
+
+
+def scale_iterations(cfg: ReconConfig, iterations: int) -> ReconConfig:
+    """Set the iteration count and scale the remesh schedule (same mix of mesh sizes) and the
+    shader polish's steps with it."""
+    s = iterations / cfg.optim.iterations
+    cfg.remesh.iterations = tuple(int(round(i * s)) for i in cfg.remesh.iterations)
+    if cfg.polish.steps:
+        cfg.polish.steps = max(1, int(round(cfg.polish.steps * s)))
+    cfg.polish.epochs *= s
+    cfg.optim.iterations = iterations
+    return cfg
+
+
+def apply_overrides(cfg: ReconConfig, assignments: list[str]) -> ReconConfig:
+    """Set fields from ``section.field=value`` strings (``shader.encoding=gaussian``, ``seed=1``).
+
+    Values are Python literals (``True``, ``2e-3``, ``(500, 1000)``); anything else is taken as a
+    string. An unknown name is a ``ValueError`` that names it.
+    """
+    import ast
+
+    for a in assignments:
+        key, sep, value = a.partition("=")
+        *path, name = key.strip().split(".")
+        obj = cfg
+        for p in path:
+            obj = getattr(obj, p, None)
+            if not dataclasses.is_dataclass(obj):
+                break
+        is_field = dataclasses.is_dataclass(obj) and name in {f.name for f in dataclasses.fields(obj)}
+        if not (sep and value and is_field) or dataclasses.is_dataclass(getattr(obj, name)):
+            raise ValueError(f"{a!r}: no such setting (use section.field=value, e.g. shader.encoding=gaussian or seed=1)")
+        try:
+            v = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            v = value
+        old = getattr(obj, name)
+        if isinstance(old, tuple) and isinstance(v, (int, float)):
+            v = (v,)
+        elif isinstance(old, float) and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        elif old is not None and not isinstance(v, type(old)) and not (isinstance(old, Path) and isinstance(v, str)):
+            raise ValueError(f"{a!r}: {key} takes a {type(old).__name__}, got {v!r}")
+        hint = typing.get_type_hints(type(obj)).get(name)
+        choices = typing.get_args(hint) if typing.get_origin(hint) is typing.Literal else ()
+        if choices and v not in choices:
+            raise ValueError(f"{a!r}: {key} is one of {', '.join(map(str, choices))}")
+        setattr(obj, name, Path(v) if isinstance(old, Path) else v)
+        if hasattr(obj, "__post_init__"):  # the section's own checks (e.g. ShaderConfig's)
+            try:
+                obj.__post_init__()
+            except ValueError:
+                setattr(obj, name, old)
+                raise
+    return cfg
+
+
+def config_to_dict(cfg: ReconConfig) -> dict:
+    def conv(x):
+        if isinstance(x, Path):
+            return str(x)
+        if isinstance(x, tuple):
+            return list(x)
+        if isinstance(x, dict):
+            return {k: conv(v) for k, v in x.items()}
+        return x
+
+    return conv(dataclasses.asdict(cfg))
+
+
+def config_from_dict(d: dict) -> ReconConfig:
+    cfg = ReconConfig()
+    for section, cls in (("init", InitConfig), ("optim", OptimConfig), ("remesh", RemeshConfig), ("weights", LossWeights), ("shader", ShaderConfig),
+                         ("polish", PolishConfig)):
+        vals = dict(d.get(section, {}))
+        known = {f.name for f in dataclasses.fields(cls)}
+        vals = {k: v for k, v in vals.items() if k in known}
+        if section == "remesh" and "iterations" in vals:
+            vals["iterations"] = tuple(vals["iterations"])
+        if section == "init" and vals.get("mesh"):
+            vals["mesh"] = Path(vals["mesh"])
+        setattr(cfg, section, cls(**vals))
+    cfg.preset = d.get("preset", "default")
+    cfg.seed = int(d.get("seed", 0))
+    cfg.lighting = d.get("lighting", "auto")
+    return cfg

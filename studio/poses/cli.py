@@ -1,0 +1,216 @@
+"""``python -m studio poses DATA --out DIR``: the command line of the camera recovery.
+
+:class:`PosesConfig` is the ``poses`` subcommand that :mod:`studio.cli` registers: it reads the
+views, recovers the cameras (:func:`studio.poses.pipeline.recover_poses`), writes the NDS
+dataset, ``model.ply`` and ``pose_report.json``, and returns the exit code 0. Bad input raises
+:class:`~studio.data.dataset.DatasetError` or ``ValueError``, which ``studio.cli.run_command``
+turns into a one-line ``error: ...`` and exit code 2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Literal, Optional
+
+import numpy as np
+import torch
+import tyro
+from torch import Tensor
+
+from studio.cameras import Cameras, intrinsics_from_fov
+from studio.data.dataset import DatasetError
+from studio.poses.config import PoseFitConfig, fit_preset
+from studio.poses.models import soft_visual_hull
+from studio.poses.pipeline import evaluate_poses, recover_poses, trajectory_stats, write_dataset
+from studio.poses.rotations import Similarity
+from studio.poses.views import ImageSequence, Truth, finite_matrix, load_views
+
+__all__ = ["POOR_FIT_DICE", "PosesConfig"]
+
+POOR_FIT_DICE = 0.1  # measured: 0.03-0.05 when right (thin satellites, 128 px), 0.11-0.21 when lost
+
+
+@dataclass
+class PosesConfig:
+    """Recover the cameras of images without calibration from their silhouettes, write an NDS dataset."""
+
+    data: tyro.conf.Positional[Path]
+    """Folder with views/*.png (RGBA, alpha = mask) or images/ + masks/, in time order."""
+    out: Path = Path("poses")
+    """Output folder: NDS layout (views/NNN.png + _k/_r/_t.txt, bbox.txt), model.ply, pose_report.json."""
+    init_mesh: Optional[Path] = None
+    """Initial model (any trimesh-readable mesh; the cameras come out in its frame and units).
+    Without one a box is fitted to the silhouettes."""
+    fov: Optional[float] = None
+    """Vertical field of view guess, degrees (default: views/*_k.txt when present, else 25)."""
+    preset: Literal["default", "fast"] = "default"
+    """Settings: default (benchmark) or fast (a few times cheaper)."""
+    init_shape: Optional[Literal["auto", "parts", "box", "ellipsoid"]] = None
+    """Model measured from the silhouettes without --init-mesh (default: auto, see ModelConfig.init_shape)."""
+    cameras: Literal["ignore", "init"] = "ignore"
+    """Cameras in views/*_r.txt, _t.txt: ignore them, or refine them (noisy cameras; skips the search)."""
+    starts: Optional[int] = None
+    """Override: rotations tried per view in the coarse search."""
+    search_steps: Optional[int] = None
+    """Override: Adam steps from each start of the coarse search."""
+    steps: Optional[int] = None
+    """Override: Adam steps per refinement stage."""
+    rounds: Optional[int] = None
+    """Override: model refit / camera refit alternations (0: keep the initial model)."""
+    max_resolution: Optional[int] = None
+    """Override: largest image height used by the refinement."""
+    unordered: bool = False
+    """The views are not a time sequence: no smoothness prior."""
+    truth: Optional[Path] = None
+    """True cameras for the report (default: DATA/poses.json when present)."""
+    align_output: bool = False
+    """Write the cameras aligned to the truth's frame (evaluation convenience) instead of the model's."""
+    threads: Optional[int] = None
+    """Torch CPU threads (default: torch's choice)."""
+    seed: int = 0
+    """Seed of the view mini-batches."""
+
+    def fit_config(self) -> PoseFitConfig:
+        cfg = fit_preset(self.preset)
+        if self.init_shape is not None:
+            cfg.model.init_shape = self.init_shape
+        if self.starts is not None:
+            cfg.search.starts = int(self.starts)
+        if self.search_steps is not None:
+            cfg.search.steps = int(self.search_steps)
+        if self.steps is not None:
+            cfg.refine.steps = int(self.steps)
+        if self.rounds is not None:
+            cfg.model.rounds = int(self.rounds)
+        if self.max_resolution is not None:
+            cfg.refine.resolutions = tuple(r for r in cfg.refine.resolutions if r < self.max_resolution) + (int(self.max_resolution),)
+        cfg.smooth.enabled = not self.unordered
+        cfg.seed = self.seed
+        return cfg
+
+    def intrinsics(self, seq: ImageSequence) -> tuple[np.ndarray, str]:
+        """[N, 3, 3] intrinsics of ``seq`` and where they came from: ``--fov``, else
+        views/*_k.txt, else a 25 degree vertical field of view."""
+        N, H, W = len(seq), seq.height, seq.width
+        if self.fov is not None:
+            if not 0 < self.fov < 170:
+                raise ValueError(f"--fov must be in (0, 170) degrees, got {self.fov}")
+            return intrinsics_from_fov(self.fov, W, H).double().numpy()[None].repeat(N, 0), f"--fov {self.fov:g}"
+        if seq.K is not None:
+            return seq.K, "views/*_k.txt"
+        return intrinsics_from_fov(25.0, W, H).double().numpy()[None].repeat(N, 0), "default fov 25 deg (no --fov)"
+
+    def run(self, progress: Callable[[np.ndarray, np.ndarray, str], None] | None = None, seq: ImageSequence | None = None) -> int:
+        """Recover, write the dataset and the report; ``progress`` as in :func:`recover_poses`
+        (its cameras are in the model frame, i.e. before ``--align-output``). ``seq``: the views
+        if the caller has read them already (``load_views(self.data, self.truth)``)."""
+        from studio.geometry.visual_hull import load_init_mesh
+
+        if self.threads:
+            torch.set_num_threads(int(self.threads))
+        t_start = time.perf_counter()
+        seq = load_views(self.data, self.truth) if seq is None else seq
+        N, H, W = len(seq), seq.height, seq.width
+        K, k_src = self.intrinsics(seq)
+        if self.fov is None and seq.K is None:
+            print("warning: no --fov and no views/*_k.txt: assuming a 25 degree vertical field of view", file=sys.stderr)
+        mesh = load_init_mesh(self.init_mesh) if self.init_mesh is not None else None
+        init_cams = None
+        if self.cameras == "init":
+            if seq.R is None:
+                raise DatasetError(f"{seq.root / 'views'}: --cameras init needs views/<name>_r.txt and _t.txt for every view")
+            init_cams = (torch.tensor(seq.R, dtype=torch.float32), torch.tensor(seq.t, dtype=torch.float32))
+            if mesh is None:
+                mesh = _hull_from_cameras(seq, K)
+        cfg = self.fit_config()
+        print(f"{N} views {W}x{H} ({seq.layout}) from {self.data}; intrinsics: {k_src}")
+        result = recover_poses(seq.masks, torch.tensor(K, dtype=torch.float32), cfg, mesh, init_cams, log=print,
+                               progress=progress)
+
+        report: dict = {
+            "data": str(Path(self.data).resolve()),
+            "views": N,
+            "image_size": [W, H],
+            "intrinsics": k_src,
+            "fov_y_deg": float(math.degrees(2 * math.atan(H / (2 * K[0, 1, 1])))),
+            "initial_model": str(self.init_mesh) if self.init_mesh is not None else (cfg.model.init_shape + " fitted to the silhouettes"),
+            "model": result.model_kind,
+            "frame": ("model frame (the init mesh's units)" if self.init_mesh is not None
+                      else "fitted model frame: centred at 0, bounding radius 1")
+            + ("; mirrored (z -> -z): the depth-reversed twin fitted better, see model.ply" if result.mirrored else ""),
+            "dice_loss": {"mean": float(result.dice.mean()), "max": float(result.dice.max()),
+                          "per_view": [round(float(d), 5) for d in result.dice]},
+            "trajectory": trajectory_stats(result.R),
+            "replaced_views": result.replaced_views,
+            "necker_mirrored": result.mirrored,
+            "stages": result.stages,
+            "config": _jsonable(dataclasses.asdict(cfg)),
+        }
+        if result.dice.mean() > POOR_FIT_DICE:
+            report["warning"] = (
+                f"the silhouettes are poorly explained (mean Dice loss {result.dice.mean():.3f} > {POOR_FIT_DICE}): "
+                "the cameras are probably wrong. An object spinning about its own long axis defeats the "
+                "automatic box; give --init-mesh a rough model of the main parts (a box per part)."
+            )
+            print(f"warning: {report['warning']}", file=sys.stderr)
+        R_out, t_out = result.R, result.t
+        truth = seq.truth
+        if truth is None and seq.R is not None and self.cameras == "ignore":
+            truth = Truth(seq.K if seq.K is not None else K, seq.R, seq.t, str(seq.root / "views" / "*_r.txt, *_t.txt"))
+        if truth is not None:
+            ev = evaluate_poses(result, truth)
+            report["errors"] = ev
+            if self.align_output:
+                sim = Similarity(ev["alignment"]["scale"], np.array(ev["alignment"]["rotation"]), np.array(ev["alignment"]["translation"]))
+                R_out, t_out = sim.cameras(result.R, result.t)
+                result = dataclasses.replace(result, vertices=sim.points(result.vertices))
+                report["frame"] = "aligned to the truth's frame (--align-output)"
+        elif self.align_output:
+            raise ValueError("--align-output needs the true cameras (poses.json or --truth)")
+        out = Path(self.out)
+        write_dataset(out, seq, result, R_out, t_out)
+        report["seconds"] = round(time.perf_counter() - t_start, 1)
+        (out / "pose_report.json").write_text(json.dumps(report, indent=1) + "\n")
+        line = f"wrote {N} cameras to {out} (Dice loss {report['dice_loss']['mean']:.4f})"
+        if "errors" in report:
+            e = report["errors"]
+            line += (f"; vs truth: rotation {e['rotation_error_deg']['mean_geodesic']:.2f} deg mean geodesic "
+                     f"(euler xyz {', '.join(f'{x:.2f}' for x in e['rotation_error_deg']['mean_abs_euler_xyz'])}), "
+                     f"translation {e['translation_error_pct']['mean']:.2f} % of the camera distance")
+        print(line)
+        return 0
+
+
+def _hull_from_cameras(seq: ImageSequence, K: np.ndarray) -> tuple[Tensor, Tensor]:
+    """Initial model for ``--cameras init`` without a mesh: a tolerant hull of the given cameras."""
+    from studio.data.bbox import estimate_bbox
+
+    R = torch.tensor(seq.R, dtype=torch.float32)
+    t = torch.tensor(seq.t, dtype=torch.float32)
+    Kt = torch.tensor(K, dtype=torch.float32)
+    bb_file = seq.root / "bbox.txt"
+    if bb_file.is_file():
+        bbox = torch.tensor(finite_matrix(bb_file, (2, 3), "bounding box"), dtype=torch.float32)
+    else:
+        bbox = estimate_bbox(Cameras(Kt, R, t, seq.width, seq.height), seq.masks, dilate_px=4)
+    c = 0.5 * (bbox[0] + bbox[1])
+    s = float((bbox[1] - bbox[0]).norm() / 2)
+    tn = (torch.einsum("nij,j->ni", R, c) + t) / s
+    V, F = soft_visual_hull(R, tn, Kt, seq.masks, 1.0, 64, 3.0, 0.1)
+    return V * s + c, F
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, Path):
+        return str(x)
+    return x

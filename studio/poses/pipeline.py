@@ -1,0 +1,312 @@
+"""The pipeline: :func:`recover_poses` from silhouettes to cameras, its evaluation and output.
+
+Model (given, or measured from the silhouettes: :mod:`studio.poses.models`), coarse search
+(:mod:`studio.poses.search`), smooth selection (:mod:`studio.poses.selection`), joint
+refinement of every hypothesis (:mod:`studio.poses.refine`), then the alternation of model
+refits (tolerant visual hulls) and refinements, whose first round is a tournament of the best
+hypotheses and their depth-reversed twins. :func:`evaluate_poses` measures the result against
+known cameras after the gauge alignment; :func:`write_dataset` writes it as an NDS dataset.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import imageio.v3 as iio
+import numpy as np
+import torch
+from torch import Tensor
+
+from studio.data.images import read_image, rgb
+from studio.data.loaders import camera_lights
+from studio.poses.config import PoseFitConfig, RefineConfig
+from studio.poses.models import initial_model, parts_from_silhouettes, soft_visual_hull
+from studio.poses.refine import refine_poses
+from studio.poses.rotations import align_trajectory, pose_errors, so3_log_np
+from studio.poses.search import coarse_search
+from studio.poses.selection import Hypothesis, trajectory_hypotheses
+from studio.poses.silhouettes import SilhouetteRenderer
+from studio.poses.views import ImageSequence, Truth
+
+__all__ = ["GAUGE_NOTE", "PoseResult", "evaluate_poses", "recover_poses", "trajectory_stats", "write_dataset"]
+
+GAUGE_NOTE = (
+    "Poses from images alone are defined up to a similarity of the world (the gauge: rotating, "
+    "moving or scaling the object together with every camera changes no image), so errors are "
+    "measured after aligning the recovered trajectory to the truth: rotation by chordal averaging "
+    "of R_true_i^T R_i over the views, scale and offset by least squares on the camera centres "
+    "(Umeyama with that rotation). The alignment is in 'alignment' (X_true = scale * rotation @ "
+    "X_recovered + translation)."
+)
+
+
+@dataclass
+class PoseResult:
+    """Recovered cameras and the model they were fitted with, in the output frame.
+
+    Attributes:
+        R, t: [N, 3, 3], [N, 3] (``X_camera = R X + t``).
+        K: [N, 3, 3] intrinsics used.
+        dice: [N] final Dice loss per view (full resolution of the last stage).
+        vertices, faces: the final model ([V, 3], [F, 3]).
+        model_kind: how the model was made.
+        stages: log of the pipeline stages (name, seconds, mean Dice).
+        replaced_views: views whose pose came from the trajectory fit (no search candidate
+            agreed with it) or, for the Viterbi selection, from their neighbours' interpolation.
+        mirrored: whether the depth-reversed solution won the Necker check (the model, and the
+            frame of the cameras, are then the mirror image of the initial model's).
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    K: np.ndarray
+    dice: np.ndarray
+    vertices: np.ndarray
+    faces: np.ndarray
+    model_kind: str
+    stages: list[dict] = field(default_factory=list)
+    replaced_views: list[int] = field(default_factory=list)
+    mirrored: bool = False
+
+
+def _stage_resolutions(cfg: RefineConfig, height: int) -> list[int]:
+    out = sorted({min(int(r), height) for r in cfg.resolutions})
+    return out or [height]
+
+
+def recover_poses(
+    masks: Tensor,
+    K: Tensor,
+    cfg: PoseFitConfig | None = None,
+    init_mesh: tuple[Tensor, Tensor] | None = None,
+    init_cameras: tuple[Tensor, Tensor] | None = None,
+    log: Callable[[str], None] = print,
+    progress: Callable[[np.ndarray, np.ndarray, str], None] | None = None,
+) -> PoseResult:
+    """Cameras of every view from silhouettes alone (see the module docstring).
+
+    Args:
+        masks: [N, H, W] silhouettes in time order.
+        K: [N, 3, 3] (or [3, 3]) intrinsics, pixels of ``masks``.
+        cfg: settings (``fit_preset("default")`` when None).
+        init_mesh: (V, F) model in its own frame; None fits a box (or ellipsoid) to the masks.
+        init_cameras: (R, t) noisy cameras in the frame of ``init_mesh`` (skips the search).
+        progress: ``progress(R [N, 3, 3], t [N, 3], stage)``, the current estimate in the output
+            frame, called after the search and a few times per refinement stage (the studio
+            shows the frusta converging with it).
+
+    Returns:
+        PoseResult in the frame of ``init_mesh`` (its units), or of the fitted box (bounding
+        radius 1, centred at 0) when none is given.
+    """
+    cfg = cfg or PoseFitConfig()
+    masks = masks.float()
+    N, H, W = masks.shape
+    K = torch.as_tensor(K, dtype=torch.float32)
+    K = K.expand(N, 3, 3).clone() if K.dim() == 2 else K.float()
+    stages: list[dict] = []
+    t_start = time.perf_counter()
+
+    def stage(name: str, t0: float, dice: Tensor | np.ndarray | None = None, **kw) -> None:
+        d = {"stage": name, "seconds": round(time.perf_counter() - t0, 2)}
+        if dice is not None:
+            d["dice_loss"] = round(float(np.mean(np.asarray(dice))), 5)
+        d.update(kw)
+        stages.append(d)
+
+    # model in the normalized frame (bounding radius 1 about the origin)
+    if init_mesh is not None:
+        V0, F0 = (torch.as_tensor(init_mesh[0], dtype=torch.float32), torch.as_tensor(init_mesh[1], dtype=torch.int64))
+        center = 0.5 * (V0.min(0).values + V0.max(0).values)
+        scale = float((V0 - center).norm(dim=-1).max())
+        Vn, Fm = (V0 - center) / scale, F0
+        kind, fit_box = "mesh", False
+    else:
+        shape = cfg.model.init_shape
+        parts = parts_from_silhouettes(masks, K) if shape in ("auto", "parts") else None
+        if shape == "parts" and parts is None:
+            log("the silhouettes show no wings (edge-on thin, face-on wide) for a parts model; using a box")
+        center, scale = torch.zeros(3), 1.0  # a model of our own: its frame is the output's
+        if parts is not None:
+            Vp = torch.as_tensor(parts[0], dtype=torch.float32)
+            mid = 0.5 * (Vp.min(0).values + Vp.max(0).values)
+            Vn = (Vp - mid) / float((Vp - mid).norm(dim=-1).max())  # bounding radius 1, like the box
+            Fm, kind, fit_box = torch.as_tensor(parts[1], dtype=torch.int64), f"parts: {parts[2]}", False
+        else:
+            box = "box" if shape in ("auto", "parts") else shape
+            Vn, Fm, half = initial_model(masks, K, box)
+            kind, fit_box = f"{box} (half sides {np.round(half, 3).tolist()})", True
+        log(f"initial model: {kind}")
+    renderer = SilhouetteRenderer(Vn, Fm)
+    res_all = _stage_resolutions(cfg.refine, H)
+
+    def emit(label: str):
+        """A refine_poses progress hook reporting in the output frame (see the end)."""
+        if progress is None:
+            return None
+        c = center.double().numpy()
+
+        def hook(R_: Tensor, t_: Tensor) -> None:
+            Rn_ = R_.detach().double().numpy()
+            progress(Rn_, scale * t_.detach().double().numpy() - np.einsum("nij,j->ni", Rn_, c), label)
+
+        return hook
+
+    first = res_all[: max(1, len(res_all) - 1)] if cfg.model.rounds > 0 else res_all
+    if init_cameras is not None:
+        R = torch.as_tensor(init_cameras[0], dtype=torch.float32)
+        t = torch.as_tensor(init_cameras[1], dtype=torch.float32)
+        t = (torch.einsum("nij,j->ni", R, center) + t) / scale  # the cameras seeing the normalized model
+        hyps = [Hypothesis(R, t, "given cameras", [])]
+    else:
+        t0 = time.perf_counter()
+        cands = coarse_search(renderer, masks, K, cfg.search, log, cfg.seed)
+        hyps = trajectory_hypotheses(renderer, masks, K, cands, cfg, log)
+        stage("coarse search + selection", t0, None, hypotheses=[h.label for h in hyps])
+        if progress is not None:
+            emit(f"coarse search: {hyps[0].label}")(hyps[0].R, hyps[0].t)
+
+    # refine the hypotheses on the initial model (a box's three side lengths too), stage by
+    # stage, dropping those whose loss is more than 20 % above the best
+    t0 = time.perf_counter()
+    live = hyps
+    for res in first:
+        done = []
+        for h in live:
+            if len(live) > 1:
+                log(f"hypothesis {h.label}:")
+            r_h = renderer if h.vertices is None else SilhouetteRenderer(h.vertices, Fm)
+            Rh, th, dh, Vn_ = refine_poses(r_h, masks, K, h.R, h.t, cfg.refine, cfg.smooth, [res],
+                                           "scale" if fit_box else "fixed", seed=cfg.seed, log=log,
+                                           progress=emit(f"refining {h.label} at {res} px"))
+            done.append(dataclasses.replace(h, R=Rh, t=th, dice=dh, vertices=Vn_ if Vn_ is not None else h.vertices))
+        best_loss = min(float(d.dice.mean()) for d in done)
+        live = sorted((d for d in done if float(d.dice.mean()) <= 1.2 * best_loss), key=lambda d: float(d.dice.mean()))
+    best = live[0]
+    R, t, dice, selection, replaced = best.R, best.t, best.dice, best.label, best.replaced
+    stage(f"refine on the {kind.split(' ')[0]}", t0, dice, chosen=selection, kept=[d.label for d in live])
+    if best.vertices is not None:
+        renderer = SilhouetteRenderer(best.vertices, Fm)
+
+    mirrored = False
+    mc, rc = cfg.model, cfg.refine
+    shape = "deform" if mc.deform else "fixed"
+    M = torch.diag(torch.tensor([1.0, 1.0, -1.0]))
+    for rnd in range(mc.rounds):
+        t0 = time.perf_counter()
+        dil = mc.hull_dilation_px[min(rnd, len(mc.hull_dilation_px) - 1)]
+        outl = mc.hull_outlier_views[min(rnd, len(mc.hull_outlier_views) - 1)]
+        res = res_all[-2:] if rnd == 0 else res_all[-1:]
+
+        def hull(R_h: Tensor, t_h: Tensor, radius: float) -> SilhouetteRenderer:
+            Vh, Fh = soft_visual_hull(R_h, t_h, K, masks, 1.4 * radius, mc.hull_resolution, dil, outl, mc.max_faces)
+            return SilhouetteRenderer(Vh, Fh)
+
+        if rnd == 0:
+            # A tournament on refitted hulls, whose loss tells trajectories apart far better
+            # than a box's: the best hypotheses, each with its depth-reversed twin (mirrored
+            # hull, M R M cameras: the same weak-perspective images; perspective decides).
+            entrants: list[tuple[SilhouetteRenderer, Hypothesis]] = []
+            for h in live[: max(1, mc.hull_hypotheses)]:
+                r_h = hull(h.R, h.t, renderer.radius if h.vertices is None else float(h.vertices.norm(dim=-1).max()))
+                entrants.append((r_h, h))
+                if mc.necker_check:
+                    r_m = SilhouetteRenderer(r_h.V @ M, r_h.F[:, [0, 2, 1]])
+                    entrants.append((r_m, dataclasses.replace(h, R=M @ h.R @ M, mirrored=True)))
+            results: list[tuple[Hypothesis, SilhouetteRenderer]] = []
+            for r_e, e in entrants:
+                twin = ", depth-reversed" if e.mirrored else ""
+                if len(entrants) > 1:
+                    log(f"round 1 entrant: {e.label}{twin} ({len(r_e.F)} faces):")
+                R_e, t_e, d_e, V_e = refine_poses(r_e, masks, K, e.R, e.t, rc, cfg.smooth, res[:1], shape, rc.fp_weight,
+                                                  cfg.seed, log, emit(f"round 1: {e.label}{twin} on its hull"))
+                results.append((dataclasses.replace(e, R=R_e, t=t_e, dice=d_e, vertices=V_e), r_e))
+            win, r_best = min(results, key=lambda r: float(r[0].dice.mean()))
+            R, t, dice, selection, replaced, mirrored = win.R, win.t, win.dice, win.label, win.replaced, win.mirrored
+            if len(results) > 1:
+                log(f"round 1: kept {selection}{', depth-reversed' if mirrored else ''} (Dice loss {float(dice.mean()):.4f} "
+                    f"against {', '.join(f'{float(r[0].dice.mean()):.4f}' for r in results)})")
+            renderer = r_best if win.vertices is None else SilhouetteRenderer(win.vertices, r_best.F)
+            res = res[1:]
+        else:
+            renderer = hull(R, t, renderer.radius)
+            log(f"round {rnd + 1}: refitted the model as a visual hull ({len(renderer.F)} faces; "
+                f"tolerance {dil:g} px, {100 * outl:g} % of the views)")
+        if res:
+            R, t, dice, Vd = refine_poses(renderer, masks, K, R, t, rc, cfg.smooth, res, shape, rc.fp_weight, cfg.seed, log,
+                                          emit(f"round {rnd + 1}: refining on the hull"))
+            if Vd is not None:
+                renderer = SilhouetteRenderer(Vd, renderer.F)
+        stage(f"round {rnd + 1}: hull refit + refine", t0, dice, faces=int(len(renderer.F)), chosen=selection,
+              mirrored=mirrored)
+
+    # back to the output frame: X_out = scale * X_n + center; t_out = scale * t_n - R center
+    Rn = R.double().numpy()
+    tn = scale * t.double().numpy() - np.einsum("nij,j->ni", Rn, center.double().numpy())
+    Vout = (renderer.V.double() * scale + center.double()).numpy()
+    log(f"recovered {N} cameras in {time.perf_counter() - t_start:.1f} s; final Dice loss {float(dice.mean()):.4f}")
+    if progress is not None:
+        progress(Rn, tn, "done")
+    kind_out = kind if cfg.model.rounds == 0 else f"visual hull refit ({cfg.model.rounds} rounds) from {kind}"
+    return PoseResult(Rn, tn, K.double().numpy(), dice.double().numpy(), Vout, renderer.F.numpy(), kind_out,
+                      stages, replaced, mirrored)
+
+
+# ================================================================================== evaluation
+def evaluate_poses(result: PoseResult, truth: Truth) -> dict:
+    """Errors of the recovered cameras against the truth after the similarity alignment (JSON-ready)."""
+    sim = align_trajectory(result.R, result.t, truth.R, truth.t)
+    err = pose_errors(result.R, result.t, truth.R, truth.t, sim, truth.object_center)
+    err["alignment"] = sim.to_dict()
+    err["truth"] = truth.source
+    err["note"] = GAUGE_NOTE
+    return err
+
+
+def trajectory_stats(R: np.ndarray) -> dict:
+    """Mean frame-to-frame rotation and rms change of it (degrees): how close to constant velocity."""
+    if len(R) < 2:
+        return {}
+    w = np.degrees(so3_log_np(np.einsum("nij,nkj->nik", R[1:], R[:-1])))
+    out = {"mean_rotation_per_frame_deg": float(np.linalg.norm(w, axis=1).mean())}
+    if len(R) >= 3:
+        out["rms_rotation_acceleration_deg"] = float(np.sqrt((np.diff(w, axis=0) ** 2).sum(1).mean()))
+    return out
+
+
+# ====================================================================================== output
+def write_dataset(out: Path, seq: ImageSequence, result: PoseResult, R: np.ndarray | None = None, t: np.ndarray | None = None) -> None:
+    """The NDS layout with the recovered cameras: views/<name>.png (+ _k, _r, _t), bbox.txt, model.ply.
+
+    ``views/*.png`` are the input RGBA files copied (or composed from images/ + masks/).
+    """
+    import trimesh
+
+    R = result.R if R is None else R
+    t = result.t if t is None else t
+    vdir = Path(out) / "views"
+    vdir.mkdir(parents=True, exist_ok=True)
+    for i, name in enumerate(seq.names):
+        dst = vdir / f"{name}.png"
+        if seq.mask_files is None:
+            shutil.copyfile(seq.image_files[i], dst)
+        else:
+            colour = (rgb(read_image(seq.image_files[i])) * 255).round().astype(np.uint8)  # 8-bit input: the same values
+            alpha = (seq.masks[i].numpy() > 0.5).astype(np.uint8) * 255
+            iio.imwrite(dst, np.concatenate([colour, alpha[..., None]], -1))
+        np.savetxt(vdir / f"{name}_k.txt", result.K[i])
+        np.savetxt(vdir / f"{name}_r.txt", R[i])
+        np.savetxt(vdir / f"{name}_t.txt", t[i])
+    lights, _ = camera_lights(seq.root, seq.names)  # the sun as the observer saw it: camera axes
+    if lights is not None:
+        np.savetxt(Path(out) / "light_dirs.txt", lights)
+    V = result.vertices
+    lo, hi = V.min(0), V.max(0)
+    pad = 0.05 * float((hi - lo).max())  # as studio synth pads its bbox.txt
+    np.savetxt(Path(out) / "bbox.txt", np.stack([lo - pad, hi + pad]))
+    trimesh.Trimesh(V, result.faces, process=False).export(Path(out) / "model.ply")

@@ -1,0 +1,48 @@
+"""The "Export" panel: mesh and shader downloads, and "Save run" / "Resume from run folder"
+into run folders inside ``view.runs_root`` (the same layout ``reconstruct`` writes)."""
+
+from __future__ import annotations
+
+from studio.runio import RunError, mesh_bytes, shader_bytes
+from studio.ui.upload import UploadError, resolve_inside
+
+
+class ExportPanel:
+    def __init__(self, view) -> None:
+        gui, s = view.server.gui, view.session
+        with gui.add_folder("Export", expand_by_default=False):
+            self.downloads = {fmt: gui.add_button(f"Download mesh ({fmt.upper()})") for fmt in ("ply", "obj", "glb")}
+            self.download_shader = gui.add_button("Download shader")
+            self.run_dir = gui.add_text("Run folder", view.run_dir.name, hint=f"inside {view.runs_root}")
+            self.save = gui.add_button("Save run")
+            self.resume = gui.add_button("Resume from run folder")
+
+        def download(fmt: str):
+            def on_click(event) -> None:
+                V, F = s.mesh_world()
+                view.send(event.client, f"mesh_{s.iteration:05d}.{fmt}", mesh_bytes(V, F, fmt))
+
+            return on_click
+
+        for fmt, h in self.downloads.items():
+            h.on_click(download(fmt))
+        self.download_shader.on_click(lambda event: view.send(event.client, "shader.pt", shader_bytes(s, view.runner.info)))
+
+        @self.save.on_click
+        def _(event) -> None:
+            try:  # the browser writes only inside runs_root
+                out = view.save_run(resolve_inside(view.runs_root, self.run_dir.value.strip() or view.run_dir.name))
+            except UploadError as e:
+                view.notify(event.client, "Run not saved", str(e), color="red")
+                view.save_errors.append(str(e))
+                return
+            view.notify(event.client, "Run saved", f"{out} (mesh.ply, shader.pt, config.json, losses.csv, session.pt)")
+
+        @self.resume.on_click
+        def _(event) -> None:
+            try:
+                it = view.resume_from(self.run_dir.value.strip() or view.run_dir.name)
+            except (UploadError, RunError, ValueError, KeyError, RuntimeError) as e:
+                view.notify(event.client, "Not resumed", " ".join(str(e).split()), color="red")
+                return
+            view.notify(event.client, "Resumed", f"continuing at iteration {it}")

@@ -1,0 +1,42 @@
+"""The "Remeshing" panel: the schedule, the edge-length factor and "Remesh now"."""
+
+from __future__ import annotations
+
+from studio.ui.runner import parse_schedule
+
+
+class RemeshPanel:
+    def __init__(self, view) -> None:
+        gui, runner, s = view.server.gui, view.runner, view.session
+        self.view = view
+        rc = s.config.remesh
+        with gui.add_folder("Remeshing", expand_by_default=False):
+            self.schedule = gui.add_text("Schedule (iterations)", ", ".join(str(i) for i in rc.iterations))
+            self.edge_factor = gui.add_slider("Edge-length factor", 0.1, 1.0, 0.05, rc.edge_length_factor)
+            self.button = gui.add_button("Remesh now")
+
+        @self.schedule.on_update
+        def _(event) -> None:
+            try:
+                its = parse_schedule(self.schedule.value)
+            except ValueError as e:
+                view.notify(event.client, "Invalid remesh schedule", str(e), color="red")
+                self.schedule.value = ", ".join(str(i) for i in s.config.remesh.iterations)
+                return
+            runner.set_remesh(schedule=its)
+
+        self.edge_factor.on_update(lambda _e: runner.set_remesh(edge_length_factor=float(self.edge_factor.value)))
+
+        @self.button.on_click
+        def _(event) -> None:
+            ok = runner.remesh_now()
+            view.notify(event.client, "Remeshed" if ok else "Remeshing refused", s.messages[-1] if s.messages else "")
+
+    def refresh(self) -> None:
+        s = self.view.session
+        try:
+            same = parse_schedule(self.schedule.value) == tuple(s.config.remesh.iterations)
+        except ValueError:
+            same = False
+        if not same:
+            self.schedule.value = ", ".join(str(i) for i in s.config.remesh.iterations)

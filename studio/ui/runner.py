@@ -1,0 +1,574 @@
+"""The studio's training runner: one :class:`ReconstructionSession` driven by background
+threads, with no viser (and no GUI) anywhere in it. The browser view (``studio/ui/server.py``)
+and the tests drive it through its methods.
+
+Threading contract
+------------------
+Shared state and who guards it:
+
+- **the model** (mesh, shader, optimizers, loss weights, learning rates, schedule): the
+  session's own ``session.lock`` (re-entrant). The training thread holds it for one step at a
+  time and releases it between steps, so callers get it within a step.
+- **the run state** (``state``, ``started``, ``resets``, the last evaluated iteration, the
+  held-out history): ``Runner._cv``, one condition. These change only inside the runner's
+  methods, always under ``_cv``; readers get a consistent value through the properties.
+- **what the view shows**: :class:`Published`, an immutable record (iteration, topology, the
+  world-unit mesh, times) replaced as a whole under ``_cv`` and never modified; the view waits
+  for a new one with :meth:`Runner.wait_published`.
+- **render snapshots** (:meth:`Runner.render_snapshot`): a pooled copy of mesh and shader
+  under ``_snap_lock``; a render never holds ``session.lock``.
+
+Lock order: ``session.lock`` before ``_cv`` and before ``_snap_lock``; a thread holding
+``_cv`` never waits for ``session.lock``.
+
+Threads: *train* (steps while the state is "training", then the shader polish a few steps a
+turn, then "completed"), *eval* (scores the held-out views every ``eval_every`` iterations
+from a snapshot). Callers (GUI callbacks on viser's thread pool, tests) use the public
+methods from any thread. Notices for people ("training stopped: ...") go to ``on_notice``.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import copy
+import dataclasses
+import math
+import threading
+import time
+import traceback
+from pathlib import Path
+from typing import Callable, Literal
+
+import numpy as np
+import torch
+
+from studio.cameras import Cameras
+from studio.data import Dataset
+from studio.data.images import shrink_views
+from studio.metrics import mask_iou, psnr
+from studio.reconstruct import ReconstructionSession
+from studio.runio import RunInfo, load_session_state, save_run
+from studio.snapshot import RenderSnapshot
+
+State = Literal["training", "paused", "completed"]
+
+
+@dataclasses.dataclass
+class RunnerOptions:
+    """How often the runner publishes and evaluates."""
+
+    mesh_hz: float = 4.0
+    """Mesh publications per second at most while training."""
+    eval_every: int = 100
+    """Evaluate the held-out views every this many iterations (0: never)."""
+    eval_resolution: int = 256
+    """Long side in pixels of the held-out renders."""
+    autostart: bool = True
+    """Start training as soon as the runner starts (otherwise wait for :meth:`Runner.resume`)."""
+    max_snapshot_age: float = 0.5
+    """Renders reuse a model snapshot this many seconds old while training runs."""
+    priority_wait: float = 1.0
+    """A still view rendered right after the camera stops holds training back at most this long."""
+    timing_window_seconds: float = 5.0
+    """:meth:`Runner.timing_rows` averages stage times over this recent window."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Published:
+    """The mesh the view shows: replaced as a whole, never changed."""
+
+    version: int
+    """+1 with every publication."""
+    iteration: int
+    topology: int
+    """``session.topology_version``: a new face list (send the whole mesh) when it changes."""
+    vertices: np.ndarray  # [V, 3] float32, world units
+    faces: np.ndarray  # [F, 3] int32
+    time: float
+    """``perf_counter`` of the publication."""
+    oldest: float
+    """End of the oldest step this mesh shows that no earlier publication showed (lag)."""
+
+
+def parse_schedule(text: str) -> tuple[int, ...]:
+    """"500, 1000 1500" -> (500, 1000, 1500); raises ValueError naming the bad entry."""
+    out = []
+    for tok in text.replace(",", " ").replace(";", " ").split():
+        try:
+            v = int(float(tok))
+        except ValueError:
+            raise ValueError(f"{tok!r} is not an iteration number") from None
+        if v < 0 or v != float(tok):
+            raise ValueError(f"{tok!r} is not a non-negative whole iteration number")
+        out.append(v)
+    return tuple(sorted(set(out)))
+
+
+class Runner:
+    """Trains a session in a background thread; see the module doc for the threading contract.
+
+    Args:
+        session: the optimization to run.
+        dataset: its views (``dataset.heldout`` for the held-out metrics).
+        options: publication and evaluation rates.
+        info: where the views came from (written into saved run folders).
+        on_notice: ``(title, body, color)`` for things a person should see (a training error,
+            completion); called from the runner's threads.
+    """
+
+    def __init__(
+        self,
+        session: ReconstructionSession,
+        dataset: Dataset,
+        options: RunnerOptions | None = None,
+        info: RunInfo | None = None,
+        on_notice: Callable[[str, str, str | None], None] | None = None,
+    ) -> None:
+        self.session = session
+        self.dataset = dataset
+        self.options = options or RunnerOptions()
+        self.info = info if info is not None else RunInfo()
+        self.on_notice = on_notice
+        self.errors: list[str] = []
+        self._cv = threading.Condition()
+        self._state: State = "training" if self.options.autostart else "paused"
+        self._started = self.options.autostart
+        self._resets = 0
+        self._last_eval_iteration = -1
+        self._eval_history: dict[str, list[float]] = {"iteration": [], "iou": [], "psnr": []}
+        self._published: Published | None = None
+        self._stop = threading.Event()
+        self._eval_wanted = threading.Event()
+        self.threads: list[threading.Thread] = []
+        self._torch_threads = torch.get_num_threads()
+        self.steps_done = 0
+        self._step_times: collections.deque[float] = collections.deque(maxlen=400)
+        self._unpushed_since: float | None = None  # end of the oldest step not published yet
+        self._last_publish = 0.0
+        # render snapshots
+        self._snap: tuple[tuple, float, RenderSnapshot] | None = None
+        self._snap_buf: dict | None = None  # the pooled shader of the published snapshot
+        self._shader_pool: list[dict] = []  # {"shader": NeuralShader, "users": renders using it}
+        self._snap_lock = threading.Lock()
+        self._snapshot_wanted = False
+        self._priority_renders = 0
+        self._priority_cv = threading.Condition()
+        self._prof_window: collections.deque = collections.deque()
+        with session.lock:
+            self._publish(time.perf_counter())
+
+    # ================================================================== life cycle
+    def start(self) -> "Runner":
+        """Start the training and eval threads (training runs at once with ``autostart``)."""
+        self._torch_threads = torch.get_num_threads()  # this thread's; render threads set their own
+        for name, fn in (("train", self._train_loop), ("eval", self._eval_loop)):
+            t = threading.Thread(target=self._guard(fn), name=f"studio-{name}", daemon=True)
+            t.start()
+            self.threads.append(t)
+        return self
+
+    def stop(self, timeout: float = 10.0) -> None:
+        self._stop.set()
+        with self._cv:
+            self._cv.notify_all()
+        self._eval_wanted.set()
+        for t in self.threads:
+            t.join(timeout=timeout)
+
+    def _guard(self, fn):
+        def run():
+            try:
+                fn()
+            except Exception as e:  # noqa: BLE001 - report, never die silently
+                self.errors.append(f"{fn.__name__}: {type(e).__name__}: {e}\n{traceback.format_exc()}")
+                self.session.log(f"studio thread {fn.__name__} failed: {type(e).__name__}: {e}")
+
+        return run
+
+    def _notice(self, title: str, body: str, color: str | None = None) -> None:
+        if self.on_notice is not None:
+            self.on_notice(title, body, color)
+
+    # ================================================================== run state
+    @property
+    def state(self) -> State:
+        return self._state
+
+    @property
+    def started(self) -> bool:
+        """Whether training ever ran (the run button says "Start" before, "Resume" after)."""
+        return self._started
+
+    @property
+    def resets(self) -> int:
+        return self._resets
+
+    @property
+    def eval_history(self) -> dict[str, list[float]]:
+        """A copy of the held-out scores: {"iteration", "iou", "psnr"} lists of equal length."""
+        with self._cv:
+            return {k: list(v) for k, v in self._eval_history.items()}
+
+    def _set_state(self, state: State) -> None:
+        with self._cv:
+            self._state = state
+            if state == "training":
+                self._started = True
+            self._cv.notify_all()
+
+    def pause(self) -> None:
+        with self._cv:
+            if self._state == "training":
+                self._set_state("paused")
+
+    def resume(self) -> bool:
+        """Train on; False (and "completed") when the iteration count is reached and nothing is
+        left to polish."""
+        s = self.session
+        with s.lock:
+            done = s.iteration >= s.config.optim.iterations and not s.polish_pending
+        if done:
+            self._set_state("completed")
+            self._notice("Training is complete", f"Reached {s.iteration} iterations; raise the iteration count to go on.")
+            return False
+        self._set_state("training")
+        return True
+
+    def toggle(self) -> None:
+        """Start / pause / resume (the run button)."""
+        if self._state == "training":
+            self.pause()
+        else:
+            self.resume()
+
+    def step_once(self) -> None:
+        """Pause, then run exactly one iteration."""
+        self.pause()
+        s = self.session
+        with s.lock:
+            if s.iteration < s.config.optim.iterations:
+                s.step()
+                self._after_step(force_publish=True)
+
+    def reset(self) -> None:
+        """Back to the initial mesh and a fresh shader; held-out metrics cleared."""
+        with self.session.lock:
+            self.session.reset()
+            with self._cv:
+                self._resets += 1
+                for v in self._eval_history.values():
+                    v.clear()
+                self._last_eval_iteration = -1
+                if self._state == "completed":
+                    self._state = "paused"
+            self._publish(time.perf_counter())
+
+    def remesh_now(self) -> bool:
+        with self.session.lock:
+            ok = self.session.remesh()
+            self._publish(time.perf_counter())
+        return ok
+
+    # ------------------------------------------------------------------ settings
+    def set_iterations(self, n: int) -> None:
+        s = self.session
+        with s.lock:
+            s.config.optim.iterations = int(n)
+            reopen = s.iteration < s.config.optim.iterations
+        with self._cv:
+            if self._state == "completed" and reopen:
+                self._state = "paused"
+
+    def set_weight(self, key: str, value: float) -> None:
+        with self.session.lock:
+            setattr(self.session.weights, key, float(value))
+
+    def set_lr(self, vertices: float | None = None, shader: float | None = None) -> None:
+        self.session.set_lr(vertices=vertices, shader=shader)
+
+    def set_remesh(self, schedule: tuple[int, ...] | None = None, edge_length_factor: float | None = None) -> None:
+        with self.session.lock:
+            if schedule is not None:
+                self.session.config.remesh.iterations = tuple(schedule)
+            if edge_length_factor is not None:
+                self.session.config.remesh.edge_length_factor = float(edge_length_factor)
+
+    def set_eval_every(self, n: int) -> None:
+        self.options.eval_every = int(n)
+
+    # ------------------------------------------------------------------ run folders
+    def save_run(self, out_dir: str | Path) -> Path:
+        """Write the current state as a run folder (``studio.runio``, as ``reconstruct`` does)."""
+        return save_run(self.session, out_dir, self.info)
+
+    def resume_from(self, folder: str | Path) -> int:
+        """Load ``session.pt`` of a run folder into the session; returns its iteration."""
+        state = load_session_state(folder, self.session.device)
+        with self.session.lock:
+            self.session.load_state_dict(state)
+            self._publish(time.perf_counter())
+            return int(self.session.iteration)
+
+    # ================================================================== training thread
+    def _train_loop(self) -> None:
+        s = self.session
+        # torch's thread count is per thread and new threads inherit the last one set anywhere
+        # (a render thread sets 1): train with the count of the thread that started the runner.
+        torch.set_num_threads(self._torch_threads)
+        while not self._stop.is_set():
+            with self._cv:
+                if self._state != "training":
+                    self._cv.wait(timeout=0.25)
+                    continue
+            if self._priority_renders and self._unpushed_since is not None:
+                with s.lock:  # about to wait: show the last steps' mesh first
+                    self._publish(time.perf_counter())
+            with self._priority_cv:  # a person waits for a still view: let it have the CPU
+                self._priority_cv.wait_for(lambda: self._priority_renders == 0, timeout=self.options.priority_wait)
+            with s.lock:
+                if self._state != "training":  # paused while we waited for the lock
+                    continue
+                if s.iteration >= s.config.optim.iterations:
+                    self._finish_turn()
+                    continue
+                try:
+                    s.step()
+                except Exception as e:  # noqa: BLE001 - show the error, keep the studio alive
+                    self._set_state("paused")
+                    msg = f"iteration {s.iteration}: {type(e).__name__}: {e}"
+                    s.log(msg)
+                    self.errors.append(msg)
+                    self._notice("Training stopped", msg, "red")
+                    continue
+                self._after_step()
+            # Let GUI callbacks, snapshots and the eval thread take the lock between steps:
+            # a lock released and re-acquired at once by the same thread is rarely handed over.
+            time.sleep(0.002)
+
+    def _finish_turn(self) -> None:
+        """After the last iteration (lock held): the shader polish a few steps a turn, then done."""
+        s = self.session
+        if s.polish_pending:
+            for _ in range(10):
+                if s.polish_pending:
+                    s.polish_step()
+            if self._snapshot_wanted:
+                self._take_snapshot()  # novel views follow the polish
+            if not s.polish_pending and self.dataset.heldout is not None and self.options.eval_every:
+                with self._cv:
+                    self._last_eval_iteration = -1  # score the polished shader once more
+                self._eval_wanted.set()
+            return
+        self._set_state("completed")
+        s.log(f"training complete at iteration {s.iteration}")
+
+    def _after_step(self, force_publish: bool = False) -> None:
+        """Bookkeeping after a step (lock held): it/s, mesh and snapshot publishing, eval."""
+        s = self.session
+        now = time.perf_counter()
+        self.steps_done += 1
+        self._step_times.append(now)
+        if self._unpushed_since is None:
+            self._unpushed_since = now
+        pub = self._published
+        new_topology = pub is None or s.topology_version != pub.topology
+        if force_publish or new_topology or now - self._last_publish >= 1.0 / self.options.mesh_hz:
+            self._publish(now)
+        if self._snapshot_wanted:
+            self._take_snapshot()
+        every = self.options.eval_every
+        if every and self.dataset.heldout is not None and s.iteration // every != self._last_eval_iteration // every:
+            self._eval_wanted.set()
+
+    # ================================================================== publication
+    def _publish(self, now: float) -> None:
+        """Publish the current world-unit mesh for the view (session lock held)."""
+        s = self.session
+        V, F = s.mesh_world()
+        with self._cv:
+            version = self._published.version + 1 if self._published is not None else 1
+            oldest = self._unpushed_since if self._unpushed_since is not None else now
+            self._published = Published(version, s.iteration, s.topology_version, V, F, now, oldest)
+            self._unpushed_since = None
+            self._last_publish = now
+            self._cv.notify_all()
+
+    @property
+    def published(self) -> Published:
+        """The latest published mesh."""
+        with self._cv:
+            return self._published
+
+    def wait_published(self, after_version: int, timeout: float) -> Published:
+        """The first publication newer than ``after_version``, or the latest one after ``timeout``.
+
+        While not training nobody steps; a session changed directly by a caller (a test, a
+        resume) is published here, so the view never shows a stale mesh for long.
+        """
+        with self._cv:
+            self._cv.wait_for(lambda: self._published.version > after_version or self._stop.is_set(), timeout=timeout)
+            pub, state = self._published, self._state
+        if state != "training" and pub.iteration != self.session.iteration:
+            with self.session.lock:
+                self._publish(time.perf_counter())
+            pub = self.published
+        return pub
+
+    # ================================================================== snapshots for renders
+    def model_version(self) -> tuple:
+        """Changes whenever what a render shows may have changed (reset, step, remesh)."""
+        return (self._resets, self.session.iteration, self.session.topology_version)
+
+    def _take_snapshot(self) -> None:
+        """Publish a snapshot of the current mesh and shader (takes the lock: cheap between steps).
+
+        The shader is copied into a pooled module that no render is using (a fresh deep copy
+        only when all are busy), so publishing costs a parameter copy, not a module deepcopy.
+        """
+        s = self.session
+        with s.lock:
+            with self._snap_lock:
+                buf = next((b for b in self._shader_pool if b["users"] == 0 and b is not self._snap_buf), None)
+                if buf is not None:
+                    buf["users"] = 1  # reserved for writing: readers only take the published one
+            if buf is None:
+                shader = copy.deepcopy(s.shader).eval()
+                buf = {"shader": shader, "users": 1}
+                with self._snap_lock:
+                    self._shader_pool.append(buf)
+            else:
+                with torch.no_grad():
+                    for dst, src in zip(buf["shader"].state_dict().values(), s.shader.state_dict().values()):
+                        dst.copy_(src)
+            # session.vertices is a new tensor every call and faces are replaced, never edited
+            snap = RenderSnapshot(s.vertices, s.faces, buf["shader"], s.norm, s.precision, s.light_camera, s.neighbors)
+            key = self.model_version()
+        with self._snap_lock:
+            self._snap = (key, time.monotonic(), snap)
+            self._snap_buf = buf
+            buf["users"] -= 1
+            self._snapshot_wanted = False
+
+    @contextlib.contextmanager
+    def render_snapshot(self):
+        """A recent ``RenderSnapshot`` to render from, without waiting for the step in progress.
+
+        While training runs, a snapshot up to ``max_snapshot_age`` seconds old is reused and a
+        newer one is requested from the training thread (which publishes it between steps).
+        When paused (or after a reset) a current one is taken at once.
+        """
+        with self._snap_lock:
+            cached = self._snap
+        version = self.model_version()
+        fresh = cached is not None and (cached[0] == version or (self._state == "training" and cached[0][0] == self._resets))
+        if cached is not None and fresh and cached[0] != version:
+            if time.monotonic() - cached[1] > self.options.max_snapshot_age:
+                self._snapshot_wanted = True
+        if not fresh:
+            self._take_snapshot()
+        with self._snap_lock:
+            snap, buf = self._snap[2], self._snap_buf
+            buf["users"] += 1
+        try:
+            yield snap
+        finally:
+            with self._snap_lock:
+                buf["users"] -= 1
+
+    def render_view(self, camera: Cameras, mode: str, priority: bool = False, light_dir: torch.Tensor | None = None) -> dict:
+        """One world-unit camera in a ``RenderSnapshot`` mode.
+
+        A ``priority`` render (the still view right after the camera stops: a person waits for
+        it) holds the next training step back until it is done. It does not wait for the step in
+        flight: that wait (half a step on average) cost more than sharing the cores saved.
+        """
+        if priority:
+            with self._priority_cv:
+                self._priority_renders += 1
+        try:
+            with self.render_snapshot() as snap:
+                return snap.render(camera, mode, light_dir=light_dir)
+        finally:
+            if priority:
+                with self._priority_cv:
+                    self._priority_renders -= 1
+                    self._priority_cv.notify_all()
+
+    # ================================================================== eval thread
+    def _eval_loop(self) -> None:
+        held = self.dataset.heldout
+        if held is None:
+            return
+        torch.set_num_threads(1)  # background work: leave the cores to training and the views
+        views = self._eval_views()
+        while not self._stop.is_set():
+            self._eval_wanted.wait(timeout=1.0)
+            self._eval_wanted.clear()
+            if self._stop.is_set():
+                break
+            it = self.session.iteration
+            every = self.options.eval_every
+            if not every or it == 0 or it // every == self._last_eval_iteration // every:
+                continue
+            self.evaluate_heldout(views)
+
+    def _eval_views(self):
+        held = self.dataset.heldout
+        img, msk, cams = shrink_views(held.images, held.masks, held.cameras, self.options.eval_resolution)
+        return img.cpu().numpy(), msk.cpu().numpy(), cams
+
+    def evaluate_heldout(self, views=None) -> dict | None:
+        """Mean mask IoU and PSNR (inside the true mask) over the held-out views, at
+        ``eval_resolution``; appended to ``eval_history`` unless a reset came in between."""
+        held = self.dataset.heldout
+        if held is None:
+            return None
+        images, masks, cameras = views if views is not None else self._eval_views()
+        with self.session.lock:
+            snap = self.session.snapshot()
+            it = self.session.iteration
+            resets = self._resets
+        with self._cv:
+            self._last_eval_iteration = it
+        ious, psnrs = [], []
+        for i in range(len(cameras)):
+            out = snap.render(cameras[i], "shaded", light_dir=held.light_dir(i))
+            ious.append(mask_iou(out["mask"], masks[i]))
+            p = psnr(out["image"], images[i], mask=masks[i])
+            if math.isfinite(p):
+                psnrs.append(p)
+        res = {"iteration": it, "iou": float(np.mean(ious)), "psnr": float(np.mean(psnrs)) if psnrs else float("nan")}
+        with self._cv:
+            if resets == self._resets:
+                for k, v in res.items():
+                    self._eval_history[k].append(float(v))
+        return res
+
+    # ================================================================== statistics
+    def iterations_per_second(self, window: float = 5.0) -> float:
+        t = list(self._step_times)
+        if len(t) < 2:
+            return 0.0
+        now = time.perf_counter()
+        recent = [x for x in t if now - x <= window]
+        if len(recent) < 2:
+            return 0.0 if now - t[-1] > window else 1.0 / max(t[-1] - t[-2], 1e-9)
+        return (len(recent) - 1) / max(recent[-1] - recent[0], 1e-9)
+
+    def timing_rows(self) -> list[dict]:
+        """Profiler stages with their mean time over the last ``timing_window_seconds``."""
+        rows = self.session.profiler.rows()
+        now = time.monotonic()
+        totals = {r["stage"]: (r["total_s"], r["count"]) for r in rows}
+        self._prof_window.append((now, totals))
+        while len(self._prof_window) > 1 and now - self._prof_window[1][0] >= self.options.timing_window_seconds:
+            self._prof_window.popleft()
+        old = self._prof_window[0][1]
+        out = []
+        for r in rows:
+            t0, c0 = old.get(r["stage"], (0.0, 0))
+            dc = r["count"] - c0
+            mean = 1e3 * (r["total_s"] - t0) / dc if dc > 0 else r["mean_ms"]
+            out.append(dict(r, window_ms=mean, window_count=dc))
+        return out

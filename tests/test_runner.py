@@ -1,0 +1,197 @@
+"""The studio's training runner without a browser (no viser): run state, publication and the
+threading contract under GUI callbacks racing the training thread; and run folders from the
+CLI and the studio opened for inspection (``python app.py RUN_DIR``)."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+import torch
+
+from net_utils import free_port, wait_until
+from studio.config import preset
+from studio.reconstruct import ReconstructionSession
+from studio.runio import RunInfo
+from studio.ui.demo import sphere_dataset
+from studio.ui.runner import Runner, RunnerOptions
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return sphere_dataset(n_views=8, size=40, holdout=4, root=tmp_path_factory.mktemp("sphere"))
+
+
+def make_session(ds, iterations: int = 10_000) -> ReconstructionSession:
+    cfg = preset("fast")
+    cfg.init.kind = "sphere"
+    cfg.init.sphere_subdivisions = 2
+    cfg.optim.iterations = iterations
+    cfg.remesh.iterations = (15, 40)
+    cfg.polish.steps, cfg.polish.batch, cfg.polish.epochs = 5, 1024, 0.0
+    return ReconstructionSession.from_dataset(ds, cfg, profile=True)
+
+
+def check_consistent(runner: Runner) -> None:
+    """What must hold between any two operations, whatever interleaving produced the state."""
+    s = runner.session
+    with s.lock:
+        n = s.iteration
+        assert all(len(v) == n for v in s.history.values()), {k: len(v) for k, v in s.history.items()}
+        assert s.history["iteration"] == list(range(1, n + 1))
+        assert s.offsets.shape == s.base_vertices.shape
+        assert int(s.faces.max()) < s.base_vertices.shape[0]
+        assert runner.state in ("training", "paused", "completed")
+    pub = runner.published
+    assert pub.iteration <= s.iteration or runner.resets  # never from the future
+    assert pub.vertices.shape[1] == 3 and pub.faces.shape[1] == 3 and int(pub.faces.max()) < len(pub.vertices)
+
+
+def test_runner_state_machine(dataset):
+    runner = Runner(make_session(dataset, iterations=6), dataset, RunnerOptions(autostart=False, eval_every=0)).start()
+    try:
+        assert runner.state == "paused" and not runner.started
+        runner.step_once()
+        assert runner.session.iteration == 1 and runner.published.iteration == 1
+        v = runner.published.version
+        assert runner.resume() and runner.state == "training" and runner.started
+        assert wait_until(lambda: runner.state == "completed", timeout=60)
+        assert runner.session.iteration == 6 and not runner.session.polish_pending  # polished, then done
+        assert runner.wait_published(v, timeout=5).version > v
+        assert not runner.resume() and runner.state == "completed"  # nothing left to do
+        runner.set_iterations(8)
+        assert runner.state == "paused"  # more to do: it may be resumed
+        runner.reset()
+        assert runner.session.iteration == 0 and runner.published.iteration == 0 and runner.resets == 1
+        assert runner.errors == []
+    finally:
+        runner.stop()
+    assert not any(t.is_alive() for t in runner.threads)
+
+
+def test_gui_callbacks_racing_the_training_thread(dataset):
+    """Four "GUI" threads hammer pause / resume / step / reset / settings while training runs
+    (remeshes included): no thread fails, every intermediate state is consistent, and the
+    runner trains on afterwards."""
+    session = make_session(dataset)
+    session.config.optim.iterations = 60
+    runner = Runner(session, dataset, RunnerOptions(autostart=True, eval_every=7, eval_resolution=32, mesh_hz=50.0)).start()
+    failures: list[str] = []
+    ops = {
+        "pause": runner.pause, "resume": runner.resume, "toggle": runner.toggle, "step": runner.step_once,
+        "reset": runner.reset, "remesh": runner.remesh_now,
+        "weight": lambda: runner.set_weight("laplacian", random.uniform(1, 40)),
+        "lr": lambda: runner.set_lr(vertices=random.uniform(1e-4, 2e-3), shader=random.uniform(1e-4, 2e-3)),
+        "schedule": lambda: runner.set_remesh(schedule=(random.randint(5, 30), 45)),
+        "iterations": lambda: runner.set_iterations(random.randint(40, 80)),
+        "check": lambda: check_consistent(runner),
+        "snapshot": lambda: runner.render_view(dataset.cameras[0], "mask"),
+    }
+    names = list(ops)
+    weights = [3, 3, 2, 2, 1, 1, 2, 2, 1, 1, 4, 2]
+
+    def gui(seed: int) -> None:
+        rng = random.Random(seed)
+        for _ in range(40):
+            name = rng.choices(names, weights)[0]
+            try:
+                ops[name]()
+            except Exception as e:  # noqa: BLE001 - collected and reported by the assertion
+                failures.append(f"{name}: {type(e).__name__}: {e}")
+            time.sleep(rng.uniform(0, 0.01))
+
+    threads = [threading.Thread(target=gui, args=(k,)) for k in range(4)]
+    try:
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=240)
+        assert not any(t.is_alive() for t in threads)
+        assert failures == [] and runner.errors == [], (failures, runner.errors)
+        check_consistent(runner)
+        # still alive: training goes on to the end from wherever the race left it
+        runner.set_iterations(session.iteration + 5)
+        assert runner.resume()
+        assert wait_until(lambda: runner.state == "completed", timeout=120)
+        check_consistent(runner)
+        assert runner.errors == []
+        print(f"measured: {session.iteration} iterations, {runner.resets} resets, {session.remesh_count} remeshes "
+              f"after the race")
+    finally:
+        runner.stop()
+
+
+# ------------------------------------------------------------------ run folders, inspected
+def _wait_for_line(proc: subprocess.Popen, prefix: str, timeout: float) -> str:
+    lines: list[str] = []
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        line = proc.stdout.readline()
+        if not line:
+            if proc.poll() is not None:
+                break
+            continue
+        lines.append(line)
+        if line.startswith(prefix):
+            return line
+    raise AssertionError(f"no {prefix!r} line; output:\n{''.join(lines)}")
+
+
+def _inspect_in_app(run_dir: Path) -> str:
+    """``python app.py RUN_DIR`` serves the run without training: the page loads, the run's
+    iteration is reported, and it still holds after a while (nothing trains)."""
+    port = free_port()
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "app.py", str(run_dir), "--port", str(port)], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        head = _wait_for_line(proc, f"{run_dir}: run at iteration", timeout=120)
+        url = _wait_for_line(proc, "studio running at", timeout=60).split()[-4]
+        assert url == f"http://127.0.0.1:{port}"
+        with urllib.request.urlopen(url, timeout=10) as resp:
+            assert resp.status == 200
+        return head
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+def test_app_inspects_run_folders_written_by_the_cli_and_by_the_studio(tmp_path):
+    from scene_utils import make_scene
+    from studio.cli import main
+    from studio.data import load_dataset
+    from studio.ui.inspect import open_run
+
+    data, _ = make_scene(tmp_path / "scene", n_views=8, size=40)
+    dataset = load_dataset(data, holdout=4)
+    cli_run = tmp_path / "cli_run"
+    with pytest.raises(SystemExit) as e:
+        main(["reconstruct", str(data), "--out", str(cli_run), "--preset", "fast", "--iterations", "12",
+              "--holdout", "4", "--init", "sphere", "--set", "init.sphere_subdivisions=2"])
+    assert e.value.code == 0
+    # the studio's "Save run" writes through the same writer (the runner's save_run)
+    session = make_session(dataset, iterations=9)
+    runner = Runner(session, dataset, RunnerOptions(autostart=False, eval_every=0),
+                    RunInfo(str(data), holdout=4, device="cpu"))
+    for _ in range(9):
+        runner.step_once()
+    studio_run = runner.save_run(tmp_path / "studio_run")
+    for run_dir, its in ((cli_run, 12), (studio_run, 9)):
+        cfg = json.loads((run_dir / "config.json").read_text())
+        assert cfg["run"]["holdout"] == 4 and cfg["iteration"] == its and "recon" in cfg
+        s, ds, info = open_run(run_dir)
+        assert s.iteration == its and not s.polish_pending and ds.heldout is not None and len(ds.heldout) == 2
+        assert info.holdout == 4
+        saved = torch.load(run_dir / "session.pt", weights_only=False)
+        torch.testing.assert_close(s.vertices, saved["base_vertices"] + saved["offsets"])
+        assert _inspect_in_app(run_dir).startswith(f"{run_dir}: run at iteration {its}")
