@@ -26,11 +26,7 @@ WAIT_POLICY = studio.spin_if_idle()
 
 import argparse
 import json
-import time
 from pathlib import Path
-
-import numpy as np
-import torch
 
 from studio.data import load_dataset
 from studio.evaluation import fit_and_score

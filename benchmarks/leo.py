@@ -31,7 +31,6 @@ WAIT_POLICY = studio.spin_if_idle()
 import argparse
 import json
 import os
-import time
 from pathlib import Path
 
 import numpy as np
@@ -98,8 +97,6 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
-    import torch
-
     from studio.precision import machine_line
 
     print(f"machine: {machine_line()}")

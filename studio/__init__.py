@@ -38,11 +38,9 @@ def _busy_cores(seconds: float = 0.3) -> float:
 def spin_if_idle() -> str:
     """Let OpenMP threads spin (``OMP_WAIT_POLICY=ACTIVE``) when this process has the machine.
 
-    For single-process compute commands (``reconstruct``, benchmarks). Measured on 2 cores with
-    nothing else running, spinning made the default preset 1.5-1.8x faster (satellite 256 px:
-    18.8 vs 10.5 it/s; dtu_scan65_400: 5.2 vs 3.4 it/s), because the many short parallel
-    regions no longer pay a sleep/wake per thread. Beside other busy processes it is 10-30x
-    slower, so it is only chosen when the machine is idle now (under a quarter of a core busy
+    For single-process compute commands (``reconstruct``, benchmarks). On an idle machine
+    spinning is faster, because the many short parallel regions no longer pay a sleep/wake per
+    thread; beside other busy processes it is many times slower (README, "Performance"), so it is only chosen when the machine is idle now (under a quarter of a core busy
     over 0.3 s), the user has not set ``OMP_WAIT_POLICY``, and torch is not loaded yet.
     Returns the policy in effect.
     """

@@ -97,14 +97,6 @@ class Cameras:
             torch.cat([c.K for c in cams]), torch.cat([c.R for c in cams]), torch.cat([c.t for c in cams]), w, h
         )
 
-    def is_finite(self) -> Tensor:
-        """[N] bool: all parameters finite."""
-        return (
-            torch.isfinite(self.K).flatten(1).all(1)
-            & torch.isfinite(self.R).flatten(1).all(1)
-            & torch.isfinite(self.t).all(1)
-        )
-
     # ---------------------------------------------------------------- geometry
     @property
     def centers(self) -> Tensor:

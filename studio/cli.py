@@ -1,14 +1,13 @@
-"""``python -m studio <subcommand>``: info, synth, reconstruct, evaluate, render.
+"""``python -m studio <subcommand>``: info, synth, poses, reconstruct, evaluate, render.
 
-Every subcommand exits 0 on success and 2 with a one-line ``error: ...`` on bad input
-(a malformed dataset, run folder or mesh), never with a traceback.
+Every subcommand is a dataclass (its fields are the flags, their docstrings the help) with a
+``run() -> int``, registered in :data:`COMMANDS`. Each exits 0 on success and 2 with a
+one-line ``error: ...`` on bad input (a malformed dataset, run folder or mesh), never with a
+traceback.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
-import math
 import os
 import sys
 import time
@@ -16,11 +15,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal, Union
 
-import numpy as np
 import torch
 import tyro
 
-from studio.cameras import Cameras
+from studio.data.synth import SynthConfig
+from studio.poses import PosesConfig
 
 
 # --------------------------------------------------------------------------------- commands
@@ -258,15 +257,6 @@ class Render:
         return render_command(self)
 
 
-def _synth_type():
-    try:
-        from studio.data.synth import SynthConfig, run_synth  # noqa: F401
-
-        return SynthConfig
-    except ImportError:
-        return None
-
-
 def format_metrics(m: dict) -> str:
     lines = [f"{'metric':<22} {'value':>12}"]
     for k, v in m.items():
@@ -276,41 +266,32 @@ def format_metrics(m: dict) -> str:
 
 
 # ------------------------------------------------------------------------------------- main
-def main(argv: list[str] | None = None) -> None:
-    commands: dict = {"info": Info, "reconstruct": Reconstruct, "evaluate": Evaluate, "render": Render}
-    synth_cfg = _synth_type()
-    if synth_cfg is not None:
-        commands["synth"] = synth_cfg
-    try:
-        from studio.poses import PosesConfig  # issue 6
+COMMANDS: dict[str, type] = {
+    "info": Info,
+    "synth": SynthConfig,
+    "poses": PosesConfig,
+    "reconstruct": Reconstruct,
+    "evaluate": Evaluate,
+    "render": Render,
+}
+"""Subcommand name -> its config dataclass (each with ``run() -> int``)."""
 
-        commands["poses"] = PosesConfig
-    except ImportError:
-        pass
-    union = Union[tuple(Annotated[c, tyro.conf.subcommand(name)] for name, c in commands.items())]  # type: ignore
+
+def main(argv: list[str] | None = None) -> None:
+    union = Union[tuple(Annotated[c, tyro.conf.subcommand(name)] for name, c in COMMANDS.items())]  # type: ignore
     args = tyro.cli(union, args=argv, description="Neural Deferred Shading studio: multi-view mesh reconstruction.")
     sys.exit(run_command(args))
 
 
 def run_command(args) -> int:
+    """Run a parsed command; bad input becomes one ``error: ...`` line on stderr and exit code 2."""
     from studio.data import DatasetError
     from studio.geometry import VisualHullError
     from studio.reconstruct import ReconstructionError
     from studio.runio import RunError
 
     try:
-        if synth_cfg_is(args):
-            from studio.data.synth import run_synth
-
-            return run_synth(args)
-        if hasattr(args, "run") and callable(args.run):
-            return int(args.run() or 0)
-        return args.main()
+        return int(args.run() or 0)
     except (DatasetError, RunError, VisualHullError, ReconstructionError, FileNotFoundError, ValueError) as e:
         print("error: " + " ".join(str(e).split()), file=sys.stderr)  # always one line
         return 2
-
-
-def synth_cfg_is(args) -> bool:
-    t = _synth_type()
-    return t is not None and isinstance(args, t)

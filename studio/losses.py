@@ -9,7 +9,7 @@ weights x4 after each remeshing) are the session's business (``studio.reconstruc
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import torch
 import torch.nn.functional as F
@@ -17,11 +17,14 @@ from torch import Tensor
 
 import studio.numerics  # noqa: F401  (MKL VML set up from one thread; see the module)
 
+if TYPE_CHECKING:
+    from studio.geometry.mesh import MeshTopology
+
 __all__ = [
     "LossWeights",
     "mask_loss",
     "shading_loss",
-    "sample_pixels",
+    "sample_subset",
     "laplacian_loss",
     "normal_consistency_loss",
     "edge_length_loss",
@@ -70,7 +73,7 @@ def shading_loss(
     with ``norm="l2"`` the mean squared error (the shader polish's default: PSNR is an L2 score).
 
     The caller selects the pixels: inside both the rendered and the true mask, then a random
-    subset (:func:`sample_pixels`).
+    subset (:func:`sample_subset`).
     """
     P = pred_rgb.shape[0]
     assert pred_rgb.shape == (P, 3), pred_rgb.shape
@@ -82,58 +85,39 @@ def shading_loss(
     raise ValueError(f"shading loss norm {norm!r}: expected 'l1' or 'l2'")
 
 
-def sample_pixels(
-    valid: Tensor,  # [B, H, W] bool, e.g. rendered_mask & gt_mask
+def sample_subset(
+    n: int,
     fraction: float,
+    max_count: int = 0,
     generator: torch.Generator | None = None,
-) -> Tensor:  # [K] int64 indices into valid.reshape(-1), sorted
-    """Pick a random ``fraction`` of the valid pixels without replacement.
+    device: torch.device | str | None = None,
+) -> Tensor:  # [K] int64 indices into range(n), sorted
+    """Pick a random ``fraction`` of ``n`` candidates (the covered pixels inside the true mask)
+    without replacement, at most ``max_count`` of them (0: no cap).
 
-    ``K = floor(fraction * N)`` of the ``N`` valid pixels (as NDS ``RandomSamples``), but at least
-    one when ``N > 0`` so the shading mean is never over an empty set; ``fraction == 1`` returns
-    every valid pixel. Index with ``image.reshape(-1, C)[idx]`` or
-    ``gbuffer.reshape(B * H * W, C)[idx]``. The indices are sorted so the gathers walk memory in
-    order. ``generator`` may live on the CPU while ``valid`` is on another device.
+    ``K = max(1, floor(fraction * n))`` (as NDS ``RandomSamples``; never an empty shading mean
+    when ``n > 0``), every candidate when ``fraction == 1`` or ``K >= n`` (then the generator is
+    not used). The indices are sorted so that gathers walk memory in order. ``generator`` may
+    live on the CPU while ``device`` is another.
     """
-    assert valid.dim() == 3, valid.shape
-    if valid.dtype != torch.bool:
-        raise TypeError(f"valid must be a bool tensor, got {valid.dtype}")
     if not 0.0 < fraction <= 1.0:
-        raise ValueError(f"fraction must be in (0, 1], got {fraction}")
-    idx = valid.reshape(-1).nonzero().squeeze(1)
-    n = idx.numel()
-    if fraction == 1.0 or n == 0:
-        return idx
-    k = max(1, int(fraction * n))
-    gen_device = generator.device if generator is not None else idx.device
-    perm = torch.randperm(n, generator=generator, device=gen_device)[:k].to(idx.device)
-    return idx[perm].sort().values
+        raise ValueError(f"shading fraction must be in (0, 1], got {fraction}")
+    k = max(1, int(fraction * n)) if fraction < 1 else n
+    if max_count > 0:
+        k = min(k, int(max_count))
+    if k >= n:
+        return torch.arange(n, device=device)
+    return torch.randperm(n, generator=generator)[:k].to(device).sort().values
 
 
 def laplacian_loss(
     V: Tensor,  # [N, 3] vertex positions
-    edges: Tensor,  # [E, 2] int64 unique undirected edges (each vertex pair once)
+    topology: MeshTopology,  # of the mesh's faces, N vertices
 ) -> Tensor:
-    """Uniform Laplacian term ``mean_i ||(L V)_i||^2`` with ``L = D^-1 A - I``.
-
-    ``(L V)_i`` is the mean of vertex i's neighbours minus ``v_i``. The neighbour sums and the
-    degrees are accumulated from the edge list with ``index_add_`` in both directions, which is
-    the sparse product ``A V`` without building a sparse matrix (faster on the CPU than
-    ``torch.sparse.mm`` and rebuilt for free when remeshing changes the topology). ``edges``
-    must list each undirected edge once: a duplicated edge counts twice in both the sum and the
-    degree, weighting that neighbour double. A vertex of degree 0 gets ``(L V)_i = -v_i``, as in
-    NDS / PyTorch3D's ``laplacian`` (whose ``1/deg`` is 0 there).
-    """
-    N = V.shape[0]
-    assert V.shape == (N, 3), V.shape
-    assert edges.dim() == 2 and edges.shape[1] == 2, edges.shape
-    e0, e1 = edges[:, 0], edges[:, 1]
-    nbr_sum = torch.zeros_like(V).index_add_(0, e0, V.index_select(0, e1)).index_add_(0, e1, V.index_select(0, e0))
-    ones = torch.ones(e0.shape[0], device=V.device, dtype=V.dtype)
-    deg = torch.zeros(N, device=V.device, dtype=V.dtype).index_add_(0, e0, ones).index_add_(0, e1, ones)
-    inv_deg = torch.where(deg > 0, 1.0 / deg.clamp(min=1.0), torch.zeros_like(deg))
-    lv = nbr_sum * inv_deg[:, None] - V  # [N, 3] differential coordinates
-    return lv.square().sum(dim=1).mean()
+    """Uniform Laplacian term ``mean_i ||(L V)_i||^2`` with ``L = D^-1 A - I``
+    (:meth:`MeshTopology.laplacian`): ``(L V)_i`` is the mean of vertex i's neighbours minus
+    ``v_i``; a vertex of degree 0 gets ``(L V)_i = -v_i``, as in NDS / PyTorch3D."""
+    return topology.laplacian(V).square().sum(-1).mean()
 
 
 def normal_consistency_loss(

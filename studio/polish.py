@@ -1,14 +1,14 @@
 """Shader polish: after the last NDS iteration, the shader alone on the frozen final mesh.
 
 NDS trains the shader on one view per iteration, at the step size of the whole run, and keeps
-its last iterate: on dtu_scan65_400 that shader fits even its training views to only ~24 dB and
-its held-out PSNR moves by +-0.3 dB from one iteration to the next, depending on which views it
-saw last. The polish caches the G-buffer samples (position, normal, view direction, light, true
+its last iterate: a noisy shader that underfits even its training views, whose held-out PSNR
+moves from one iteration to the next with the views it saw last. The polish caches the G-buffer samples (position, normal, view direction, light, true
 colour) of every training view once, then trains the shader on batches drawn across all views
 with a step size that decays to zero (cosine): no rasterization, less gradient noise, a
 converged end. The mesh is not touched. Not part of NDS; ``PolishConfig.steps = 0`` turns it off.
 
 Its length is ``steps``, or with ``epochs`` > 0 that many passes over the cached samples.
+What it buys, measured: README, "Performance" (the lever table).
 """
 
 from __future__ import annotations
@@ -30,9 +30,8 @@ class PolishConfig:
     """Shader polish after the last iteration (not in NDS; see ``studio/polish.py``)."""
 
     steps: int = 1000
-    """Shader steps on the frozen final mesh (0: keep NDS's last-iterate shader). On
-    dtu_scan65_400 with the L1 loss: +1.0 dB held-out PSNR in 1000 steps (75 s on 2 cores), +1.3 dB
-    in 3000; with L2 (the default ``loss``) +1.7 dB in 1000 steps (one run, 60 s)."""
+    """Shader steps on the frozen final mesh (0: keep NDS's last-iterate shader); with
+    ``epochs`` > 0 the count follows from the samples instead."""
     lr: float = 1e-3
     """Initial Adam step size; it decays to 0 over the steps (half a cosine)."""
     batch: int = 16384

@@ -28,7 +28,15 @@ from studio.cameras import Cameras
 from studio.config import ReconConfig, config_to_dict
 from studio.geometry import MeshTopology, face_cross, mean_edge_length, safe_remesh, vertex_normals
 from studio.geometry.visual_hull import load_init_mesh, sphere_mesh, visual_hull
-from studio.losses import LossWeights, edge_length_loss, mask_loss, normal_consistency_loss, shading_loss
+from studio.losses import (
+    LossWeights,
+    edge_length_loss,
+    laplacian_loss,
+    mask_loss,
+    normal_consistency_loss,
+    sample_subset,
+    shading_loss,
+)
 from studio.polish import cosine_lr, gbuffer_samples, polish_step_count
 from studio.precision import PrecisionChoice, resolve_precision
 from studio.profiling import Profiler
@@ -56,8 +64,7 @@ class StepResult:
 
 def _adam(params, lr: float) -> torch.optim.Adam:
     """Adam with the fused kernel where it exists (CPU and CUDA float tensors, torch >= 2.4):
-    one pass over each tensor instead of a dozen; measured 5.0 -> 1.9 ms per step for the
-    shader plus 64k vertex offsets on 2 cores."""
+    one pass over each tensor instead of a dozen."""
     params = list(params)
     try:
         return torch.optim.Adam(params, lr=lr, fused=True)
@@ -317,11 +324,7 @@ class ReconstructionSession:
                 inside = gt_mask.reshape(-1)[frags.pix] > 0.5
                 cand = inside.nonzero()[:, 0]
                 if len(cand):
-                    k = max(1, int(w.shading_fraction * len(cand))) if w.shading_fraction < 1 else len(cand)
-                    if w.shading_pixels > 0:
-                        k = min(k, int(w.shading_pixels))
-                    pick = cand[torch.randperm(len(cand), generator=self.generator)[:k].to(self.device)] if k < len(cand) else cand
-                    pick = pick.sort().values
+                    pick = cand[sample_subset(len(cand), w.shading_fraction, w.shading_pixels, self.generator, self.device)]
                     sub = _subset_fragments(frags, pick)
                     with prof("interpolating positions and normals"):
                         fc = face_cross(V, F)  # shared with the normal-consistency term
@@ -341,7 +344,7 @@ class ReconstructionSession:
             else:
                 out["shading"] = V.new_zeros(())
             with prof("laplacian"):
-                out["laplacian"] = self.topology.laplacian(V).square().sum(-1).mean()
+                out["laplacian"] = laplacian_loss(V, self.topology)
             with prof("normal consistency"):
                 fc = face_cross(V, F) if fc is None else fc
                 out["normal"] = normal_consistency_loss(fc, self.topology.face_pairs)

@@ -82,10 +82,8 @@ class RenderSnapshot:
                 with this camera (the light keeps its place relative to the viewer).
             antialiased: blend the image across silhouette and occlusion edges by the edge's
                 position inside the pixel (:func:`studio.render.antialias`, the same filter
-                the mask loss uses). A photo's edge pixels mix object and background; on
-                dtu_scan65_400's held-out views this took PSNR inside the mask from 24.34 to
-                24.97 dB with the same mesh and shader (the 2-pixel band along the silhouette,
-                4% of the pixels, held 17-51% of the squared error unantialiased).
+                the mask loss uses). A photo's edge pixels mix object and background, and
+                without the blend the band along the silhouette holds much of the error.
 
         Returns:
             {"image": [H, W, 3] float32 in [0, 1], "mask": [H, W] bool (pixel centres

@@ -129,3 +129,53 @@ def test_studio_in_headless_chromium(tmp_path):
         studio.stop()
     assert studio.errors == []
     assert time.monotonic() - t_start < 240
+
+
+DTU65 = Path(__file__).resolve().parents[2] / "shared" / "data" / "dtu_scan65_400"
+
+
+@pytest.mark.skipif(not DTU65.is_dir(), reason=f"{DTU65} not present")
+def test_first_view_frames_the_object_on_dtu(tmp_path):
+    """On DTU (cameras close around a loose box) the first view shows the whole skull, large,
+    with no camera thumbnail in front of it: in "mask" mode the rendered object is pure white,
+    photos and frusta are not."""
+    from studio.config import preset
+    from studio.data import load_dataset
+    from studio.reconstruct import ReconstructionSession
+    from studio.ui import Studio, StudioOptions
+    from studio.ui.browser import chromium, dismiss_notifications, open_studio
+
+    ds = load_dataset(DTU65, holdout=8, pixel_offset=0.375)
+    session = ReconstructionSession.from_dataset(ds, preset("default"))
+    opts = StudioOptions(autostart=False, initial_mode="mask", eval_every=0)
+    studio = Studio(session, ds, port=free_port(), options=opts).start()
+    try:
+        with chromium(1000, 700) as (_, page):
+            open_studio(page, studio.url)
+            dismiss_notifications(page)
+            assert wait_until(lambda: len(studio.renderers) == 1)
+            renderer = next(iter(studio.renderers.values()))
+            assert wait_until(lambda: renderer.rendered_full >= 1, timeout=60)
+
+            def white() -> np.ndarray:
+                return (canvas_pixels(page) > 240).all(-1)
+
+            assert wait_until(lambda: white().mean() > 0.02, timeout=30), f"white fraction {white().mean():.4f}"
+            w = white()
+            page.screenshot(path=str(tmp_path / "dtu_first_view.png"))
+            ys, xs = np.nonzero(w)
+            H, W = w.shape
+            # the object's pixels: the largest blob of white near the middle (ignore stray bright pixels)
+            y0, y1 = np.percentile(ys, [1, 99])
+            x0, x1 = np.percentile(xs, [1, 99])
+            print(f"measured: white {w.mean():.3f} of the canvas, rows {y0 / H:.2f}-{y1 / H:.2f}, cols {x0 / W:.2f}-{x1 / W:.2f}")
+            assert (y1 - y0) / H >= 0.3, "the object is small in the first view"
+            assert y0 > 0.01 * H and y1 < 0.99 * H and x0 > 0.01 * W and x1 < 0.99 * W, "the object is cut off"
+            cy, cx = (y0 + y1) / 2 / H, (x0 + x1) / 2 / W
+            assert 0.25 < cy < 0.75 and 0.25 < cx < 0.75, "the object is not in the middle"
+            shot = os.environ.get("STUDIO_SCREENSHOT_DTU")
+            if shot:
+                page.screenshot(path=shot)
+    finally:
+        studio.stop()
+    assert studio.errors == []

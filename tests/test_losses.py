@@ -8,18 +8,26 @@ import numpy as np
 import pytest
 import torch
 
+from studio.geometry.mesh import MeshTopology
 from studio.losses import (
     LossWeights,
     laplacian_loss,
     mask_loss,
     normal_consistency_loss,
-    sample_pixels,
+    sample_subset,
     shading_loss,
 )
 
 # A corner tetrahedron and its 6 unique edges (every vertex pair).
 TET_V = [(0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)]
 TET_EDGES = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
+TET_FACES = [(0, 2, 1), (0, 1, 3), (0, 3, 2), (1, 2, 3)]
+
+
+def _lap(V, faces, n: int | None = None):
+    """The product's Laplacian term (``laplacian_loss`` on the faces' ``MeshTopology``)."""
+    V = V if isinstance(V, torch.Tensor) else torch.tensor(V)
+    return laplacian_loss(V, MeshTopology(torch.tensor(faces), V.shape[0] if n is None else n))
 
 
 def _square(h: float):
@@ -64,13 +72,13 @@ def test_laplacian_tetrahedron_by_hand():
     expected = (1 / 3 + 3 * (1 + 2 / 9)) / 4
     assert expected == pytest.approx(1.0)
     assert _hand_laplacian(TET_V, TET_EDGES) == pytest.approx(expected)
-    got = laplacian_loss(torch.tensor(TET_V), torch.tensor(TET_EDGES))
+    got = _lap(TET_V, TET_FACES)
     assert got.shape == () and got.item() == pytest.approx(expected, rel=1e-6)
 
 
 @pytest.mark.parametrize("h", [0.0, 0.5, -1.25])
 def test_laplacian_displaced_square_by_hand(h):
-    V, _, edges = _square(h)
+    V, faces, edges = _square(h)
     # Degrees: v0 3 (1,2,3), v1 2 (0,2), v2 3 (0,1,3), v3 2 (0,2).
     # v0: mean(v1,v2,v3) - v0 = (2/3, 2/3, h/3); v1: mean(v0,v2) - v1 = (-1/2, 1/2, h/2);
     # v2: mean(v0,v1,v3) - v2 = (-2/3, -2/3, -h); v3: mean(v0,v2) - v3 = (1/2, -1/2, h/2).
@@ -79,7 +87,7 @@ def test_laplacian_displaced_square_by_hand(h):
         + (4 / 9 + 4 / 9 + h * h) + (1 / 4 + 1 / 4 + h * h / 4)
     ) / 4
     assert _hand_laplacian(V, edges) == pytest.approx(expected)
-    got = laplacian_loss(torch.tensor(V), torch.tensor(edges))
+    got = _lap(V, faces)
     assert got.item() == pytest.approx(expected, rel=1e-6)
 
 
@@ -104,19 +112,20 @@ def test_laplacian_matches_dense_reference_on_a_grid_with_gradients():
     A[E[:, 1], E[:, 0]] = 1
     L = A / A.sum(1, keepdim=True) - torch.eye(N, dtype=torch.float64)
     ref = (L @ V).square().sum(1).mean()
-    got = laplacian_loss(V, E)
+    topo = MeshTopology(torch.tensor(faces), N)
+    got = laplacian_loss(V, topo)
     assert got.dtype == torch.float64
     torch.testing.assert_close(got, ref)
     (g_got,) = torch.autograd.grad(got, V)
     (g_ref,) = torch.autograd.grad(ref, V)
     torch.testing.assert_close(g_got, g_ref)
-    assert torch.autograd.gradcheck(lambda v: laplacian_loss(v, E), (V,))
+    assert torch.autograd.gradcheck(lambda v: laplacian_loss(v, topo), (V,))
 
 
 def test_laplacian_isolated_vertex_follows_nds():
     # Vertex 4 is in no edge: (L V)_4 = -v_4 (PyTorch3D / NDS convention).
     V = TET_V + [(2.0, 0.0, 0.0)]
-    got = laplacian_loss(torch.tensor(V), torch.tensor(TET_EDGES)).item()
+    got = _lap(V, TET_FACES, n=5).item()
     expected = (4 * 1.0 + 4.0) / 5
     assert _hand_laplacian(V, TET_EDGES) == pytest.approx(expected)
     assert got == pytest.approx(expected, rel=1e-6)
@@ -124,13 +133,12 @@ def test_laplacian_isolated_vertex_follows_nds():
 
 def test_laplacian_translation_invariance_and_hexagon_by_hand():
     V = torch.tensor(TET_V)
-    E = torch.tensor(TET_EDGES)
-    torch.testing.assert_close(laplacian_loss(V + torch.tensor([3.0, -2.0, 7.0]), E), laplacian_loss(V, E))
+    torch.testing.assert_close(_lap(V + torch.tensor([3.0, -2.0, 7.0]), TET_FACES), _lap(V, TET_FACES))
     # A hexagon around a centre: the centre's Laplacian is 0, the rim's is not.
     rim = [(math.cos(k * math.pi / 3), math.sin(k * math.pi / 3), 0.0) for k in range(6)]
     Vh = [(0.0, 0.0, 0.0)] + rim
     edges = [(0, k) for k in range(1, 7)] + [(k, k % 6 + 1) for k in range(1, 7)]
-    got = laplacian_loss(torch.tensor(Vh), torch.tensor(edges)).item()
+    got = _lap(Vh, [(0, k, k % 6 + 1) for k in range(1, 7)]).item()
     assert got == pytest.approx(_hand_laplacian(Vh, edges), rel=1e-6)
 
 
@@ -198,36 +206,37 @@ def test_shading_loss_matches_numpy():
         shading_loss(torch.from_numpy(pred), torch.from_numpy(gt), "l3")
 
 
-def test_sample_pixels_fraction_and_validity():
-    g = torch.Generator().manual_seed(0)
-    valid = torch.rand(2, 16, 20, generator=g) > 0.4
-    n = int(valid.sum())
-    idx = sample_pixels(valid, 0.75, torch.Generator().manual_seed(3))
-    assert idx.dtype == torch.int64
-    assert idx.numel() == int(0.75 * n)
-    assert bool(valid.reshape(-1)[idx].all())  # only valid pixels
+def test_sample_subset_fraction_cap_and_validity():
+    n = 1000
+    idx = sample_subset(n, 0.75, 0, torch.Generator().manual_seed(3))
+    assert idx.dtype == torch.int64 and idx.numel() == 750
+    assert int(idx.min()) >= 0 and int(idx.max()) < n
     assert idx.unique().numel() == idx.numel()  # without replacement
     assert bool((idx[1:] > idx[:-1]).all())  # sorted
-    # Seeded generators reproduce; different seeds differ.
-    again = sample_pixels(valid, 0.75, torch.Generator().manual_seed(3))
-    other = sample_pixels(valid, 0.75, torch.Generator().manual_seed(4))
-    assert torch.equal(idx, again) and not torch.equal(idx, other)
-    # Usable for gathering from a [B, H, W, C] image.
-    img = torch.arange(2 * 16 * 20 * 3).reshape(2, 16, 20, 3)
-    assert img.reshape(-1, 3)[idx].shape == (idx.numel(), 3)
+    # Seeded generators reproduce; different seeds differ; the cap limits the count.
+    assert torch.equal(idx, sample_subset(n, 0.75, 0, torch.Generator().manual_seed(3)))
+    assert not torch.equal(idx, sample_subset(n, 0.75, 0, torch.Generator().manual_seed(4)))
+    assert sample_subset(n, 0.75, 100, torch.Generator().manual_seed(3)).numel() == 100
+    # Usable for gathering the candidates (packed pixel indices) of a [B, H, W, C] image.
+    cand = (torch.rand(2, 16, 20) > 0.4).reshape(-1).nonzero()[:, 0]
+    pick = cand[sample_subset(len(cand), 0.5, 0, torch.Generator().manual_seed(0))]
+    assert bool((pick[1:] > pick[:-1]).all()) and pick.numel() == int(0.5 * len(cand))
 
 
-def test_sample_pixels_edge_cases():
-    valid = torch.zeros(1, 4, 4, dtype=torch.bool)
-    assert sample_pixels(valid, 0.75).numel() == 0
-    valid[0, 2, 3] = True
-    assert sample_pixels(valid, 0.1).tolist() == [2 * 4 + 3]  # at least one
-    valid[0, 0, :] = True
-    assert sorted(sample_pixels(valid, 1.0).tolist()) == [0, 1, 2, 3, 11]
-    with pytest.raises(ValueError):
-        sample_pixels(valid, 0.0)
-    with pytest.raises(TypeError):
-        sample_pixels(valid.float(), 0.5)
+def test_sample_subset_edge_cases():
+    assert sample_subset(0, 0.75).numel() == 0
+    assert sample_subset(1, 0.1).tolist() == [0]  # at least one
+    g = torch.Generator().manual_seed(0)
+    state = g.get_state()
+    assert sample_subset(5, 1.0, 0, g).tolist() == [0, 1, 2, 3, 4]  # all, in order
+    assert sample_subset(4, 0.9, 8, g).numel() == 3
+    g2 = torch.Generator().manual_seed(0)
+    assert sample_subset(4, 1.0, 8, g2).numel() == 4 and sample_subset(1, 0.3, 0, g2).tolist() == [0]
+    assert torch.equal(g2.get_state(), state)  # every candidate taken: no draw, generator untouched
+    assert not torch.equal(g.get_state(), state)  # a real draw advanced it
+    assert sample_subset(5, 0.5, 10, g).numel() == 2
+    with pytest.raises(ValueError, match="fraction"):
+        sample_subset(5, 0.0)
 
 
 def test_loss_weights_defaults():

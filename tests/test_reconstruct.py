@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from scene_utils import make_scene, render_truth, ring_cameras, dented_sphere
+from scene_utils import make_scene
 from studio.data import load_dataset
 from studio.metrics import surface_metrics
 from studio.config import PRESETS, apply_overrides, config_from_dict, config_to_dict, preset

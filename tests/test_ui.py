@@ -169,13 +169,13 @@ def test_step_once_and_reset_restore_the_initial_mesh(studio):
     assert s.iteration == 3 and studio.runner.state == "paused"
     V1, _ = s.mesh_world()
     assert np.abs(V1 - V0).max() > 0
-    assert wait_until(lambda: np.allclose(studio.scene.mesh.vertices, V1))  # the browser's copy follows
+    assert wait_until(lambda: np.allclose(studio.scene.mesh.vertices * studio.scene.scale, V1))  # the browser's copy follows
     studio.runner.reset()
     assert s.iteration == 0
     V2, F2 = s.mesh_world()
     np.testing.assert_allclose(V2, V0, atol=1e-6)
     np.testing.assert_array_equal(F2, F0)
-    assert wait_until(lambda: np.allclose(studio.scene.mesh.vertices, V0, atol=1e-6))
+    assert wait_until(lambda: np.allclose(studio.scene.mesh.vertices * studio.scene.scale, V0, atol=1e-6))
 
 
 def test_remesh_replaces_the_browser_mesh(studio):
@@ -519,3 +519,41 @@ def test_render_budget_bounds_the_duty_of_all_threads():
     assert min(renders) >= 0.6 * max(renders), renders  # in turn: the slow pollers are not starved
     with pytest.raises(ValueError):
         RenderBudget(duty=0.0)
+
+
+def test_loss_plot_labels_its_log_axis_by_decade(studio):
+    from studio.ui.panels.plots import log_ticks
+
+    assert log_ticks(3e-5, 0.8) == ((1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0), ("1e-05", "0.0001", "0.001", "0.01", "0.1", "1"))
+    assert log_ticks(0.02, 0.03) == ((0.01, 0.1), ("0.01", "0.1"))
+    for _ in range(4):
+        studio.runner.step_once()
+    studio.panels.plots.refresh_slow()
+    y_axis = studio.panels.plots.loss.axes[1]
+    labels = list(y_axis["values"])
+    assert len(labels) >= 2 and "0" not in labels, labels  # uPlot's own labels rounded small decades to "0"
+    assert all(float(v) > 0 for v in labels)
+
+
+def test_a_port_probe_logs_one_line_not_a_traceback(studio, capfd):
+    import logging
+    import socket
+
+    from studio.ui.server import _HANDSHAKE_FILTER
+
+    # the filter itself, on the record websockets writes for a failed handshake
+    try:
+        raise EOFError("connection closed while reading HTTP request line")
+    except EOFError:
+        import sys
+
+        rec = logging.LogRecord("websockets.server", logging.ERROR, __file__, 1, "opening handshake failed", (), sys.exc_info())
+    assert _HANDSHAKE_FILTER.filter(rec) and rec.exc_info is None and rec.levelno == logging.INFO
+    assert "\n" not in logging.Formatter().format(rec) and "EOFError" in rec.getMessage()
+    # and a real probe of the port: connect and hang up, a few times
+    for _ in range(3):
+        with socket.create_connection(("127.0.0.1", studio.port), timeout=5):
+            pass
+    time.sleep(0.5)  # an interval for the server to log what it logs (nothing waits on it)
+    err = capfd.readouterr().err
+    assert "Traceback" not in err, err

@@ -112,6 +112,9 @@ class SynthConfig:
     batch: int = 4
     """Views rasterized together (memory vs speed)."""
 
+    def run(self) -> int:
+        return run_synth(self)
+
 
 # --------------------------------------------------------------------------------- output
 _MAX_EDGE_PX = 8  # see subdivide_long_edges

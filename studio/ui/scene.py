@@ -4,6 +4,11 @@ ground-truth overlay, and where a new browser's camera starts.
 Scene names: ``/recon/mesh``, ``/recon/gt_mesh``, ``/recon/bbox``,
 ``/recon/cameras/train/NNN``, ``/recon/cameras/heldout/NNN``. Nodes live on
 ``server.scene``, so every browser sees the same ones.
+
+Display units: viser composites a rendered image with the 3-D scene by a depth it encodes in
+24-bit fixed point, at most ``VISER_MAX_DEPTH`` (167.77) scene units. A capture in millimetres
+(DTU: cameras 670 mm away) would then show no rendered image at all, so the scene is shown
+divided by :attr:`SceneNodes.scale` (world units per display unit; 1 for scenes that fit).
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ from typing import Callable
 import numpy as np
 
 from studio.data import Dataset
+from studio.ui.render_thread import VISER_MAX_DEPTH
 
 MESH_COLOR = (190, 196, 210)
 GT_COLOR = (90, 220, 120)
@@ -43,6 +49,14 @@ def thumbnail(image: np.ndarray, long_side: int) -> np.ndarray:
     return np.asarray(img)
 
 
+def viser_frustum_scale(depth: float, fov: float, aspect: float) -> float:
+    """The ``scale`` of ``add_camera_frustum`` that puts the frustum's image plane ``depth`` in
+    front of the camera: viser normalizes a frustum of vertical ``fov`` to unit volume first, so
+    a narrow one (a telescope, DTU's 24 degrees) is drawn several times longer than ``scale``."""
+    y = math.tan(fov / 2.0)
+    return depth * (y * y * aspect / 3.0) ** (1.0 / 3.0)
+
+
 def scene_frame(dataset: Dataset) -> dict:
     """Where the object is and how the capture looks at it (world units).
 
@@ -60,22 +74,52 @@ def scene_frame(dataset: Dataset) -> dict:
     return {"center": center, "radius": radius, "up": up, "camera_distance": float(np.median(dist))}
 
 
-def overview_eye(centers: np.ndarray, center: np.ndarray, up: np.ndarray, radius: float, fov_y: float,
-                 fill: float = 0.7) -> np.ndarray:
-    """[3] a first viewpoint that frames the object: looking at ``center`` from the side the
+def overview_view(centers: np.ndarray, center: np.ndarray, up: np.ndarray, radius: float, fov_y: float,
+                  fill: float = 0.7, clearance: float = 0.0, max_fov: float = math.radians(75.0)
+                  ) -> tuple[np.ndarray, float]:
+    """A first viewpoint that frames the object: (eye [3], vertical field of view in radians).
+
+    The eye looks at ``center`` (of the object: :func:`object_sphere`) from the side the
     cameras see it from (their mean direction; camera 0's when they surround the object),
-    raised a little, at the distance where the bounding sphere spans ``fill`` of the vertical
-    field of view ``fov_y`` (radians). Usually inside the ring of cameras, so no frustum or
-    thumbnail stands between the eye and the object."""
+    raised a little, at the distance where the bounding sphere (``radius``) spans ``fill`` of
+    the capture's field of view ``fov_y``. Where training cameras would then stand in the view
+    between the eye and the object (DTU: cameras close around it), the eye moves in front of
+    them by ``clearance`` (a frustum's size) and the field of view widens instead, up to
+    ``max_fov``: no frustum or thumbnail covers the object.
+    """
     d = centers - center
-    d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
-    direction = d.mean(0)
+    dist = np.linalg.norm(d, axis=1)
+    u = d / np.maximum(dist[:, None], 1e-12)
+    direction = u.mean(0)
     if np.linalg.norm(direction) < 0.3:  # cameras all around: camera 0's side
-        direction = d[0]
+        direction = u[0]
     direction = direction / max(np.linalg.norm(direction), 1e-12) + 0.35 * up
     direction /= max(np.linalg.norm(direction), 1e-12)
-    distance = radius / math.tan(0.5 * fill * fov_y)
-    return center + distance * direction
+    distance = radius / math.sin(0.5 * fill * fov_y)
+    fov = fov_y
+    along = d @ direction  # each camera's distance from the centre along the view axis
+    for _ in range(8):
+        eye = center + distance * direction
+        rel = centers - eye
+        depth = -(rel @ direction)  # in front of the eye: positive
+        lateral = np.linalg.norm(rel + depth[:, None] * direction, axis=1)
+        in_view = (depth > 0) & (depth < distance) & (lateral < np.tan(0.6 * fov) * depth + clearance)
+        if not in_view.any():
+            break
+        new = float(along[in_view].min()) - clearance
+        if new < 1.2 * radius:  # no room in front of the cameras: keep the view as it is
+            break
+        distance = new
+        fov = min(max_fov, 2.0 * math.asin(min(1.0, radius / distance)) / fill)
+    return center + distance * direction, fov
+
+
+def object_sphere(V: np.ndarray) -> tuple[np.ndarray, float]:
+    """(centre [3], radius) of the box around mesh vertices V [V, 3]: what the first view frames
+    (the object, not the dataset's bounding box, which can be much looser: DTU's is the cube
+    around IDR's unit sphere)."""
+    lo, hi = V.min(0).astype(np.float64), V.max(0).astype(np.float64)
+    return 0.5 * (lo + hi), max(0.5 * float(np.linalg.norm(hi - lo)), 1e-9)
 
 
 class SceneNodes:
@@ -96,13 +140,17 @@ class SceneNodes:
         frame = scene_frame(dataset)
         self.center, self.up, self.radius = frame["center"], frame["up"], frame["radius"]
         self.extent = 2.0 * self.radius
+        far = frame["camera_distance"] + 2.0 * self.radius  # the farthest surface a view shows, about
+        self.scale = max(1.0, far / (0.1 * VISER_MAX_DEPTH))
+        """World units per display unit (see the module doc)."""
         server.scene.set_up_direction(tuple(float(u) for u in self.up))
         # frusta a fixed small angle as seen from the object: the same look on DTU (cameras
         # close, a loose box), NeRF's lego and the telescope-distance satellite
-        self.frustum_scale = 0.08 * frame["camera_distance"]
+        self.frustum_depth = 0.08 * frame["camera_distance"]
+        """World distance from a camera to its frustum's image plane (thumbnail)."""
         line = dict(thickness=1.5, thickness_units="screen")
-        self.bbox = server.scene.add_line_segments("/recon/bbox", box_segments(dataset.bbox.cpu().double().numpy()),
-                                                   BBOX_COLOR, **line)
+        bbox = dataset.bbox.cpu().double().numpy() / self.scale
+        self.bbox = server.scene.add_line_segments("/recon/bbox", box_segments(bbox), BBOX_COLOR, **line)
         self.wireframe = False
         self.mesh_visible = True
         self.mesh = self._add_mesh(V, F)
@@ -113,7 +161,7 @@ class SceneNodes:
 
                 gt = trimesh.load(dataset.gt_mesh, force="mesh", process=False)
                 self.gt = server.scene.add_mesh_simple(
-                    "/recon/gt_mesh", np.asarray(gt.vertices, np.float32), np.asarray(gt.faces, np.int32),
+                    "/recon/gt_mesh", self.display(np.asarray(gt.vertices)), np.asarray(gt.faces, np.int32),
                     color=GT_COLOR, opacity=0.45, side="double", visible=False,
                 )
             except Exception as e:  # noqa: BLE001 - an unreadable overlay is not fatal
@@ -129,22 +177,27 @@ class SceneNodes:
                 continue
             for i, pose in enumerate(d.cameras.viser_poses()):
                 h = server.scene.add_camera_frustum(
-                    f"/recon/cameras/{kind}/{i:03d}", fov=pose["fov"], aspect=pose["aspect"], scale=self.frustum_scale,
-                    color=color, image=thumbnail(d.images[i].cpu().numpy(), thumbnail_px), format="jpeg",
-                    wxyz=pose["wxyz"], position=pose["position"], **line,
+                    f"/recon/cameras/{kind}/{i:03d}", fov=pose["fov"], aspect=pose["aspect"],
+                    scale=viser_frustum_scale(self.frustum_depth / self.scale, pose["fov"], pose["aspect"]), color=color,
+                    image=thumbnail(d.images[i].cpu().numpy(), thumbnail_px), format="jpeg",
+                    wxyz=pose["wxyz"], position=tuple(self.display(np.asarray(pose["position"]))), **line,
                 )
                 h.on_click(on_frustum_click(kind, i))
                 out.append(h)
 
+    def display(self, X: np.ndarray) -> np.ndarray:
+        """World points [..., 3] in display units (float32)."""
+        return (np.asarray(X, np.float64) / self.scale).astype(np.float32)
+
     def _add_mesh(self, V: np.ndarray, F: np.ndarray):
         return self.server.scene.add_mesh_simple(
-            "/recon/mesh", V, F, color=MESH_COLOR, wireframe=self.wireframe, side="double", visible=self.mesh_visible,
+            "/recon/mesh", self.display(V), F, color=MESH_COLOR, wireframe=self.wireframe, side="double", visible=self.mesh_visible,
         )
 
     def set_mesh(self, V: np.ndarray, F: np.ndarray | None) -> None:
-        """New vertices (same faces), or a whole new mesh when ``F`` is given."""
+        """New vertices (world units; same faces), or a whole new mesh when ``F`` is given."""
         if F is None:
-            self.mesh.vertices = V
+            self.mesh.vertices = self.display(V)
         else:
             with self.server.atomic():
                 self.mesh = self._add_mesh(V, F)

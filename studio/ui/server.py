@@ -46,7 +46,7 @@ from studio.ui.panels.view import ViewPanel
 from studio.ui.panels.weights import WeightsPanel
 from studio.ui.render_thread import ClientRenderer, RenderBudget, RenderOptions
 from studio.ui.runner import Runner, RunnerOptions
-from studio.ui.scene import SceneNodes, overview_eye
+from studio.ui.scene import SceneNodes, object_sphere, overview_view
 from studio.ui.upload import UploadError, resolve_inside, safe_extract
 
 
@@ -227,8 +227,15 @@ class Studio:
         return camera.R[0].cpu().float().T @ torch.as_tensor(l_cam, dtype=torch.float32)
 
     def render_view(self, camera: Cameras, mode: str, priority: bool = False) -> dict:
-        """``render_fn`` of the client renderers (see :meth:`Runner.render_view`), lit by the GUI's sun."""
-        return self.runner.render_view(camera, mode, priority, light_dir=self.novel_light(camera))
+        """``render_fn`` of the client renderers (see :meth:`Runner.render_view`), lit by the GUI's
+        sun: a browser camera in display units (``scene.scale``) in, its depth in display units out."""
+        s = self.scene.scale if self.scene is not None else 1.0
+        if s != 1.0:
+            camera = Cameras(camera.K, camera.R, camera.t * s, camera.width, camera.height)
+        out = self.runner.render_view(camera, mode, priority, light_dir=self.novel_light(camera))
+        if s != 1.0:
+            out = dict(out, depth=out["depth"] / s)
+        return out
 
     def render_mode(self) -> str:
         return self.panels.view.mode.value
@@ -265,16 +272,17 @@ class Studio:
     # ================================================================== clients
     def _on_client_connect(self, client) -> None:
         cams = self.dataset.cameras
-        fov = float(cams.fov_y[0])
         sc = self.scene
-        eye = overview_eye(cams.centers.double().numpy(), sc.center, sc.up, sc.radius, fov)
+        center, radius = object_sphere(self.runner.published.vertices)
+        eye, fov = overview_view(cams.centers.double().numpy(), center, sc.up, radius, float(cams.fov_y[0]),
+                                 clearance=1.5 * sc.frustum_depth)
         with client.atomic():
             client.camera.up_direction = tuple(sc.up)
-            client.camera.position = tuple(eye)
-            client.camera.look_at = tuple(sc.center)
+            client.camera.position = tuple(sc.display(eye))
+            client.camera.look_at = tuple(sc.display(center))
             client.camera.fov = fov
-            client.camera.near = max(1e-3, 0.01 * sc.extent)
-            client.camera.far = 200.0 * sc.extent
+            client.camera.near = max(1e-4, 0.01 * sc.extent / sc.scale)
+            client.camera.far = 200.0 * sc.extent / sc.scale
         r = ClientRenderer(client, self.render_view, self.render_mode, self.runner.model_version, self.options.render,
                            self.render_budget)
         self._all_renderers = [x for x in self._all_renderers if x.alive] + [r]
@@ -293,8 +301,8 @@ class Studio:
             self.scene.hide_frustum(kind, i)
             if client is not None:
                 R_wc = d.cameras.R[i].T.double().numpy()
-                pos = np.asarray(pose["position"])
-                dist = float(np.linalg.norm(self.scene.center - pos))
+                pos = self.scene.display(np.asarray(pose["position"]))
+                dist = float(np.linalg.norm(self.scene.display(self.scene.center) - pos))
                 with client.atomic():
                     client.camera.up_direction = tuple(-R_wc[:, 1])
                     client.camera.position = tuple(pos)

@@ -14,17 +14,16 @@ class RunPanel:
         with gui.add_folder("Run"):
             self.status = gui.add_markdown("")
             self.progress = gui.add_progress_bar(0.0, animated=False)
-        if self.controls:
-            self._add_controls(gui, runner, s)
+            if self.controls:
+                self._add_controls(gui, runner, s)
         with gui.add_folder("Log", expand_by_default=False):
             self.log = gui.add_markdown("")
 
     def _add_controls(self, gui, runner, s) -> None:
-        with gui.add_folder("Run"):
-            self.button = gui.add_button("Pause", icon=None)
-            self.step = gui.add_button("Step once")
-            self.reset = gui.add_button("Reset to the initial mesh", color="red")
-            self.iterations = gui.add_number("Iterations", int(s.config.optim.iterations), min=1, step=1)
+        self.button = gui.add_button("Pause", icon=None)
+        self.step = gui.add_button("Step once")
+        self.reset = gui.add_button("Reset to the initial mesh", color="red")
+        self.iterations = gui.add_number("Iterations", int(s.config.optim.iterations), min=1, step=1)
         self.refresh_button()
 
         def toggle(_e) -> None:

@@ -1,0 +1,255 @@
+"""Multi-resolution hash encoding (Instant-NGP, Mueller et al. 2022, Sec. 3), in pure PyTorch.
+
+``L`` grids of increasing resolution ``N_l = floor(N_min * b^l)`` cover the unit cube; each
+grid vertex owns ``F`` trainable features in a table of ``T`` entries per level. Coarse levels
+whose ``(N_l + 1)^3`` vertices fit into ``T`` are indexed densely (collision-free); finer ones
+by the paper's spatial hash ``(x * 1) xor (y * 2654435761) xor (z * 805459861) mod T``. A point
+is encoded by trilinear interpolation of its cell's 8 corner features on every level, the
+levels concatenated: ``[P, 3] -> [P, L * F]``.
+
+Why the layout (measured on the 2-core AVX2 EPYC, torch 2.13): PyTorch's gathers and
+scatter-adds are fast only for 1-D float32 tensors. ``index_select`` of 16-byte rows ([M, 4]
+float32 or complex128) cost 11-26 ns an element against 1-2 ns for a float32 vector with an
+int32 index, and ``index_add_`` of [M, F] rows was 2-4x slower than ``scatter_add_`` on a
+flat vector. So the table is stored feature-major, ``[F, L * T]`` (one flat plane per
+feature), every gather and scatter is a 1-D float32 op, and the per-corner tensors are laid
+out ``[L, 8, P]`` with the points innermost: broadcasting over size-2 inner dimensions (corner
+bits last) made the index arithmetic 2-3x slower. Dense levels use power-of-two strides
+``(1, 2^a, 2^2a)``, so that dense and hashed levels share one formula (xor of the three axis
+terms, which equals their sum when the bit fields do not overlap) and one pass over all
+levels. Hash products are computed in int32, whose wrap-around keeps the low bits of the
+int64 product: the same index modulo any ``T <= 2^31`` (the tests compare with an int64
+reference).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+__all__ = ["GridLayout", "HashGrid", "hash_encode", "hash_encode_reference", "grid_layout"]
+
+PRIMES = (1, 2654435761, 805459861)
+"""Instant-NGP's hash multipliers per axis (the first is 1 for cache coherence along x)."""
+
+
+def _int32(v: int) -> int:
+    """``v`` as the int32 with the same low 32 bits (two's complement)."""
+    v &= 0xFFFFFFFF
+    return v - (1 << 32) if v >= 1 << 31 else v
+
+
+@dataclass(frozen=True)
+class GridLayout:
+    """The static shape of a hash grid (no parameters).
+
+    Attributes:
+        resolutions: ``L`` cells per axis of each level's grid over the unit cube.
+        log2_table_size: ``log2 T``, entries per level.
+        features: ``F``, features per entry.
+        dense: per level, whether it is indexed densely (no collisions) rather than hashed.
+    """
+
+    resolutions: tuple[int, ...]
+    log2_table_size: int
+    features: int
+    dense: tuple[bool, ...]
+
+    @property
+    def levels(self) -> int:
+        return len(self.resolutions)
+
+    @property
+    def table_size(self) -> int:
+        return 1 << self.log2_table_size
+
+    @property
+    def out_features(self) -> int:
+        return self.levels * self.features
+
+    def multipliers(self) -> list[tuple[int, int, int]]:
+        """Per level, the int32 multipliers of (x, y, z) whose xor is the entry index."""
+        out = []
+        for r, dense in zip(self.resolutions, self.dense):
+            if dense:
+                a = max(1, math.ceil(math.log2(r + 1)))
+                out.append((1, 1 << a, 1 << (2 * a)))
+            else:
+                out.append(tuple(_int32(p) for p in PRIMES))
+        return out
+
+
+def grid_layout(levels: int, features: int, log2_table_size: int, base_resolution: int, finest_resolution: int) -> GridLayout:
+    """Instant-NGP's geometric level progression ``N_l = floor(N_min b^l)``, ``b`` chosen so that
+    the last level has ``finest_resolution`` cells (Eq. 3 of the paper)."""
+    if levels < 1 or features < 1 or not 4 <= log2_table_size <= 30:
+        raise ValueError(f"bad hash grid: {levels} levels, {features} features, 2^{log2_table_size} entries")
+    if finest_resolution < base_resolution or base_resolution < 2:
+        raise ValueError(f"finest resolution {finest_resolution} must be >= base resolution {base_resolution} >= 2")
+    b = math.exp(math.log(finest_resolution / base_resolution) / max(levels - 1, 1))
+    res = tuple(int(math.floor(base_resolution * b**level + 1e-6)) for level in range(levels))
+    dense = tuple(3 * max(1, math.ceil(math.log2(r + 1))) <= log2_table_size for r in res)
+    return GridLayout(res, int(log2_table_size), int(features), dense)
+
+
+def _corners(x: Tensor, layout: GridLayout) -> tuple[Tensor, Tensor, Tensor]:
+    """Entry indices and trilinear weights of every point's 8 cell corners on every level.
+
+    Args:
+        x: [P, 3] points in the unit cube (clamped into it).
+
+    Returns:
+        idx: [L, 8, P] int32 index into the flat ``L * T`` table (level offset included).
+        w: [L, 8, P] trilinear weights (sum 1 over the corners).
+        frac: [L, 3, P] position inside the cell, for the position gradient.
+        Corner ``c`` has bits (z, y, x) = (c >> 2, c >> 1, c) & 1.
+    """
+    P = x.shape[0]
+    L = layout.levels
+    T = layout.table_size
+    dev = x.device
+    res = torch.tensor(layout.resolutions, dtype=x.dtype, device=dev)
+    mult = torch.tensor(layout.multipliers(), dtype=torch.int32, device=dev)  # [L, 3]
+    xt = x.detach().clamp(0.0, 1.0 - 1e-6).t()  # [3, P]
+    pos = xt[None] * res[:, None, None]  # [L, 3, P]
+    cell = pos.floor()
+    frac = pos - cell
+    h0 = cell.to(torch.int32) * mult[:, :, None]  # int32 wrap-around = low bits of the int64 product
+    h1 = h0 + mult[:, :, None]
+    hh = torch.stack([h0, h1], 2) & (T - 1)  # [L, 3, 2, P]
+    level_offset = (torch.arange(L, dtype=torch.int32, device=dev) * T)[:, None, None]
+    hx = hh[:, 0] | level_offset  # [L, 2, P]; the offset's bits lie above every index bit
+    hxy = hh[:, 1, :, None] ^ hx[:, None]  # [L, 2(y), 2(x), P]
+    idx = (hh[:, 2, :, None, None] ^ hxy[:, None]).reshape(L, 8, P)
+    wt = torch.stack([1 - frac, frac], 2)  # [L, 3, 2, P]
+    wxy = wt[:, 1, :, None] * wt[:, 0, None]  # [L, 2, 2, P]
+    w = (wt[:, 2, :, None, None] * wxy[:, None]).reshape(L, 8, P)
+    return idx, w, frac
+
+
+def _gather_sum(table: Tensor, idx: Tensor, w: Tensor) -> Tensor:
+    """[F, L*T] table, [L, 8, P] corners -> [F, L, P] interpolated features."""
+    flat = idx.reshape(-1)
+    out = []
+    for f in range(table.shape[0]):
+        g = table[f].index_select(0, flat).view_as(w)
+        out.append((g * w).sum(1))
+    return torch.stack(out)
+
+
+class _HashEncode(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: Tensor, table: Tensor, layout: GridLayout) -> Tensor:
+        idx, w, frac = _corners(x, layout)
+        feats = _gather_sum(table, idx, w)  # [F, L, P]
+        ctx.layout = layout
+        ctx.save_for_backward(x, table, idx, w, frac)
+        return feats.permute(2, 1, 0).reshape(x.shape[0], -1)  # [P, L * F], level-major
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out: Tensor):
+        x, table, idx, w, frac = ctx.saved_tensors
+        layout: GridLayout = ctx.layout
+        F, L, P = layout.features, layout.levels, x.shape[0]
+        go = grad_out.reshape(P, L, F).permute(2, 1, 0)  # [F, L, P]
+        grad_x = grad_table = None
+        if ctx.needs_input_grad[1]:
+            grad_table = torch.zeros_like(table)
+            flat = idx.reshape(-1).long()  # scatter_add_ wants int64; 2x faster than index_add_ here
+            for f in range(F):
+                grad_table[f].scatter_add_(0, flat, (w * go[f][:, None]).reshape(-1))
+        if ctx.needs_input_grad[0]:
+            grad_x = _position_grad(table, idx, frac, go, layout).to(x.dtype)
+        return grad_x, grad_table, None
+
+
+def _position_grad(table: Tensor, idx: Tensor, frac: Tensor, go: Tensor, layout: GridLayout) -> Tensor:
+    """[P, 3] d(sum go * encoding)/dx: the derivative of trilinear interpolation inside each cell
+    (the encoding is continuous, piecewise polynomial; cell faces have one-sided derivatives)."""
+    L, P = layout.levels, frac.shape[-1]
+    res = torch.tensor(layout.resolutions, dtype=frac.dtype, device=frac.device)
+    wt = torch.stack([1 - frac, frac], 2)  # [L, 3, 2, P]
+    dt = torch.stack([-torch.ones_like(frac), torch.ones_like(frac)], 2)
+    # d w_c / d u_k: the weight of axis k replaced by its derivative
+    dwx = (wt[:, 2, :, None, None] * wt[:, 1, None, :, None] * dt[:, 0, None, None, :]).reshape(L, 8, P)
+    dwy = (wt[:, 2, :, None, None] * dt[:, 1, None, :, None] * wt[:, 0, None, None, :]).reshape(L, 8, P)
+    dwz = (dt[:, 2, :, None, None] * wt[:, 1, None, :, None] * wt[:, 0, None, None, :]).reshape(L, 8, P)
+    flat = idx.reshape(-1)
+    gx = torch.zeros(3, P, dtype=frac.dtype, device=frac.device)
+    for f in range(table.shape[0]):
+        g = table[f].index_select(0, flat).view(L, 8, P) * go[f][:, None]  # [L, 8, P]
+        for k, dw in enumerate((dwx, dwy, dwz)):
+            gx[k] += ((g * dw).sum(1) * res[:, None]).sum(0)
+    return gx.t()
+
+
+def hash_encode(x: Tensor, table: Tensor, layout: GridLayout) -> Tensor:
+    """Encode points with a multi-resolution hash grid.
+
+    Args:
+        x: [P, 3] points in the unit cube [0, 1]^3 (clamped into it).
+        table: [F, L * T] features, feature-major (see the module docstring).
+        layout: the grid's static shape (:func:`grid_layout`).
+
+    Returns:
+        [P, L * F] features, level-major (level 0's F features first). Differentiable with
+        respect to ``table`` and (first order, inside cells) ``x``.
+    """
+    assert x.dim() == 2 and x.shape[1] == 3, x.shape
+    assert table.shape == (layout.features, layout.levels * layout.table_size), (table.shape, layout)
+    if x.shape[0] == 0:
+        return table.new_zeros(0, layout.out_features)
+    return _HashEncode.apply(x, table, layout)
+
+
+def hash_encode_reference(x: Tensor, table: Tensor, layout: GridLayout) -> Tensor:
+    """The same encoding written plainly (int64 hash with the true primes, a loop over levels and
+    corners, autograd through indexing): the slow reference the tests compare against."""
+    T = layout.table_size
+    out = []
+    xc = x.clamp(0.0, 1.0 - 1e-6)
+    for level, (r, dense) in enumerate(zip(layout.resolutions, layout.dense)):
+        pos = xc * r
+        cell = pos.detach().floor()
+        frac = pos - cell
+        c = cell.long()
+        acc = 0
+        for corner in range(8):
+            bits = torch.tensor([corner & 1, (corner >> 1) & 1, (corner >> 2) & 1], device=x.device)
+            v = c + bits  # [P, 3] vertex coordinates
+            if dense:
+                a = max(1, math.ceil(math.log2(r + 1)))
+                e = v[:, 0] + (v[:, 1] << a) + (v[:, 2] << (2 * a))
+            else:
+                e = (v[:, 0] * PRIMES[0]) ^ (v[:, 1] * PRIMES[1]) ^ (v[:, 2] * PRIMES[2])
+            e = (e % T) + level * T
+            wk = torch.where(bits.bool(), frac, 1 - frac).prod(-1)  # [P]
+            acc = acc + wk[:, None] * table[:, e].t()
+        out.append(acc)
+    return torch.cat(out, -1)
+
+
+class HashGrid(torch.nn.Module):
+    """The encoding with its trainable table (Instant-NGP init: uniform in [-1e-4, 1e-4]).
+
+    Args:
+        layout: the grid's static shape (:func:`grid_layout`).
+        generator: random source for the initialization.
+    """
+
+    def __init__(self, layout: GridLayout, generator: torch.Generator | None = None) -> None:
+        super().__init__()
+        self.layout = layout
+        init = torch.rand(layout.features, layout.levels * layout.table_size, generator=generator) * 2e-4 - 1e-4
+        self.table = torch.nn.Parameter(init)
+
+    @property
+    def out_features(self) -> int:
+        return self.layout.out_features
+
+    def forward(self, x: Tensor) -> Tensor:  # [P, 3] in [0, 1]^3 -> [P, L * F]
+        return hash_encode(x, self.table, self.layout)
