@@ -1,4 +1,4 @@
-"""``python -m studio <subcommand>``: info, synth, poses, reconstruct, evaluate, render.
+"""``python -m studio <subcommand>``: info, synth, poses, reconstruct, evaluate, render, batch.
 
 Every subcommand is a dataclass (its fields are the flags, their docstrings the help) with a
 ``run() -> int``, registered in :data:`COMMANDS`. Each exits 0 on success and 2 with a
@@ -18,6 +18,7 @@ from typing import Annotated, Literal, Union
 import torch
 import tyro
 
+from studio.batch.driver import Batch
 from studio.data.synth import SynthConfig
 from studio.poses import PosesConfig
 
@@ -87,34 +88,20 @@ class Reconstruct:
     shader.encoding=gaussian weights.laplacian=20 optim.lr_shader=2e-3 (see config.json)."""
 
     def config(self):
-        from studio.config import apply_overrides, preset, scale_iterations
+        from studio.fit import build_config
 
-        cfg = preset(self.preset)
-        if self.iterations is not None:
-            scale_iterations(cfg, self.iterations)
-        if self.init is not None:
-            cfg.init.kind = self.init
-        if self.init_mesh is not None:
-            cfg.init.mesh = self.init_mesh
-            cfg.init.kind = "mesh" if self.init is None else cfg.init.kind
-        if self.hull_resolution is not None:
-            cfg.init.hull_resolution = self.hull_resolution
-        if self.precision is not None:
-            cfg.optim.precision = self.precision
-        cfg.seed = self.seed
-        cfg.lighting = self.lighting
-        try:
-            apply_overrides(cfg, list(self.set))
-        except ValueError as e:
-            raise ValueError(f"--set {e}") from None
-        return cfg
+        return build_config(self.preset, self.iterations, self.set, self.seed, self.lighting, kind=self.init,
+                            mesh=self.init_mesh, hull_resolution=self.hull_resolution, precision=self.precision)
 
     def run(self) -> int:
+        import signal
+
         from tqdm import tqdm
 
         from studio.data import load_dataset
+        from studio.fit import TrainingInterrupted, train_to_folder
         from studio.reconstruct import ReconstructionSession
-        from studio.runio import RunInfo, load_session_state, save_mesh, save_run
+        from studio.runio import RunInfo, load_session_state
 
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise ValueError("--device cuda: no CUDA device is available")
@@ -123,18 +110,19 @@ class Reconstruct:
         ds = load_dataset(self.data, downscale=self.downscale, holdout=self.holdout, pixel_offset=self.pixel_offset)
         t_read = time.perf_counter() - t0
         logs: list[str] = []
-        bar = None
+        bars: dict = {}
 
         def log(msg: str) -> None:
             logs.append(msg)
+            bar = bars.get("polish") or bars.get("train")
             (bar.write if bar is not None else print)(msg)
 
         session = ReconstructionSession.from_dataset(ds, cfg, device=self.device, log=log)
         session.profiler.totals["reading data"] = t_read
         session.profiler.counts["reading data"] = 1
         out = Path(self.out)
-        run_info = RunInfo(str(Path(self.data).resolve()), self.holdout, self.downscale, self.pixel_offset, self.device,
-                           " ".join(sys.argv))
+        info = RunInfo(str(Path(self.data).resolve()), self.holdout, self.downscale, self.pixel_offset, self.device,
+                       " ".join(sys.argv))
         if self.resume:
             session.load_state_dict(load_session_state(out, self.device))
             log(f"resumed from {out / 'session.pt'} at iteration {session.iteration}")
@@ -146,57 +134,44 @@ class Reconstruct:
             + f"{torch.get_num_threads()} threads, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}"
             + (" (machine idle: spinning threads)" if os.environ.get("OMP_WAIT_POLICY") == "ACTIVE" else "")
         )
-        n = cfg.optim.iterations
-        import signal
 
         def _terminate(signum, frame):  # SIGTERM: save like Ctrl-C does
             raise KeyboardInterrupt
 
         signal.signal(signal.SIGTERM, _terminate)
-        bar = tqdm(total=n, initial=session.iteration, unit="it", dynamic_ncols=True, file=sys.stdout)
-        last_save = time.monotonic()
+        bars["train"] = tqdm(total=cfg.optim.iterations, initial=session.iteration, unit="it", dynamic_ncols=True, file=sys.stdout)
+
+        def on_step(r) -> None:
+            bar = bars["train"]
+            bar.update(1)
+            bar.set_postfix_str(
+                f"loss {r.losses['total']:.4f} mask {r.losses['mask']:.4f} shade {r.losses['shading']:.4f} "
+                f"faces {session.faces.shape[0]}",
+                refresh=False,
+            )
+
+        def on_polish(k: int, loss: float) -> None:
+            if "polish" not in bars:
+                bars.pop("train").close()
+                bars["polish"] = tqdm(total=session.polish_steps, unit="step", desc="shader polish", dynamic_ncols=True,
+                                      file=sys.stdout)
+            bar = bars["polish"]
+            bar.total = session.polish_steps  # known once the samples are cached (polish.epochs)
+            bar.update(1)
+            bar.set_postfix_str(f"{cfg.polish.loss.upper()} {loss:.4f}", refresh=False)
+
         try:
-            while session.iteration < n:
-                r = session.step()
-                bar.update(1)
-                bar.set_postfix_str(
-                    f"loss {r.losses['total']:.4f} mask {r.losses['mask']:.4f} shade {r.losses['shading']:.4f} "
-                    f"faces {session.faces.shape[0]}",
-                    refresh=False,
-                )
-                if session.iteration >= n:
-                    break  # the final write follows the loop
-                snapshot = bool(self.snapshot_every) and session.iteration % self.snapshot_every == 0
-                overdue = self.checkpoint_seconds > 0 and time.monotonic() - last_save >= self.checkpoint_seconds
-                if snapshot:
-                    V, F = session.mesh_world()
-                    save_mesh(out / "snapshots" / f"mesh_{session.iteration:05d}.ply", V, F)
-                if snapshot or overdue or r.remeshed:
-                    save_run(session, out, run_info)
-                    last_save = time.monotonic()
-        except KeyboardInterrupt:
-            bar.close()
-            save_run(session, out, run_info)
-            print(f"interrupted at iteration {session.iteration}; saved to {out} (resume with --resume)")
-            return 130
-        bar.close()
-        if session.polish_pending:
-            save_run(session, out, run_info)  # the NDS result is safe before the polish starts
-            bar = tqdm(total=cfg.polish.steps, unit="step", desc="shader polish", dynamic_ncols=True, file=sys.stdout)
-
-            def polish_progress(k: int, loss: float) -> None:
-                bar.total = session.polish_steps  # known once the samples are cached (polish.epochs)
-                bar.update(1)
-                bar.set_postfix_str(f"{cfg.polish.loss.upper()} {loss:.4f}", refresh=False)
-
-            try:
-                session.polish(polish_progress)
-            except KeyboardInterrupt:
+            train_to_folder(session, out, info, self.snapshot_every, self.checkpoint_seconds, on_step, on_polish)
+        except TrainingInterrupted as e:
+            for bar in bars.values():
                 bar.close()
+            if e.phase == "training":
+                print(f"interrupted at iteration {session.iteration}; saved to {out} (resume with --resume)")
+            else:
                 print(f"polish interrupted; {out} holds the shader of iteration {session.iteration} before it")
-                return 130
+            return 130
+        for bar in bars.values():
             bar.close()
-        save_run(session, out, run_info)
         (out / "log.txt").write_text("\n".join(logs) + "\n")
         elapsed = time.perf_counter() - t0
         print(f"done: {session.iteration} iterations in {elapsed:.1f} s; mesh {session.faces.shape[0]} faces -> {out}/mesh.ply")
@@ -273,6 +248,7 @@ COMMANDS: dict[str, type] = {
     "reconstruct": Reconstruct,
     "evaluate": Evaluate,
     "render": Render,
+    "batch": Batch,
 }
 """Subcommand name -> its config dataclass (each with ``run() -> int``)."""
 

@@ -204,7 +204,7 @@ def test_plots_timings_and_heldout_metrics(studio):
     it = next(r for r in rows if r["stage"] == "iteration")
     assert it["window_ms"] > 0
     res = studio.runner.evaluate_heldout()
-    assert 0 <= res["iou"] <= 1 and math.isfinite(res["psnr"])
+    assert 0 <= res["iou"] <= 1 and math.isfinite(res["psnr"]) and 0 <= res["ssim"] <= 1
     assert wait_until(lambda: len(studio.panels.plots.eval.data[0]) == 1)
     click = type("Event", (), {"client": None})()
     studio._frustum_click_handler("heldout", 1)(click)

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["GridLayout", "HashGrid", "hash_encode", "hash_encode_reference", "grid_layout"]
+__all__ = ["GridLayout", "HashGrid", "grid_layout", "hash_encode", "hash_encode_jacobian", "hash_encode_reference"]
 
 PRIMES = (1, 2654435761, 805459861)
 """Instant-NGP's hash multipliers per axis (the first is 1 for cache coherence along x)."""
@@ -167,24 +167,55 @@ class _HashEncode(torch.autograd.Function):
         return grad_x, grad_table, None
 
 
-def _position_grad(table: Tensor, idx: Tensor, frac: Tensor, go: Tensor, layout: GridLayout) -> Tensor:
-    """[P, 3] d(sum go * encoding)/dx: the derivative of trilinear interpolation inside each cell
-    (the encoding is continuous, piecewise polynomial; cell faces have one-sided derivatives)."""
+def _weight_derivatives(frac: Tensor, layout: GridLayout) -> Tensor:
+    """[3, L, 8, P] d w_c / d x_k of the trilinear weights (x in the unit cube): the weight of
+    axis k replaced by its derivative, times the level's resolution."""
     L, P = layout.levels, frac.shape[-1]
-    res = torch.tensor(layout.resolutions, dtype=frac.dtype, device=frac.device)
+    res = torch.tensor(layout.resolutions, dtype=frac.dtype, device=frac.device)[:, None, None]
     wt = torch.stack([1 - frac, frac], 2)  # [L, 3, 2, P]
     dt = torch.stack([-torch.ones_like(frac), torch.ones_like(frac)], 2)
-    # d w_c / d u_k: the weight of axis k replaced by its derivative
-    dwx = (wt[:, 2, :, None, None] * wt[:, 1, None, :, None] * dt[:, 0, None, None, :]).reshape(L, 8, P)
-    dwy = (wt[:, 2, :, None, None] * dt[:, 1, None, :, None] * wt[:, 0, None, None, :]).reshape(L, 8, P)
-    dwz = (dt[:, 2, :, None, None] * wt[:, 1, None, :, None] * wt[:, 0, None, None, :]).reshape(L, 8, P)
+    dwx = wt[:, 2, :, None, None] * wt[:, 1, None, :, None] * dt[:, 0, None, None, :]
+    dwy = wt[:, 2, :, None, None] * dt[:, 1, None, :, None] * wt[:, 0, None, None, :]
+    dwz = dt[:, 2, :, None, None] * wt[:, 1, None, :, None] * wt[:, 0, None, None, :]
+    return torch.stack([dwx, dwy, dwz]).reshape(3, L, 8, P) * res
+
+
+def _position_grad(table: Tensor, idx: Tensor, frac: Tensor, go: Tensor, layout: GridLayout) -> Tensor:
+    """[P, 3] d(sum go * encoding)/dx: the derivative of trilinear interpolation inside each cell
+    (the encoding is continuous and piecewise polynomial; on cell faces one side's derivative)."""
+    L, P = layout.levels, frac.shape[-1]
+    dw = _weight_derivatives(frac, layout)
     flat = idx.reshape(-1)
     gx = torch.zeros(3, P, dtype=frac.dtype, device=frac.device)
     for f in range(table.shape[0]):
         g = table[f].index_select(0, flat).view(L, 8, P) * go[f][:, None]  # [L, 8, P]
-        for k, dw in enumerate((dwx, dwy, dwz)):
-            gx[k] += ((g * dw).sum(1) * res[:, None]).sum(0)
+        gx += (g[None] * dw).sum((1, 2))
     return gx.t()
+
+
+@torch.no_grad()
+def hash_encode_jacobian(x: Tensor, table: Tensor, layout: GridLayout) -> tuple[Tensor, Tensor]:
+    """The encoding and its Jacobian with respect to the position, without autograd.
+
+    Args:
+        x: [P, 3] points in the unit cube; table, layout: as :func:`hash_encode`.
+
+    Returns:
+        enc: [P, L * F] as :func:`hash_encode`.
+        jac: [3, P, L * F], ``jac[k] = d enc / d x_k`` (inside cells).
+    """
+    P = x.shape[0]
+    idx, w, frac = _corners(x, layout)
+    dw = _weight_derivatives(frac, layout)  # [3, L, 8, P]
+    flat = idx.reshape(-1)
+    enc, jac = [], []
+    for f in range(table.shape[0]):
+        g = table[f].index_select(0, flat).view_as(w)
+        enc.append((g * w).sum(1))  # [L, P]
+        jac.append((g[None] * dw).sum(2))  # [3, L, P]
+    enc_t = torch.stack(enc).permute(2, 1, 0).reshape(P, -1)
+    jac_t = torch.stack(jac, 1).permute(0, 3, 2, 1).reshape(3, P, -1)  # [3, F, L, P] -> [3, P, L, F]
+    return enc_t, jac_t
 
 
 def hash_encode(x: Tensor, table: Tensor, layout: GridLayout) -> Tensor:

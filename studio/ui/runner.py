@@ -46,7 +46,6 @@ import torch
 from studio.cameras import Cameras
 from studio.data import Dataset
 from studio.data.images import shrink_views
-from studio.metrics import mask_iou, psnr
 from studio.reconstruct import ReconstructionSession
 from studio.runio import RunInfo, load_session_state, save_run
 from studio.snapshot import RenderSnapshot
@@ -136,7 +135,7 @@ class Runner:
         self._started = self.options.autostart
         self._resets = 0
         self._last_eval_iteration = -1
-        self._eval_history: dict[str, list[float]] = {"iteration": [], "iou": [], "psnr": []}
+        self._eval_history: dict[str, list[float]] = {"iteration": [], "iou": [], "psnr": [], "ssim": []}
         self._published: Published | None = None
         self._stop = threading.Event()
         self._eval_wanted = threading.Event()
@@ -206,7 +205,7 @@ class Runner:
 
     @property
     def eval_history(self) -> dict[str, list[float]]:
-        """A copy of the held-out scores: {"iteration", "iou", "psnr"} lists of equal length."""
+        """A copy of the held-out scores: {"iteration", "iou", "psnr", "ssim"} lists of equal length."""
         with self._cv:
             return {k: list(v) for k, v in self._eval_history.items()}
 
@@ -513,32 +512,32 @@ class Runner:
                 continue
             self.evaluate_heldout(views)
 
-    def _eval_views(self):
+    def _eval_views(self) -> Dataset:
+        """The held-out views at ``eval_resolution`` (their own lights kept)."""
         held = self.dataset.heldout
         img, msk, cams = shrink_views(held.images, held.masks, held.cameras, self.options.eval_resolution)
-        return img.cpu().numpy(), msk.cpu().numpy(), cams
+        return dataclasses.replace(held, images=img.cpu(), masks=msk.cpu(), cameras=cams)
 
-    def evaluate_heldout(self, views=None) -> dict | None:
-        """Mean mask IoU and PSNR (inside the true mask) over the held-out views, at
-        ``eval_resolution``; appended to ``eval_history`` unless a reset came in between."""
-        held = self.dataset.heldout
-        if held is None:
+    def evaluate_heldout(self, views: Dataset | None = None) -> dict | None:
+        """Mean mask IoU, PSNR and SSIM (inside the true mask) over the held-out views at
+        ``eval_resolution``, scored as ``evaluate`` scores (``studio.evaluation.scored_views``);
+        appended to ``eval_history`` unless a reset came in between."""
+        from studio.evaluation import scored_views
+
+        if self.dataset.heldout is None:
             return None
-        images, masks, cameras = views if views is not None else self._eval_views()
+        views = views if views is not None else self._eval_views()
         with self.session.lock:
             snap = self.session.snapshot()
             it = self.session.iteration
             resets = self._resets
         with self._cv:
             self._last_eval_iteration = it
-        ious, psnrs = [], []
-        for i in range(len(cameras)):
-            out = snap.render(cameras[i], "shaded", light_dir=held.light_dir(i))
-            ious.append(mask_iou(out["mask"], masks[i]))
-            p = psnr(out["image"], images[i], mask=masks[i])
-            if math.isfinite(p):
-                psnrs.append(p)
-        res = {"iteration": it, "iou": float(np.mean(ious)), "psnr": float(np.mean(psnrs)) if psnrs else float("nan")}
+        per = [m for _, m in scored_views(snap, views)]
+        res = {"iteration": it}
+        for k in ("iou", "psnr", "ssim"):
+            vals = [m[k] for m in per if math.isfinite(m[k])]
+            res[k] = float(np.mean(vals)) if vals else float("nan")
         with self._cv:
             if resets == self._resets:
                 for k, v in res.items():

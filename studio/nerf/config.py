@@ -1,0 +1,206 @@
+"""Settings of the volumetric (NeRF) baseline: dataclasses with docstrings (parsed by tyro),
+the named presets and the ``config.json`` round trip.
+
+Lengths are in the normalized space of :class:`studio.snapshot.Normalization` (the dataset's
+bounding box centred at 0, its longest half side 1), as everywhere in the training code.
+Nothing here imports the training loop.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from dataclasses import dataclass
+from typing import Callable, Literal
+
+
+@dataclass
+class HashGridConfig:
+    """Multi-resolution hash encoding (Instant-NGP, Mueller et al. 2022, Table 1)."""
+
+    levels: int = 16
+    """Resolution levels L (Instant-NGP: 16)."""
+    features: int = 2
+    """Features per level F (Instant-NGP: 2)."""
+    log2_table_size: int = 18
+    """log2 of the entries per level T (Instant-NGP: 14-24; 2^18 keeps one level's feature
+    plane at 1 MB, inside the cache, where scatter-adds are fast)."""
+    base_resolution: int = 16
+    """Cells per axis of the coarsest level over the cube [-1, 1]^3."""
+    finest_resolution: int = 512
+    """Cells per axis of the finest level: 2/512 = 0.004, about half the satellite's pixel
+    footprint at 256 px; finer levels cannot be resolved by the images."""
+
+
+@dataclass
+class FieldConfig:
+    """The density and colour MLPs (Instant-NGP's small networks) and their inputs."""
+
+    density_hidden: int = 64
+    """Width of the density MLP's hidden layer."""
+    density_layers: int = 1
+    """Hidden layers of the density MLP (Instant-NGP: 1)."""
+    geo_features: int = 15
+    """Features the density MLP hands to the colour MLP besides the density."""
+    color_hidden: int = 64
+    """Width of the colour MLP."""
+    color_layers: int = 2
+    """Hidden layers of the colour MLP (Instant-NGP: 2)."""
+    view_sh_degree: int = 4
+    """Spherical-harmonics degree of the view-direction encoding (degree^2 features)."""
+    light_input: bool = False
+    """Condition the colour on each view's sun direction (SH-encoded like the view direction).
+    Set by the session when ``lighting`` is "auto" and the dataset records lights."""
+    normal_input: bool = False
+    """Also give the colour MLP the unit normal from the density gradient and its cosine with the
+    sun (detached: the colour loss does not move geometry through them)."""
+    density_bias: float = -1.0
+    """Added to the raw density before ``exp`` (a low initial density, as in nerfacc's NGP)."""
+
+
+@dataclass
+class MarchConfig:
+    """Ray marching inside the bounding box."""
+
+    step_pixels: float = 0.5
+    """Step along the ray in pixel footprints at the box centre (median over training views)."""
+    early_stop: float = 1e-4
+    """Stop a ray once its transmittance falls below this (nerfacc's ``early_stop_eps``)."""
+    alpha_min: float = 1e-4
+    """Drop samples whose opacity is below this before the gradient pass."""
+    coarse_factor: int = 8
+    """The coarse occupancy grid (first skipping pass) has cells this many times larger."""
+
+
+@dataclass
+class OccupancyConfig:
+    """The occupancy grid that decides where samples go (Instant-NGP Sec. 5.3)."""
+
+    resolution: int = 256
+    """Cells along the bounding box's longest side (cubic cells)."""
+    hull_mask_dilation: int = 1
+    """Pixels by which each mask is grown, beyond a cell's projected radius, before carving the
+    initial grid: parts thinner than a pixel (a boom, a solar array edge-on) are missing from
+    some mask pixels and must survive the carving."""
+    update_every: int = 16
+    """Iterations between density updates of the grid."""
+    warmup: int = 256
+    """Iterations before the first update (the grid stays the visual hull until then)."""
+    decay: float = 0.95
+    """Cached density decays by this factor per update (Instant-NGP: 0.95)."""
+    alpha_threshold: float = 0.01
+    """A cell is occupied while one step through it would absorb at least this much light."""
+    dilation: int = 1
+    """Cells by which the occupied set is grown after each update (room for the surface to move)."""
+
+
+@dataclass
+class NerfOptimConfig:
+    """Adam on the hash table and the MLPs."""
+
+    iterations: int = 2000
+    """Total iterations."""
+    rays: int = 4096
+    """Rays per iteration, drawn from the training pixels whose rays meet the visual hull."""
+    lr: float = 1e-2
+    """Peak Adam step size (Instant-NGP: 1e-2)."""
+    lr_final: float = 5e-4
+    """Step size at the last iteration (exponential decay after the warm-up)."""
+    lr_warmup: int = 100
+    """Iterations of linear warm-up."""
+    weight_decay: float = 1e-6
+    """L2 on the MLP weights (Instant-NGP: 1e-6; none on the hash table)."""
+
+
+@dataclass
+class NerfLossConfig:
+    """The objective."""
+
+    color: Literal["l2", "huber"] = "l2"
+    """Colour loss of each ray against its pixel, background black (LEO: Huber)."""
+    opacity: float = 1.0
+    """Weight of the squared error between accumulated opacity and the mask."""
+
+
+@dataclass
+class NerfMeshConfig:
+    """Marching cubes of the trained density (``mesh.ply``)."""
+
+    voxel_pixels: float = 0.5
+    """Voxel edge in pixel footprints at the box centre: the satellite's 4 cm solar arrays are
+    ~1.2 px thick, so 0.5 px puts two voxels across them."""
+    threshold: float = 0.0
+    """Density level of the surface; 0: chosen against the training masks (the level whose
+    silhouettes best match them, see ``studio.nerf.mesh``)."""
+    threshold_views: int = 16
+    """Training views used to choose the level."""
+    min_component_pixels: int = 4
+    """Drop connected components that are the front surface of fewer training-mask pixels."""
+
+
+@dataclass
+class NerfConfig:
+    """Everything a NeRF run needs; saved as ``config.json``'s ``recon`` with each run."""
+
+    preset: str = "default"
+    """Name of the preset these values came from."""
+    grid: HashGridConfig = dataclasses.field(default_factory=HashGridConfig)
+    field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
+    march: MarchConfig = dataclasses.field(default_factory=MarchConfig)
+    occupancy: OccupancyConfig = dataclasses.field(default_factory=OccupancyConfig)
+    optim: NerfOptimConfig = dataclasses.field(default_factory=NerfOptimConfig)
+    loss: NerfLossConfig = dataclasses.field(default_factory=NerfLossConfig)
+    mesh: NerfMeshConfig = dataclasses.field(default_factory=NerfMeshConfig)
+    lighting: Literal["auto", "object"] = "auto"
+    """"auto": the colour MLP sees each view's sun direction where the dataset records one (as
+    the mesh shader does); "object": lighting fixed to the object."""
+    seed: int = 0
+    """Seed of the initialization, the ray batches and the jitter."""
+    method: str = "nerf"
+    """Always "nerf" (tells run folders apart from mesh runs)."""
+
+
+def _preset_default() -> NerfConfig:
+    return NerfConfig(preset="default")
+
+
+def _preset_fast() -> NerfConfig:
+    # A quarter of the iterations and a smaller hash table: a quick look, not a benchmark.
+    c = NerfConfig(preset="fast")
+    c.optim.iterations = 500
+    c.grid.log2_table_size = 16
+    return c
+
+
+NERF_PRESETS: dict[str, Callable[[], NerfConfig]] = {"default": _preset_default, "fast": _preset_fast}
+"""Named NeRF configurations."""
+
+
+def nerf_preset(name: str = "default") -> NerfConfig:
+    if name not in NERF_PRESETS:
+        raise ValueError(f"unknown NeRF preset {name!r}; choose from {', '.join(NERF_PRESETS)}")
+    return NERF_PRESETS[name]()
+
+
+_SECTIONS = {
+    "grid": HashGridConfig, "field": FieldConfig, "march": MarchConfig, "occupancy": OccupancyConfig,
+    "optim": NerfOptimConfig, "loss": NerfLossConfig, "mesh": NerfMeshConfig,
+}
+
+
+def nerf_config_to_dict(cfg: NerfConfig) -> dict:
+    """Plain JSON-able dict (``config.json``'s ``recon``)."""
+    return copy.deepcopy(dataclasses.asdict(cfg))
+
+
+def nerf_config_from_dict(d: dict) -> NerfConfig:
+    """The inverse of :func:`nerf_config_to_dict`; unknown keys are ignored, missing ones default."""
+    cfg = NerfConfig()
+    for name, cls in _SECTIONS.items():
+        vals = dict(d.get(name) or {})
+        known = {f.name for f in dataclasses.fields(cls)}
+        setattr(cfg, name, cls(**{k: v for k, v in vals.items() if k in known}))
+    for k in ("preset", "lighting", "seed"):
+        if k in d:
+            setattr(cfg, k, type(getattr(cfg, k))(d[k]))
+    return cfg

@@ -1,0 +1,270 @@
+"""The radiance field: a hash-grid encoding, a density MLP and a colour MLP (Instant-NGP's
+network, Mueller et al. 2022, Sec. 5.4), and its self-describing checkpoint ``field.pt``.
+
+``density(x)``: hash encoding of the normalized position -> 1 hidden layer -> raw density and
+``geo_features`` features; ``sigma = exp(raw + density_bias)`` with the exponential's
+gradient clamped (nerfacc's ``trunc_exp``). ``color(geo, view_dir, light_dir, normal)``: the
+features with the spherical-harmonics encoding of the direction of travel (degree 4: 16
+values), and where the field was trained with them, the SH encoding of the sun direction and
+the density-gradient normal with its cosine to the sun -> 2 hidden layers -> sigmoid RGB.
+Directions are in world (= normalized) axes, so that the same checkpoint renders any camera.
+
+This module needs only torch and :mod:`studio.nerf.hashgrid` / :mod:`studio.nerf.config`:
+``load_field(path)`` works in a process that never imports the training loop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from studio.nerf.config import FieldConfig, HashGridConfig
+from studio.nerf.hashgrid import HashGrid, grid_layout, hash_encode_jacobian
+
+__all__ = ["FIELD_FORMAT", "RadianceField", "load_field", "read_field_checkpoint", "save_field", "sh_encode"]
+
+FIELD_FORMAT = "studio-nerf-field"
+FIELD_VERSION = 1
+
+
+class _TruncExp(torch.autograd.Function):
+    """``exp`` whose backward clamps its argument at 15 (nerfacc / torch-ngp): a large raw density
+    early in training must not produce an overflowing gradient."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:
+        ctx.save_for_backward(x)
+        return torch.exp(x)
+
+    @staticmethod
+    def backward(ctx, g: Tensor) -> Tensor:
+        (x,) = ctx.saved_tensors
+        return g * torch.exp(x.clamp(max=15))
+
+
+def trunc_exp(x: Tensor) -> Tensor:
+    return _TruncExp.apply(x)
+
+
+def sh_encode(d: Tensor, degree: int) -> Tensor:
+    """Real spherical harmonics of unit directions ``d`` [P, 3] up to ``degree`` - 1 (1 to 4):
+    [P, degree^2], in the order and normalization of tiny-cuda-nn's SphericalHarmonics."""
+    assert d.dim() == 2 and d.shape[1] == 3, d.shape
+    if not 1 <= degree <= 4:
+        raise ValueError(f"SH degree must be 1..4, got {degree}")
+    x, y, z = d.unbind(-1)
+    out = [torch.full_like(x, 0.28209479177387814)]
+    if degree > 1:
+        out += [-0.48860251190291987 * y, 0.48860251190291987 * z, -0.48860251190291987 * x]
+    if degree > 2:
+        x2, y2, z2 = x * x, y * y, z * z
+        out += [1.0925484305920792 * x * y, -1.0925484305920792 * y * z, 0.94617469575755997 * z2 - 0.31539156525251999,
+                -1.0925484305920792 * x * z, 0.54627421529603959 * (x2 - y2)]
+    if degree > 3:
+        out += [0.59004358992664352 * y * (-3 * x2 + y2), 2.8906114426405538 * x * y * z,
+                0.45704579946446572 * y * (1 - 5 * z2), 0.3731763325901154 * z * (5 * z2 - 3),
+                0.45704579946446572 * x * (1 - 5 * z2), 1.4453057213202769 * z * (x2 - y2),
+                0.59004358992664352 * x * (-x2 + 3 * y2)]
+    return torch.stack(out, -1)
+
+
+def _mlp(d_in: int, hidden: int, layers: int, d_out: int) -> nn.Sequential:
+    mods: list[nn.Module] = []
+    d = d_in
+    for _ in range(layers):
+        mods += [nn.Linear(d, hidden), nn.ReLU()]
+        d = hidden
+    mods.append(nn.Linear(d, d_out))
+    return nn.Sequential(*mods)
+
+
+class RadianceField(nn.Module):
+    """Density and colour at normalized positions (the bounding box inside [-1, 1]^3).
+
+    Args:
+        grid: the hash encoding's settings.
+        config: the MLPs and their inputs.
+        generator: random source of the hash table's initialization.
+    """
+
+    def __init__(self, grid: HashGridConfig | None = None, config: FieldConfig | None = None,
+                 generator: torch.Generator | None = None) -> None:
+        super().__init__()
+        self.grid_config = grid if grid is not None else HashGridConfig()
+        self.config = config if config is not None else FieldConfig()
+        g, c = self.grid_config, self.config
+        self.encoding = HashGrid(grid_layout(g.levels, g.features, g.log2_table_size, g.base_resolution, g.finest_resolution),
+                                 generator)
+        self.density_net = _mlp(self.encoding.out_features, c.density_hidden, c.density_layers, 1 + c.geo_features)
+        n_in = c.geo_features + c.view_sh_degree**2
+        if c.light_input:
+            n_in += c.view_sh_degree**2
+        if c.normal_input:
+            n_in += 3 + (1 if c.light_input else 0)
+        self.color_net = _mlp(n_in, c.color_hidden, c.color_layers, 3)
+
+    # ------------------------------------------------------------------ density
+    def _unit(self, x: Tensor) -> Tensor:
+        return (x + 1) * 0.5  # [-1, 1]^3 -> the encoding's unit cube
+
+    def density(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """x [P, 3] normalized -> (sigma [P] >= 0 per normalized length, geo [P, geo_features])."""
+        h = self.density_net(self.encoding(self._unit(x)))
+        return trunc_exp(h[:, 0] + self.config.density_bias), h[:, 1:]
+
+    @torch.no_grad()
+    def density_and_normal(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(sigma [P], geo [P, G], normal [P, 3]) without autograd: the outward unit normal
+        ``-grad sigma / |grad sigma|`` by forward-mode differentiation through the MLP of the
+        encoding's analytic Jacobian (:func:`studio.nerf.hashgrid.hash_encode_jacobian`)."""
+        enc, jac = hash_encode_jacobian(self._unit(x), self.encoding.table, self.encoding.layout)  # [P, E], [3, P, E]
+        jac = jac * 0.5  # d unit / d x
+        h = enc
+        for m in self.density_net:
+            if isinstance(m, nn.Linear):
+                h = m(h)
+                jac = jac @ m.weight.t()
+            else:  # ReLU
+                on = (h > 0).to(h.dtype)
+                h = h * on
+                jac = jac * on
+        grad = jac[:, :, 0].t()  # [P, 3] d raw / dx (sigma = exp(raw + bias): same direction)
+        normal = -torch.nn.functional.normalize(grad, dim=-1)
+        return trunc_exp(h[:, 0] + self.config.density_bias), h[:, 1:], normal
+
+    # ------------------------------------------------------------------ colour
+    def color(self, geo: Tensor, view_dir: Tensor, light_dir: Tensor | None = None, normal: Tensor | None = None) -> Tensor:
+        """RGB [P, 3] in (0, 1).
+
+        Args:
+            geo: [P, G] features from :meth:`density`.
+            view_dir: [P, 3] unit direction of travel of the ray (camera -> point), world axes.
+            light_dir: [P, 3] unit direction towards the sun; needed with ``light_input``.
+            normal: [P, 3] unit outward normal; needed with ``normal_input``.
+        """
+        c = self.config
+        parts = [geo, sh_encode(view_dir, c.view_sh_degree)]
+        if c.light_input:
+            if light_dir is None:
+                raise ValueError("this field was trained with the sun direction as an input (light_input); pass light_dir")
+            parts.append(sh_encode(light_dir, c.view_sh_degree))
+        if c.normal_input:
+            if normal is None:
+                raise ValueError("this field takes the density normal as an input (normal_input); pass normal")
+            parts.append(normal)
+            if c.light_input:
+                parts.append((normal * light_dir).sum(-1, keepdim=True))
+        return torch.sigmoid(self.color_net(torch.cat(parts, -1)))
+
+    def forward(self, x: Tensor, view_dir: Tensor, light_dir: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """(sigma [P], rgb [P, 3]) at normalized points x [P, 3]."""
+        if self.config.normal_input:
+            _, _, normal = self.density_and_normal(x)
+        else:
+            normal = None
+        sigma, geo = self.density(x)
+        return sigma, self.color(geo, view_dir, light_dir, normal)
+
+    def mlp_parameters(self) -> list[nn.Parameter]:
+        return [*self.density_net.parameters(), *self.color_net.parameters()]
+
+
+# ---------------------------------------------------------------------------------- checkpoints
+_SAFE = (type(None), bool, int, float, str)
+
+
+def _check_plain(obj: Any, where: str) -> None:
+    """Only what ``torch.load(weights_only=True)`` reads back: scalars, tensors, lists, dicts."""
+    if isinstance(obj, _SAFE) or isinstance(obj, Tensor):
+        return
+    if isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            _check_plain(v, f"{where}[{i}]")
+        return
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            if not isinstance(k, _SAFE):
+                raise TypeError(f"{where}: key {k!r} is not a plain Python scalar")
+            _check_plain(v, f"{where}[{k!r}]")
+        return
+    raise TypeError(f"{where} is a {type(obj).__name__}; use plain values and tensors")
+
+
+def save_field(field: RadianceField, path: str | os.PathLike, normalization: dict | None = None,
+               extra: dict | None = None) -> Path:
+    """Write ``{"format": "studio-nerf-field", "version", "config": {"grid", "field"},
+    "state_dict", "normalization": {"center", "scale"}, "extra"}`` atomically (temporary file,
+    then rename). ``extra`` (the occupancy grid, the box, the step, the default light...) must
+    hold only plain values and tensors. Returns the path."""
+    path = Path(path)
+    payload = {
+        "format": FIELD_FORMAT,
+        "version": FIELD_VERSION,
+        "config": {"grid": dataclasses.asdict(field.grid_config), "field": dataclasses.asdict(field.config)},
+        "state_dict": {k: v.detach().cpu() for k, v in field.state_dict().items()},
+        "normalization": normalization,
+        "extra": extra,
+    }
+    _check_plain(payload["normalization"], "normalization")
+    _check_plain(payload["extra"], "extra")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def read_field_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> dict:
+    """Load and validate a ``field.pt``; returns its dict. Raises FileNotFoundError, or ValueError
+    naming the file when it is not a readable field checkpoint of a known version."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such field checkpoint")
+    try:
+        data = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # noqa: BLE001 - torch raises many kinds on a corrupt file
+        raise ValueError(f"{path}: not a readable field checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(data, dict) or data.get("format") != FIELD_FORMAT:
+        raise ValueError(f"{path}: not a studio NeRF field checkpoint (no format={FIELD_FORMAT!r})")
+    if not isinstance(data.get("version"), int) or data["version"] > FIELD_VERSION:
+        raise ValueError(f"{path}: field checkpoint version {data.get('version')!r}; this studio reads up to {FIELD_VERSION}")
+    if not isinstance(data.get("config"), dict) or not isinstance(data.get("state_dict"), dict):
+        raise ValueError(f"{path}: damaged field checkpoint (config or weights missing)")
+    return data
+
+
+def field_from_checkpoint(data: dict, where: str = "field.pt") -> RadianceField:
+    """Rebuild the field from a dict of :func:`read_field_checkpoint` (eval mode)."""
+    def build(cls, d):
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d or {}) - known
+        if unknown:
+            raise ValueError(f"{where}: unknown {cls.__name__} fields {sorted(unknown)}")
+        return cls(**(d or {}))
+
+    try:
+        field = RadianceField(build(HashGridConfig, data["config"].get("grid")), build(FieldConfig, data["config"].get("field")))
+        field.load_state_dict(data["state_dict"], strict=True)
+    except (RuntimeError, TypeError, KeyError) as e:
+        raise ValueError(f"{where}: weights do not match the field's config ({type(e).__name__}: {e})") from None
+    return field.eval()
+
+
+def load_field(path: str | os.PathLike, map_location: Any = "cpu") -> RadianceField:
+    """The :class:`RadianceField` of a ``field.pt`` (eval mode); its normalization and extras are
+    in :func:`read_field_checkpoint`. Needs no training code."""
+    return field_from_checkpoint(read_field_checkpoint(path, map_location), str(path))

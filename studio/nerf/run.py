@@ -1,0 +1,158 @@
+"""NeRF run folders: written and read like the mesh method's (``studio.runio``), with
+``field.pt`` in place of ``shader.pt``.
+
+Layout of ``DIR``::
+
+    field.pt      self-describing field checkpoint (``studio.nerf.field.save_field``): config,
+                  weights, normalization, and in ``extra`` the occupancy grid, the sample step
+                  and the default sun of novel views: everything ``FieldSnapshot`` needs
+    mesh.ply      marching cubes of the density, world units (``studio.nerf.mesh``)
+    config.json   {"method": "nerf", "run": RunInfo, "iteration", "normalization",
+                   "precision", "mesh": {threshold, ...}, "recon": the NerfConfig}
+    losses.csv    iteration and the terms of ``NERF_LOSS_TERMS``
+    session.pt    full session state for ``--resume`` (atomic)
+
+Every file goes through ``studio.runio.atomic_write_bytes`` (or ``save_field``, atomic too).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import torch
+
+from studio.nerf.config import nerf_config_to_dict
+from studio.nerf.field import field_from_checkpoint, read_field_checkpoint, save_field
+from studio.nerf.occupancy import OccupancyGrid
+from studio.nerf.render import FieldSnapshot
+from studio.runio import RunError, RunInfo, atomic_write_bytes, save_mesh
+from studio.snapshot import Normalization
+
+if TYPE_CHECKING:
+    from studio.nerf.session import NerfSession
+
+__all__ = ["field_extra", "is_nerf_run", "load_nerf_run", "save_nerf_run", "snapshot_from_checkpoint"]
+
+LOSS_COLUMNS = ("total", "color", "opacity", "psnr", "samples")  # = studio.nerf.session.NERF_LOSS_TERMS
+
+
+def _normalization(norm: Normalization) -> dict:
+    return {"center": [float(c) for c in norm.center.cpu().tolist()], "scale": float(norm.scale)}
+
+
+def field_extra(session: "NerfSession", dataset: str | None = None) -> dict:
+    """``field.pt``'s ``extra``: the occupancy grid, the marching settings, the default sun."""
+    m = session.config.march
+    extra = {
+        "grid": session.grid.state_dict(),
+        "step": float(session.step_size),
+        "early_stop": float(m.early_stop),
+        "alpha_min": float(m.alpha_min),
+        "iteration": int(session.iteration),
+        "dataset": dataset,
+    }
+    if session.light_camera is not None:
+        extra["light_camera"] = [float(x) for x in session.light_camera.cpu().tolist()]
+    return extra
+
+
+def _losses_csv(history: dict[str, list[float]]) -> bytes:
+    keys = ["iteration", *LOSS_COLUMNS]
+    n = len(history.get("iteration", []))
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(keys)
+    for r in zip(*[history.get(k, [0.0] * n) for k in keys]):
+        w.writerow([int(r[0])] + [f"{x:.6g}" for x in r[1:]])
+    return buf.getvalue().encode()
+
+
+def save_nerf_run(session: "NerfSession", out: str | os.PathLike, info: RunInfo | None = None, state: bool = True) -> Path:
+    """Write field.pt, mesh.ply, config.json, losses.csv (and session.pt) for ``session``, under its
+    lock (one consistent iteration), each file atomically. Extracting the mesh takes seconds
+    (marching cubes, cached per iteration). Returns the folder."""
+    out = Path(out)
+    info = info if info is not None else RunInfo()
+    out.mkdir(parents=True, exist_ok=True)
+    with session.lock:
+        save_field(session.field, out / "field.pt", _normalization(session.norm), field_extra(session, info.data))
+        V, F = session.mesh_world()
+        save_mesh(out / "mesh.ply", V, F)
+        cfg = {
+            "method": "nerf",
+            "run": info.as_dict(),
+            "iteration": int(session.iteration),
+            "normalization": _normalization(session.norm),
+            "precision": session.precision_choice.as_dict(),
+            "mesh": {k: (float(v) if isinstance(v, float) else v) for k, v in session.mesh_info.items()},
+            "recon": nerf_config_to_dict(session.config),
+        }
+        atomic_write_bytes(out / "config.json", json.dumps(cfg, indent=2).encode())
+        # losses.csv with the NeRF's own columns (studio.runio.write_losses_csv writes the mesh method's)
+        atomic_write_bytes(out / "losses.csv", _losses_csv(session.history))
+        if state:
+            buf = io.BytesIO()
+            torch.save(session.state_dict(), buf)
+            atomic_write_bytes(out / "session.pt", buf.getvalue())
+    return out
+
+
+def snapshot_from_checkpoint(data: dict, where: str = "field.pt", device: str | torch.device = "cpu") -> FieldSnapshot:
+    """A :class:`FieldSnapshot` from a dict of ``read_field_checkpoint``; ValueError naming
+    ``where`` when its normalization or occupancy grid is missing or damaged."""
+    field = field_from_checkpoint(data, where).to(device)
+    n, extra = data.get("normalization"), data.get("extra") or {}
+    try:
+        norm = Normalization(torch.tensor(n["center"], dtype=torch.float32), float(n["scale"]))
+        grid = OccupancyGrid.from_state_dict(extra["grid"], device)
+        step = float(extra["step"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise ValueError(f"{where}: no usable normalization / occupancy grid / step ({type(e).__name__}: {e})") from None
+    lc = extra.get("light_camera")
+    return FieldSnapshot(field, grid, norm, step, None if lc is None else torch.tensor(lc, dtype=torch.float32),
+                         float(extra.get("early_stop", 1e-4)), float(extra.get("alpha_min", 1e-4)))
+
+
+def is_nerf_run(root: str | os.PathLike) -> bool:
+    """Whether ``root`` holds a NeRF run (``field.pt``, or ``"method": "nerf"`` in config.json)."""
+    root = Path(root)
+    if (root / "field.pt").is_file():
+        return True
+    try:
+        return json.loads((root / "config.json").read_text()).get("method") == "nerf"
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def load_nerf_run(root: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[FieldSnapshot, dict]:
+    """The run folder's field, ready to render, and its ``config.json`` as a dict.
+
+    Raises:
+        RunError: one line naming the file that is missing or corrupt.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise RunError(f"{root}: not a run folder (no such directory)")
+    cfg_path, field_path = root / "config.json", root / "field.pt"
+    if not cfg_path.is_file():
+        raise RunError(f"{cfg_path}: missing (is {root} a folder written by `studio reconstruct --method nerf`?)")
+    try:
+        config = json.loads(cfg_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise RunError(f"{cfg_path}: not valid JSON ({e})") from None
+    if not isinstance(config, dict):
+        raise RunError(f"{cfg_path}: not a run configuration (a JSON object expected)")
+    if config.get("method", "nerf") != "nerf":
+        raise RunError(f"{cfg_path}: a {config.get('method')!r} run, not a NeRF run")
+    if not field_path.is_file():
+        raise RunError(f"{field_path}: missing field checkpoint")
+    try:
+        snap = snapshot_from_checkpoint(read_field_checkpoint(field_path), str(field_path), device)
+    except (ValueError, FileNotFoundError) as e:
+        raise RunError(str(e).splitlines()[0] if str(e) else f"{field_path}: unreadable") from None
+    return snap, config
