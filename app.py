@@ -55,7 +55,8 @@ class AppArgs:
     paused: bool = False
     """Wait for "Start" instead of training at once."""
     run_dir: Path | None = None
-    """Default folder of "Save run" (runs/studio-<time> when omitted)."""
+    """Where the run is checkpointed while it trains, and the default folder of "Save run"
+    (runs/studio-<time> when omitted)."""
     eval_every: int = 100
     """Evaluate the held-out views every this many iterations."""
     fov: float | None = None
@@ -167,7 +168,10 @@ def main(args: AppArgs) -> int:
     info = RunInfo(str(Path(data).resolve()), args.holdout if ds.heldout is not None else 0, args.downscale,
                    args.pixel_offset, args.device, " ".join(sys.argv))
     opts = StudioOptions(autostart=not args.paused, eval_every=args.eval_every)
-    studio = Studio(session, ds, host=args.host, port=args.port, options=opts, info=info, run_dir=args.run_dir).start(server)
+    studio = Studio(session, ds, host=args.host, port=args.port, options=opts, info=info, run_dir=args.run_dir,
+                    autosave=True).start(server)
+    print(f"checkpointing the run into {studio.run_dir} (every {opts.checkpoint_seconds:.0f} s and after each remesh; "
+          f"reopen it with `python app.py {studio.run_dir}`)", flush=True)
     return serve(studio)
 
 

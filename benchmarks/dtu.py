@@ -5,7 +5,9 @@
                              [--pixel-offset 0.375]  # the folders' pixel convention (see below)
 
 Every 8th view held out; 400x300 images; prints held-out mask IoU, PSNR and SSIM inside the
-true mask, wall time, iterations per second and final face count per scan and preset.
+true mask, the wall time of the whole run (loading, training, polish, scoring), iterations per
+second of it and the final face count per scan and preset. Each run is ``studio.fit.fit_run``,
+what a ``studio batch`` task runs.
 Goals: IoU >= 0.97 and PSNR >= 25 dB (default preset); 2000 iterations <= 10 min on 2 cores;
 `fast` within 0.01 IoU of `default` in a third of the time.
 """
@@ -26,11 +28,8 @@ WAIT_POLICY = studio.spin_if_idle()
 
 import argparse
 import json
+import tempfile
 from pathlib import Path
-
-from studio.data import load_dataset
-from studio.evaluation import fit_and_score
-from studio.config import apply_overrides, preset, scale_iterations
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 # The 400x300 folders were resized from 1600x1200 originals with PIL's centre-aligned filters
@@ -44,21 +43,20 @@ PIXEL_OFFSET = 0.5 - 0.5 * 400 / 1600
 
 def run(scan: str, preset_name: str, iterations: int | None, holdout: int, out: Path | None,
         assignments: list[str] | None = None, pixel_offset: float = PIXEL_OFFSET) -> dict:
-    ds = load_dataset(DATA / f"dtu_scan{scan}_400", holdout=holdout, pixel_offset=pixel_offset)
-    cfg = preset(preset_name)
-    try:
-        apply_overrides(cfg, assignments or [])
-    except ValueError as e:
-        raise SystemExit(f"--set {e}") from None
-    if iterations:
-        scale_iterations(cfg, iterations)
-    session, res = fit_and_score(ds, cfg)
-    res.update(scan=scan, preset=preset_name)
-    if out is not None:
-        from studio.runio import RunInfo, save_run
+    """One scan with ``studio.fit.fit_run``, the function a batch task runs (reconstruct into a
+    run folder, then ``evaluate``): the same code path and scoring as ``studio batch``."""
+    from studio.fit import RunSpec, build_config, fit_run
 
-        save_run(session, out / f"scan{scan}_{preset_name}",
-                 RunInfo(str(DATA / f"dtu_scan{scan}_400"), holdout=holdout, pixel_offset=pixel_offset))
+    try:
+        build_config(preset_name, iterations, assignments or [])
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = (out if out is not None else Path(tmp)) / f"scan{scan}_{preset_name}"
+        spec = RunSpec(f"scan{scan}_{preset_name}", str(DATA / f"dtu_scan{scan}_400"), str(folder), preset_name, iterations,
+                       tuple(assignments or ()), holdout=holdout, pixel_offset=pixel_offset, checkpoint_seconds=0.0)
+        res = fit_run(spec)
+    res.update(scan=scan, preset=preset_name, its=res["iterations"] / res["seconds"])
     return res
 
 

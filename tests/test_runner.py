@@ -195,3 +195,29 @@ def test_app_inspects_run_folders_written_by_the_cli_and_by_the_studio(tmp_path)
         saved = torch.load(run_dir / "session.pt", weights_only=False)
         torch.testing.assert_close(s.vertices, saved["base_vertices"] + saved["offsets"])
         assert _inspect_in_app(run_dir).startswith(f"{run_dir}: run at iteration {its}")
+
+
+def test_the_runner_checkpoints_the_run_while_it_trains(dataset, tmp_path):
+    """After each remesh, by wall time, and at completion, atomically, as ``reconstruct`` does."""
+    from studio.runio import load_run, load_session_state
+
+    session = make_session(dataset, iterations=30)
+    session.config.remesh.iterations = (15,)
+    out = tmp_path / "autosave"
+    runner = Runner(session, dataset, RunnerOptions(autostart=False, eval_every=0, checkpoint_seconds=0.0),
+                    RunInfo(str(dataset.root)), autosave_dir=out).start()
+    try:
+        runner.set_iterations(16)
+        assert runner.resume()
+        assert wait_until(lambda: (out / "session.pt").is_file(), timeout=60)
+        assert load_session_state(out)["iteration"] == 16  # the step that remeshed (iteration 15 -> 16)
+        assert wait_until(lambda: runner.state == "completed", timeout=60)
+        runner.options.checkpoint_seconds = 0.2  # now by time as well
+        runner.set_iterations(30)
+        assert runner.resume()
+        assert wait_until(lambda: runner.state == "completed", timeout=60)
+        assert load_session_state(out)["iteration"] == 30 and load_run(out).config["iteration"] == 30
+        assert not list(out.glob(".*.tmp"))  # no half-written file left behind
+        assert runner.errors == []
+    finally:
+        runner.stop()

@@ -84,7 +84,7 @@ class OccupancyConfig:
     some mask pixels and must survive the carving."""
     update_every: int = 16
     """Iterations between density updates of the grid."""
-    warmup: int = 256
+    warmup: int = 64
     """Iterations before the first update (the grid stays the visual hull until then)."""
     decay: float = 0.95
     """Cached density decays by this factor per update (Instant-NGP: 0.95)."""

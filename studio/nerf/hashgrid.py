@@ -140,12 +140,23 @@ def _gather_sum(table: Tensor, idx: Tensor, w: Tensor) -> Tensor:
     return torch.stack(out)
 
 
+def _scatter_grad(grad_table: Tensor, idx: Tensor, w: Tensor, go: Tensor) -> None:
+    """grad_table [F, L*T] += the table gradient of ``go`` [F, L, P] (in place)."""
+    flat = idx.reshape(-1).long()  # scatter_add_ wants int64; still 1.4x faster than index_add_ with int32
+    for f in range(grad_table.shape[0]):
+        grad_table[f].scatter_add_(0, flat, (w * go[f][:, None]).reshape(-1))
+
+
 class _HashEncode(torch.autograd.Function):
+    """The encoding. With ``sink`` (a :class:`HashGrid`), the table's gradient is added in place
+    into ``sink.table.grad`` instead of being returned: a fresh 8.4M-entry gradient per step
+    (the default table) cost 20 ms of page faults alone, more than the scatter-add."""
+
     @staticmethod
-    def forward(ctx, x: Tensor, table: Tensor, layout: GridLayout) -> Tensor:
+    def forward(ctx, x: Tensor, table: Tensor, layout: GridLayout, sink) -> Tensor:
         idx, w, frac = _corners(x, layout)
         feats = _gather_sum(table, idx, w)  # [F, L, P]
-        ctx.layout = layout
+        ctx.layout, ctx.sink = layout, sink
         ctx.save_for_backward(x, table, idx, w, frac)
         return feats.permute(2, 1, 0).reshape(x.shape[0], -1)  # [P, L * F], level-major
 
@@ -157,14 +168,17 @@ class _HashEncode(torch.autograd.Function):
         F, L, P = layout.features, layout.levels, x.shape[0]
         go = grad_out.reshape(P, L, F).permute(2, 1, 0)  # [F, L, P]
         grad_x = grad_table = None
-        if ctx.needs_input_grad[1]:
+        if ctx.sink is not None:
+            param = ctx.sink.table
+            if param.grad is None:
+                param.grad = torch.zeros_like(param)
+            _scatter_grad(param.grad, idx, w, go)
+        elif ctx.needs_input_grad[1]:
             grad_table = torch.zeros_like(table)
-            flat = idx.reshape(-1).long()  # scatter_add_ wants int64; 2x faster than index_add_ here
-            for f in range(F):
-                grad_table[f].scatter_add_(0, flat, (w * go[f][:, None]).reshape(-1))
+            _scatter_grad(grad_table, idx, w, go)
         if ctx.needs_input_grad[0]:
             grad_x = _position_grad(table, idx, frac, go, layout).to(x.dtype)
-        return grad_x, grad_table, None
+        return grad_x, grad_table, None, None
 
 
 def _weight_derivatives(frac: Tensor, layout: GridLayout) -> Tensor:
@@ -234,7 +248,7 @@ def hash_encode(x: Tensor, table: Tensor, layout: GridLayout) -> Tensor:
     assert table.shape == (layout.features, layout.levels * layout.table_size), (table.shape, layout)
     if x.shape[0] == 0:
         return table.new_zeros(0, layout.out_features)
-    return _HashEncode.apply(x, table, layout)
+    return _HashEncode.apply(x, table, layout, None)
 
 
 def hash_encode_reference(x: Tensor, table: Tensor, layout: GridLayout) -> Tensor:
@@ -283,4 +297,15 @@ class HashGrid(torch.nn.Module):
         return self.layout.out_features
 
     def forward(self, x: Tensor) -> Tensor:  # [P, 3] in [0, 1]^3 -> [P, L * F]
+        """:func:`hash_encode` of ``x`` with the module's table. Under autograd the table's
+        gradient is accumulated in place into ``table.grad`` (kept allocated: clear it with
+        ``optimizer.zero_grad(set_to_none=False)``); it reaches ``table.grad`` only, not
+        ``torch.autograd.grad`` (use :func:`hash_encode` for that)."""
+        assert x.dim() == 2 and x.shape[1] == 3, x.shape
+        if x.shape[0] == 0:
+            return self.table.new_zeros(0, self.layout.out_features)
+        if torch.is_grad_enabled() and self.table.requires_grad:
+            # a detached alias that requires grad makes autograd call the backward, which adds
+            # the gradient into self.table.grad and returns none for the alias
+            return _HashEncode.apply(x, self.table.detach().requires_grad_(), self.layout, self)
         return hash_encode(x, self.table, self.layout)

@@ -13,7 +13,9 @@
    data directly, with no marching cubes per candidate. (The opacity-1/2 surface would be the
    other choice; its density level varies with how sharply the field ends, thin parts ending
    more softly than the body, and the IoU criterion needs no such assumption.)
-3. **Marching cubes** (scikit-image) at ``tau``, outward winding.
+3. **Marching cubes** (scikit-image) at ``tau``, outward winding, after filling the cavities:
+   regions below ``tau`` enclosed by the level set, which no ray reaches (the inside of the
+   body keeps whatever density training left there).
 4. **Components the masks never see are dropped**: the mesh is rasterized into every training
    view, and a connected component survives where it is the front surface of at least
    ``min_component_pixels`` mask pixels. Bubbles inside the body and specks hidden behind it
@@ -106,6 +108,17 @@ def choose_level(maxima: Tensor, masks: Tensor, candidates: int = 64) -> tuple[f
     return best
 
 
+def _cavities(vol: np.ndarray, tau: float) -> np.ndarray:
+    """[X, Y, Z] bool: voxels below ``tau`` enclosed by the level set (not connected to the
+    lattice's border). No ray reaches them, so their density is whatever training left there;
+    meshing them would put surfaces inside the object. They are filled."""
+    from scipy import ndimage
+
+    labels, _ = ndimage.label(vol <= tau)
+    outside = labels[0, 0, 0]  # the padding: below tau and connected all around
+    return (labels != outside) & (labels > 0)
+
+
 def _components(F: np.ndarray, n_vertices: int) -> np.ndarray:
     """[F] connected-component label of each face (faces sharing a vertex are connected)."""
     from scipy.sparse import coo_matrix
@@ -170,6 +183,7 @@ def extract_mesh(field: RadianceField, grid: OccupancyGrid, cameras: Cameras, ma
     if not np.isfinite(tau) or not (v > tau).any() or not (v < tau).any():
         return empty
     padded = np.pad(v, 1)  # zeros all around: surfaces close at the box
+    padded[_cavities(padded, tau)] = 2 * tau
     verts, faces, _, _ = marching_cubes(padded, level=tau, spacing=(voxel,) * 3)
     V = torch.as_tensor(verts - voxel, dtype=torch.float32) + lo.cpu()
     F = torch.as_tensor(faces.astype(np.int64))

@@ -269,7 +269,7 @@ class NerfSession:
                     opacity = (out["opacity"] - mask).square().mean()
                     total = color + cfg.loss.opacity * opacity
                 with prof("computing gradients"):
-                    self.optimizer.zero_grad(set_to_none=True)
+                    self.optimizer.zero_grad(set_to_none=False)  # the table's gradient stays allocated (HashGrid.forward)
                     if total.requires_grad:
                         total.backward()
                 with prof("descent step"):

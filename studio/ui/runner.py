@@ -46,6 +46,7 @@ import torch
 from studio.cameras import Cameras
 from studio.data import Dataset
 from studio.data.images import shrink_views
+from studio.geometry.remesh import init_pymeshlab
 from studio.reconstruct import ReconstructionSession
 from studio.runio import RunInfo, load_session_state, save_run
 from studio.snapshot import RenderSnapshot
@@ -71,6 +72,10 @@ class RunnerOptions:
     """A still view rendered right after the camera stops holds training back at most this long."""
     timing_window_seconds: float = 5.0
     """:meth:`Runner.timing_rows` averages stage times over this recent window."""
+    checkpoint_seconds: float = 60.0
+    """With an autosave folder: write the run folder (``studio.runio``, atomically) after each
+    remesh, when training completes, and whenever this many seconds of training passed since
+    the last write (0: not by time)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,6 +119,8 @@ class Runner:
         info: where the views came from (written into saved run folders).
         on_notice: ``(title, body, color)`` for things a person should see (a training error,
             completion); called from the runner's threads.
+        autosave_dir: checkpoint the run into this folder while training (see
+            ``RunnerOptions.checkpoint_seconds``), as ``reconstruct`` does; None: only on request.
     """
 
     def __init__(
@@ -123,12 +130,15 @@ class Runner:
         options: RunnerOptions | None = None,
         info: RunInfo | None = None,
         on_notice: Callable[[str, str, str | None], None] | None = None,
+        autosave_dir: str | Path | None = None,
     ) -> None:
         self.session = session
         self.dataset = dataset
         self.options = options or RunnerOptions()
         self.info = info if info is not None else RunInfo()
         self.on_notice = on_notice
+        self.autosave_dir = Path(autosave_dir) if autosave_dir is not None else None
+        self._last_save = time.monotonic()
         self.errors: list[str] = []
         self._cv = threading.Condition()
         self._state: State = "training" if self.options.autostart else "paused"
@@ -160,6 +170,7 @@ class Runner:
     # ================================================================== life cycle
     def start(self) -> "Runner":
         """Start the training and eval threads (training runs at once with ``autostart``)."""
+        init_pymeshlab()  # from this thread, before a remesh in the training thread loads it
         self._torch_threads = torch.get_num_threads()  # this thread's; render threads set their own
         for name, fn in (("train", self._train_loop), ("eval", self._eval_loop)):
             t = threading.Thread(target=self._guard(fn), name=f"studio-{name}", daemon=True)
@@ -332,7 +343,7 @@ class Runner:
                     self._finish_turn()
                     continue
                 try:
-                    s.step()
+                    r = s.step()
                 except Exception as e:  # noqa: BLE001 - show the error, keep the studio alive
                     self._set_state("paused")
                     msg = f"iteration {s.iteration}: {type(e).__name__}: {e}"
@@ -341,6 +352,7 @@ class Runner:
                     self._notice("Training stopped", msg, "red")
                     continue
                 self._after_step()
+                self._autosave(r.remeshed)
             # Let GUI callbacks, snapshots and the eval thread take the lock between steps:
             # a lock released and re-acquired at once by the same thread is rarely handed over.
             time.sleep(0.002)
@@ -359,6 +371,7 @@ class Runner:
                     self._last_eval_iteration = -1  # score the polished shader once more
                 self._eval_wanted.set()
             return
+        self._autosave(True)  # before the state says so: whoever sees "completed" finds the folder written
         self._set_state("completed")
         s.log(f"training complete at iteration {s.iteration}")
 
@@ -379,6 +392,20 @@ class Runner:
         every = self.options.eval_every
         if every and self.dataset.heldout is not None and s.iteration // every != self._last_eval_iteration // every:
             self._eval_wanted.set()
+
+    def _autosave(self, now: bool) -> None:
+        """Checkpoint into ``autosave_dir`` (session lock held) when ``now`` or overdue."""
+        if self.autosave_dir is None:
+            return
+        every = self.options.checkpoint_seconds
+        if now or (every > 0 and time.monotonic() - self._last_save >= every):
+            try:
+                save_run(self.session, self.autosave_dir, self.info)
+            except OSError as e:  # a full disk must not stop training; say it once per failure
+                msg = f"autosave to {self.autosave_dir} failed: {e}"
+                self.session.log(msg)
+                self._notice("Autosave failed", msg, "red")
+            self._last_save = time.monotonic()
 
     # ================================================================== publication
     def _publish(self, now: float) -> None:

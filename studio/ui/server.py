@@ -33,7 +33,6 @@ import torch
 from studio.cameras import Cameras
 from studio.data import Dataset
 from studio.data.images import shrink_views
-from studio.geometry.remesh import init_pymeshlab
 from studio.metrics import mask_iou, psnr
 from studio.reconstruct import ReconstructionSession
 from studio.runio import RunInfo
@@ -106,6 +105,8 @@ class Studio:
             folder (``runs_root``): a path typed into the GUI is resolved there and refused when
             it points outside.
         training: False to inspect a finished run (no training controls; nothing trains).
+        autosave: checkpoint the run into ``run_dir`` while it trains (after each remesh and
+            every ``options.checkpoint_seconds``), as ``reconstruct`` does.
 
     ``start()`` returns at once; ``stop()`` ends every thread and the server.
     """
@@ -120,6 +121,7 @@ class Studio:
         info: RunInfo | None = None,
         run_dir: str | Path | None = None,
         training: bool = True,
+        autosave: bool = False,
     ) -> None:
         self.session = session
         self.dataset = dataset
@@ -132,8 +134,9 @@ class Studio:
         if info is None:
             info = RunInfo(str(Path(dataset.root).resolve()) if dataset.root else None,
                            pixel_offset=float(dataset.pixel_offset), device=str(session.device))
-        self.runner = Runner(session, dataset, self.options, info, on_notice=lambda t, b, c: self.notify(None, t, b, c))
         self.run_dir = Path(run_dir) if run_dir is not None else Path("runs") / time.strftime("studio-%Y%m%d-%H%M%S")
+        self.runner = Runner(session, dataset, self.options, info, on_notice=lambda t, b, c: self.notify(None, t, b, c),
+                             autosave_dir=self.run_dir if autosave and training else None)
         self.runs_root = self.run_dir.resolve().parent
         self.uploads_root = self.runs_root.parent / "uploads"  # the only place uploads are written
         self.max_upload_bytes = 512 * 1024 * 1024
@@ -173,7 +176,6 @@ class Studio:
         import viser
 
         logging.getLogger("websockets.server").addFilter(_HANDSHAKE_FILTER)
-        init_pymeshlab()
         self.server = server if server is not None else viser.ViserServer(host=self.host, port=self.port, verbose=False)
         self.port = self.server.get_port()
         self.server.gui.configure_theme(control_width="large", dark_mode=True, show_share_button=False)

@@ -1,0 +1,320 @@
+"""The volumetric (NeRF) baseline, studio/nerf: compositing against a hand computation, the hash
+encoding against its slow reference and finite differences, rays against Camera.project, a
+tiny scene fitted measurably, the render contract, exact resume, and the run folder and
+checkpoint round trips (the checkpoint read back in a process without the training code)."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from scene_utils import dented_sphere, render_truth, ring_cameras
+from studio.cameras import Cameras, intrinsics_from_fov
+from studio.nerf.config import NerfConfig, nerf_config_from_dict, nerf_config_to_dict
+from studio.nerf.field import RadianceField, load_field, read_field_checkpoint, save_field
+from studio.nerf.hashgrid import GridLayout, grid_layout, hash_encode, hash_encode_jacobian, hash_encode_reference
+from studio.nerf.render import composite, pixel_rays, ray_box, transmittance
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# ---------------------------------------------------------------------------------- compositing
+def test_compositing_two_slabs_matches_the_hand_computation():
+    # Ray 0 crosses slab A (t in [1, 2): sigma 0.7, red) and slab B (t in [3, 4): sigma 2.0,
+    # blue); ray 1 only slab B. Piecewise-constant density: the quadrature is exact when the
+    # slab boundaries fall on sample-interval boundaries (midpoints t, spacing dt).
+    dt = 0.25
+    tA = torch.arange(1 + dt / 2, 2, dt)
+    tB = torch.arange(3 + dt / 2, 4, dt)
+    red, blue = torch.tensor([1.0, 0.0, 0.0]), torch.tensor([0.0, 0.0, 1.0])
+    t = torch.cat([tA, tB, tB])
+    sigma = torch.cat([torch.full_like(tA, 0.7), torch.full_like(tB, 2.0), torch.full_like(tB, 2.0)])
+    rgb = torch.cat([red.expand(len(tA), 3), blue.expand(len(tB), 3), blue.expand(len(tB), 3)])
+    ray = torch.cat([torch.zeros(len(tA) + len(tB), dtype=torch.long), torch.ones(len(tB), dtype=torch.long)])
+    out = composite(sigma, rgb, t, dt, ray, 3)  # ray 2 has no samples
+    aA, aB = 1 - math.exp(-0.7), 1 - math.exp(-2.0)
+    want0 = aA * red + (1 - aA) * aB * blue
+    assert torch.allclose(out["color"][0], want0, atol=1e-6)
+    assert torch.allclose(out["color"][1], aB * blue, atol=1e-6)
+    assert out["opacity"][0].item() == pytest.approx(1 - (1 - aA) * (1 - aB), abs=1e-6)
+    assert out["opacity"][1].item() == pytest.approx(aB, abs=1e-6)
+    assert out["opacity"][2].item() == 0 and out["color"][2].abs().sum() == 0
+    # depth: sum_i T_i alpha_i t_i, by hand over slab B's samples for ray 1
+    a = 1 - math.exp(-2.0 * dt)
+    depth_B = sum((1 - a) ** i * a * float(tB[i]) for i in range(len(tB)))
+    assert out["depth"][1].item() == pytest.approx(depth_B, abs=1e-5)
+    assert out["weights"].sum().item() == pytest.approx(out["opacity"].sum().item(), abs=1e-6)
+
+
+def test_transmittance_is_per_ray_even_after_a_long_opaque_prefix():
+    # A float32 running sum over all rays would swallow ray 1's small optical depths.
+    tau = torch.cat([torch.full((1000,), 50.0), torch.full((4,), 1e-3)])
+    ray = torch.cat([torch.zeros(1000, dtype=torch.long), torch.ones(4, dtype=torch.long)])
+    T = transmittance(tau, ray, 2)
+    want = torch.exp(-torch.arange(4) * 1e-3)
+    assert torch.allclose(T[1000:], want, atol=1e-7)
+
+
+# ---------------------------------------------------------------------------------- hash grid
+LAYOUTS = [grid_layout(3, 2, 9, 4, 16), grid_layout(4, 3, 10, 3, 40)]  # dense and hashed levels
+
+
+@pytest.mark.parametrize("layout", LAYOUTS, ids=["dense+hashed", "hashed-F3"])
+def test_hash_encoding_matches_the_int64_reference(layout: GridLayout):
+    assert any(layout.dense) and not all(layout.dense)
+    g = torch.Generator().manual_seed(0)
+    table = torch.randn(layout.features, layout.levels * layout.table_size, generator=g)
+    x = torch.rand(300, 3, generator=g)
+    x[:4] = torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [0.5, 0.25, 1 - 1e-7], [1e-9, 0.999, 0.3]])
+    fast = hash_encode(x, table, layout)
+    ref = hash_encode_reference(x, table, layout)
+    assert fast.shape == (300, layout.out_features)
+    torch.testing.assert_close(fast, ref, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("layout", LAYOUTS, ids=["dense+hashed", "hashed-F3"])
+def test_hash_encoding_gradients_match_finite_differences(layout: GridLayout):
+    g = torch.Generator().manual_seed(1)
+    table = torch.randn(layout.features, layout.levels * layout.table_size, generator=g, dtype=torch.float64)
+    x = (torch.rand(12, 3, generator=g, dtype=torch.float64) * 0.9 + 0.05).requires_grad_()
+    tab = table.clone().requires_grad_()
+    # the table: the encoding is linear in it, central differences are exact up to rounding
+    assert torch.autograd.gradcheck(lambda t: hash_encode(x.detach(), t, layout), (tab,), eps=1e-6, atol=1e-7, fast_mode=True)
+    # the position: trilinear inside each cell (these points lie off the cell faces)
+    assert torch.autograd.gradcheck(lambda p: hash_encode(p, table, layout), (x,), eps=1e-7, atol=1e-5)
+    # with random cotangents, against autograd through the reference
+    v = torch.randn(12, layout.out_features, generator=g, dtype=torch.float64)
+    gx, gt = torch.autograd.grad((hash_encode(x, tab, layout) * v).sum(), (x, tab))
+    rx, rt = torch.autograd.grad((hash_encode_reference(x, tab, layout) * v).sum(), (x, tab))
+    torch.testing.assert_close(gx, rx)
+    torch.testing.assert_close(gt, rt)
+    # the forward-mode Jacobian used for normals
+    enc, jac = hash_encode_jacobian(x.detach(), table, layout)
+    torch.testing.assert_close(torch.einsum("kpe,pe->pk", jac, v), torch.autograd.grad((hash_encode(x, table, layout) * v).sum(), x)[0])
+
+
+def test_field_normal_is_minus_the_density_gradient_direction():
+    torch.manual_seed(0)
+    cfg = NerfConfig()
+    cfg.grid.log2_table_size, cfg.grid.finest_resolution = 12, 64
+    f = RadianceField(cfg.grid, cfg.field).double()
+    torch.nn.init.normal_(f.encoding.table, std=0.5)
+    x = (torch.rand(20, 3, dtype=torch.float64) * 1.6 - 0.8).requires_grad_()
+    sigma, _ = f.density(x)
+    grad = torch.autograd.grad(sigma.sum(), x)[0]
+    _, _, n = f.density_and_normal(x.detach())
+    torch.testing.assert_close(n, -torch.nn.functional.normalize(grad, dim=-1))
+
+
+# ---------------------------------------------------------------------------------- rays
+def test_pixel_rays_pass_through_the_points_that_project_to_their_pixels():
+    g = torch.Generator().manual_seed(2)
+    K = intrinsics_from_fov(50, 40, 30)
+    K[0, 1] = 0.3  # a little skew, to catch a wrong inverse
+    cams = Cameras.look_at(torch.tensor([[3.0, 0.5, 1.0], [-1.0, 2.5, -2.0]]), torch.zeros(3), torch.tensor([0.0, 0.0, 1.0]), K, 40, 30)
+    X = torch.rand(50, 3, generator=g) - 0.5
+    uv, z = cams.project(X)
+    for i in range(2):
+        o, d, zs = pixel_rays(cams, torch.full((50,), i), uv[i])
+        t = ((X - o) * d).sum(-1)
+        assert torch.allclose(o + t[:, None] * d, X, atol=1e-4)  # X lies on its pixel's ray
+        assert torch.allclose(t * zs, z[i], atol=1e-4)  # camera depth from t
+    # integer pixel coordinates are pixel centres: (W - 1) / 2 is the principal point's column
+    o, d, _ = pixel_rays(cams, torch.tensor([0]), torch.tensor([[K[0, 2].item(), K[1, 2].item()]]))
+    assert torch.allclose(d[0], cams.R[0, 2], atol=1e-6)
+
+
+def test_ray_box_entry_and_exit():
+    o = torch.tensor([[-3.0, 0.0, 0.0], [-3.0, 5.0, 0.0], [0.0, 0.0, 0.0]])
+    d = torch.tensor([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    t0, t1 = ray_box(o, d, torch.tensor([-1.0] * 3), torch.tensor([1.0] * 3))
+    assert t0.tolist()[0] == pytest.approx(2.0) and t1.tolist()[0] == pytest.approx(4.0)
+    assert t1[1] <= t0[1]  # a miss
+    assert t0[2].item() == 0 and t1[2].item() == pytest.approx(1.0)  # starts inside
+
+
+# ---------------------------------------------------------------------------------- a tiny fit
+def _tiny_config() -> NerfConfig:
+    cfg = NerfConfig(preset="test")
+    cfg.optim.iterations = 160
+    cfg.optim.rays = 512
+    cfg.optim.lr_warmup = 20
+    cfg.grid.levels, cfg.grid.log2_table_size, cfg.grid.finest_resolution = 8, 13, 96
+    cfg.field.density_hidden = cfg.field.color_hidden = 32
+    cfg.occupancy.resolution, cfg.occupancy.warmup, cfg.occupancy.update_every = 48, 40, 8
+    cfg.mesh.voxel_pixels = 1.0
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    """A 24 px dented sphere seen from 12 cameras, fitted for 160 iterations (a few seconds)."""
+    torch.manual_seed(0)
+    cams = ring_cameras(12, 24)
+    img, mask = render_truth(dented_sphere(3), cams)
+    from studio.nerf.session import NerfSession
+
+    bbox = torch.tensor([[-0.85] * 3, [0.85] * 3])
+    s = NerfSession(img, mask, cams, bbox, _tiny_config())
+    before = s.snapshot().render(cams[0])
+    s.run()
+    return s, cams, img, mask, before
+
+
+def test_a_few_hundred_iterations_fit_a_tiny_scene(tiny):
+    from studio.metrics import mask_iou, psnr
+
+    s, cams, img, mask, before = tiny
+    after = s.snapshot().render(cams[0])
+    m = mask[0].numpy() > 0.5
+    p0 = psnr(before["image"], img[0].numpy(), np.ones_like(m))
+    p1 = psnr(after["image"], img[0].numpy(), np.ones_like(m))
+    assert p1 > p0 + 6, (p0, p1)
+    assert mask_iou(after["mask"], m) > 0.9
+    h = s.history
+    assert len(h["iteration"]) == 160 and np.mean(h["total"][-20:]) < 0.2 * np.mean(h["total"][:20])
+    assert np.mean(h["samples"][-20:]) < np.mean(h["samples"][:20])  # the occupancy grid shrank
+
+
+def test_field_snapshot_renders_the_render_snapshot_contract(tiny):
+    s, cams, *_ = tiny
+    snap = s.snapshot()
+    cam = cams[3]
+    for mode in ("shaded", "mask", "depth", "normals"):
+        r = snap.render(cam, mode)
+        assert set(r) == {"image", "mask", "depth"}
+        assert r["image"].shape == (24, 24, 3) and r["image"].dtype == np.float32
+        assert r["mask"].shape == (24, 24) and r["mask"].dtype == np.bool_
+        assert r["depth"].shape == (24, 24) and r["depth"].dtype == np.float32
+        assert 0 <= r["image"].min() and r["image"].max() <= 1
+        assert (r["depth"][~r["mask"]] == 0).all() and r["mask"].any()
+    d = r["depth"][r["mask"]]  # camera depth of a sphere of radius 0.6 seen from 2.6
+    assert 1.8 < d.min() and d.max() < 2.6
+    with pytest.raises(ValueError, match="mode"):
+        snap.render(cam, "bogus")
+
+
+def test_marching_cubes_mesh_matches_the_masks(tiny):
+    from studio.snapshot import RenderSnapshot
+    from studio.metrics import mask_iou
+
+    s, cams, _, mask, _ = tiny
+    V, F = s.mesh_world()
+    assert V.dtype == np.float32 and F.dtype == np.int32 and len(F) > 100
+    assert s.faces.shape == (len(F), 3)
+    r = np.linalg.norm(V, axis=1)  # the sphere's radius is 0.6 (its dent and bump: 0.45..0.69)
+    assert 0.55 < np.median(r) < 0.65 and (r > 0.8).sum() == 0
+    snap = RenderSnapshot(s.norm.to_norm(torch.tensor(V)), torch.tensor(F, dtype=torch.int64), None, s.norm)
+    ious = [mask_iou(snap.render(cams[i], "mask")["mask"], mask[i].numpy() > 0.5) for i in range(0, 12, 3)]
+    assert min(ious) > 0.9, ious
+    assert s.mesh_info["train_iou"] > 0.9
+
+
+def test_session_state_round_trip_is_exact(tiny):
+    from studio.nerf.session import NerfSession
+
+    s, cams, img, mask, _ = tiny
+    state = s.state_dict()
+    a = [s.step().losses["total"] for _ in range(3)]
+    s2 = NerfSession(img, mask, cams, torch.tensor([[-0.85] * 3, [0.85] * 3]), _tiny_config())
+    s2.load_state_dict(state)
+    b = [s2.step().losses["total"] for _ in range(3)]
+    assert a == b
+    s.load_state_dict(state)  # leave the fixture as it was
+
+
+def test_run_folder_and_checkpoint_round_trip_in_a_fresh_process(tiny, tmp_path):
+    from studio.nerf.run import is_nerf_run, load_nerf_run, save_nerf_run
+    from studio.runio import RunError, RunInfo
+
+    s, cams, *_ = tiny
+    out = save_nerf_run(s, tmp_path / "run", RunInfo(data=None, holdout=6))
+    assert {p.name for p in out.iterdir()} >= {"field.pt", "mesh.ply", "config.json", "losses.csv", "session.pt"}
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["method"] == "nerf" and cfg["iteration"] == s.iteration and cfg["run"]["holdout"] == 6
+    assert nerf_config_from_dict(cfg["recon"]) == s.config and set(cfg) >= {"normalization", "precision"}
+    header = (out / "losses.csv").read_text().splitlines()[0].split(",")
+    assert header == ["iteration", "total", "color", "opacity", "psnr", "samples"]
+    assert is_nerf_run(out)
+    snap, _ = load_nerf_run(out)
+    a, b = snap.render(cams[1]), s.snapshot().render(cams[1])
+    assert np.abs(a["image"] - b["image"]).max() < 1e-6 and (a["mask"] == b["mask"]).all()
+
+    # a process that loads the checkpoint without the training code renders the same densities
+    x = torch.rand(64, 3) * 1.2 - 0.6
+    want = s.field.density(x)[0].detach()
+    torch.save(x, tmp_path / "x.pt")
+    code = (
+        "import sys, torch; from studio.nerf.field import load_field, read_field_checkpoint; "
+        f"f = load_field({str(out / 'field.pt')!r}); x = torch.load({str(tmp_path / 'x.pt')!r}); "
+        f"torch.save(f.density(x)[0].detach(), {str(tmp_path / 'y.pt')!r}); "
+        "n = read_field_checkpoint(" + repr(str(out / "field.pt")) + ")['normalization']; "
+        "print('studio.nerf.session' in sys.modules, 'studio.reconstruct' in sys.modules, n['scale'])"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert res.returncode == 0, res.stderr
+    loaded_session, loaded_recon, scale = res.stdout.split()
+    assert (loaded_session, loaded_recon) == ("False", "False") and float(scale) == pytest.approx(s.norm.scale)
+    torch.testing.assert_close(torch.load(tmp_path / "y.pt"), want)
+
+    # broken folders: one line naming the file
+    (out / "field.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(RunError, match="field.pt") as e:
+        load_nerf_run(out)
+    assert "\n" not in str(e.value)
+    (out / "field.pt").unlink()
+    with pytest.raises(RunError, match="field.pt: missing"):
+        load_nerf_run(out)
+    (out / "config.json").write_text("{")
+    with pytest.raises(RunError, match="config.json"):
+        load_nerf_run(out)
+
+
+def test_field_checkpoint_is_self_describing(tmp_path):
+    cfg = NerfConfig()
+    cfg.grid.log2_table_size, cfg.field.light_input = 10, True
+    f = RadianceField(cfg.grid, cfg.field)
+    p = save_field(f, tmp_path / "field.pt", {"center": [0.0, 0.0, 0.0], "scale": 2.0}, {"note": "x"})
+    data = read_field_checkpoint(p)
+    assert data["format"] == "studio-nerf-field" and data["config"]["field"]["light_input"] is True
+    g = load_field(p)
+    x, v = torch.rand(5, 3), torch.nn.functional.normalize(torch.randn(5, 3), dim=-1)
+    torch.testing.assert_close(g(x, v, v)[1], f(x, v, v)[1])
+    with pytest.raises(ValueError, match="light_dir"):
+        g(x, v)
+    with pytest.raises(TypeError, match="extra"):
+        save_field(f, tmp_path / "bad.pt", None, {"a": np.zeros(3)})
+
+
+def test_config_round_trip_and_the_package_stays_apart_from_the_cli_and_ui():
+    from import_graph import import_graph
+
+    cfg = NerfConfig()
+    cfg.optim.iterations, cfg.field.normal_input = 7, True
+    assert nerf_config_from_dict(json.loads(json.dumps(nerf_config_to_dict(cfg)))) == cfg
+    graph = import_graph(ROOT)
+    for mod, deps in graph.items():
+        if mod.startswith("studio.nerf"):
+            assert not {d for d in deps if d == "studio.cli" or d.startswith("studio.ui")}, (mod, deps)
+
+
+def test_hash_grid_module_accumulates_the_table_gradient_in_place():
+    from studio.nerf.hashgrid import HashGrid
+
+    layout = LAYOUTS[1]
+    m = HashGrid(layout, torch.Generator().manual_seed(3))
+    x = torch.rand(50, 3)
+    v = torch.randn(50, layout.out_features)
+    (m(x) * v).sum().backward()
+    (m(x) * v).sum().backward()  # accumulates, as autograd does
+    want = torch.autograd.grad((hash_encode(x, m.table, layout) * v).sum(), m.table)[0]
+    torch.testing.assert_close(m.table.grad, 2 * want)
+    with torch.no_grad():
+        torch.testing.assert_close(m(x), hash_encode(x, m.table, layout))
