@@ -33,13 +33,7 @@ import json
 import os
 from pathlib import Path
 
-import numpy as np
-import trimesh
-
-from studio.data import load_dataset
-from studio.evaluation import fit_and_score
-from studio.metrics import surface_metrics
-from studio.config import apply_overrides, preset, scale_iterations
+import tempfile
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -63,24 +57,23 @@ def scene_dir(name: str) -> Path | None:
 
 def run(root: Path, preset_name: str, iterations: int | None, holdout: int, save: Path | None, lighting: str = "auto",
         assignments: list[str] | None = None) -> dict:
-    ds = load_dataset(root, holdout=holdout)
-    cfg = preset(preset_name)
-    cfg.lighting = lighting
-    try:
-        apply_overrides(cfg, assignments or [])
-    except ValueError as e:
-        raise SystemExit(f"--set {e}") from None
-    if iterations:
-        scale_iterations(cfg, iterations)
-    session, res = fit_and_score(ds, cfg)
-    V, F = session.mesh_world()
-    gt = trimesh.load(ds.gt_mesh, force="mesh", process=False)
-    res.update(surface_metrics(V, F, np.asarray(gt.vertices), np.asarray(gt.faces), 100_000))
-    res.update(preset=preset_name, lighting=lighting, light_input=cfg.shader.light_input)
-    if save is not None:
-        from studio.runio import RunInfo, save_run
+    """One scene with ``studio.fit.fit_run``, the function a ``studio batch`` task runs:
+    reconstruct into a run folder, then ``evaluate`` (held-out views, and the surface metrics
+    against the scene's gt_mesh.ply)."""
+    from studio.fit import RunSpec, build_config, fit_run
 
-        save_run(session, save / f"{root.name}_{preset_name}_{lighting}", RunInfo(str(root), holdout=holdout))
+    sets = [f"lighting={lighting}", *(assignments or [])]
+    try:
+        build_config(preset_name, iterations, sets)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = (save if save is not None else Path(tmp)) / f"{root.name}_{preset_name}_{lighting}"
+        spec = RunSpec(folder.name, str(root), str(folder), preset_name, iterations, tuple(sets), holdout=holdout,
+                       gt_mesh=str(root / "gt_mesh.ply"), checkpoint_seconds=0.0)
+        res = fit_run(spec)
+        light_input = json.loads((folder / "config.json").read_text())["recon"]["shader"]["light_input"]
+    res.update(preset=preset_name, lighting=lighting, light_input=light_input)
     return res
 
 
