@@ -45,9 +45,13 @@ class Reconstruct:
     """Dataset folder."""
     out: Path = Path("runs/latest")
     """Run folder to write (mesh.ply, shader.pt, config.json, losses.csv, snapshots/)."""
+    method: Literal["mesh", "nerf"] = "mesh"
+    """mesh: Neural Deferred Shading (a mesh and a neural shader); nerf: the volumetric baseline
+    (a hash-grid radiance field, studio/nerf/; presets default and fast), scored the same way."""
     preset: Literal["default", "fast", "nds", "silhouette-only"] = "default"
     """Hyperparameter preset: NDS made fast on CPUs plus the shader polish, a 3x shorter
-    schedule, NDS exactly as published, or LEO's silhouette-only baseline."""
+    schedule, NDS exactly as published, or LEO's silhouette-only baseline (--method nerf:
+    default or fast)."""
     iterations: int | None = None
     """Override the preset's iteration count (the remesh schedule scales with it)."""
     holdout: int = 0
@@ -88,8 +92,10 @@ class Reconstruct:
     shader.encoding=gaussian weights.laplacian=20 optim.lr_shader=2e-3 (see config.json)."""
 
     def config(self):
-        from studio.fit import build_config
+        from studio.fit import build_config, build_nerf_config
 
+        if self.method == "nerf":
+            return build_nerf_config(self.preset, self.iterations, self.set, self.seed)
         return build_config(self.preset, self.iterations, self.set, self.seed, self.lighting, kind=self.init,
                             mesh=self.init_mesh, hull_resolution=self.hull_resolution, precision=self.precision)
 
@@ -117,7 +123,12 @@ class Reconstruct:
             bar = bars.get("polish") or bars.get("train")
             (bar.write if bar is not None else print)(msg)
 
-        session = ReconstructionSession.from_dataset(ds, cfg, device=self.device, log=log)
+        if self.method == "nerf":
+            from studio.nerf import NerfSession
+
+            session = NerfSession.from_dataset(ds, cfg, device=self.device, log=log)
+        else:
+            session = ReconstructionSession.from_dataset(ds, cfg, device=self.device, log=log)
         session.profiler.totals["reading data"] = t_read
         session.profiler.counts["reading data"] = 1
         out = Path(self.out)
@@ -130,7 +141,8 @@ class Reconstruct:
         print(
             f"{ds.format} dataset {self.data}: {len(ds)} training views"
             + (f", {len(ds.heldout)} held out" if ds.heldout is not None else "")
-            + f", {ds.width}x{ds.height}; initial mesh {session.faces.shape[0]} faces; "
+            + f", {ds.width}x{ds.height}; "
+            + (f"initial mesh {session.faces.shape[0]} faces; " if self.method == "mesh" else "radiance field (nerf); ")
             + f"{torch.get_num_threads()} threads, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}"
             + (" (machine idle: spinning threads)" if os.environ.get("OMP_WAIT_POLICY") == "ACTIVE" else "")
         )
@@ -144,11 +156,12 @@ class Reconstruct:
         def on_step(r) -> None:
             bar = bars["train"]
             bar.update(1)
-            bar.set_postfix_str(
-                f"loss {r.losses['total']:.4f} mask {r.losses['mask']:.4f} shade {r.losses['shading']:.4f} "
-                f"faces {session.faces.shape[0]}",
-                refresh=False,
-            )
+            if self.method == "mesh":
+                text = (f"loss {r.losses['total']:.4f} mask {r.losses['mask']:.4f} shade {r.losses['shading']:.4f} "
+                        f"faces {session.faces.shape[0]}")
+            else:
+                text = " ".join(f"{k} {v:.4f}" for k, v in list(r.losses.items())[:3])
+            bar.set_postfix_str(text, refresh=False)
 
         def on_polish(k: int, loss: float) -> None:
             if "polish" not in bars:
@@ -160,8 +173,9 @@ class Reconstruct:
             bar.update(1)
             bar.set_postfix_str(f"{cfg.polish.loss.upper()} {loss:.4f}", refresh=False)
 
+        snapshot_every = self.snapshot_every if self.method == "mesh" else 0  # a field's mesh is a marching-cubes pass
         try:
-            train_to_folder(session, out, info, self.snapshot_every, self.checkpoint_seconds, on_step, on_polish)
+            train_to_folder(session, out, info, snapshot_every, self.checkpoint_seconds, on_step, on_polish)
         except TrainingInterrupted as e:
             for bar in bars.values():
                 bar.close()
@@ -174,7 +188,8 @@ class Reconstruct:
             bar.close()
         (out / "log.txt").write_text("\n".join(logs) + "\n")
         elapsed = time.perf_counter() - t0
-        print(f"done: {session.iteration} iterations in {elapsed:.1f} s; mesh {session.faces.shape[0]} faces -> {out}/mesh.ply")
+        print(f"done: {session.iteration} iterations in {elapsed:.1f} s; mesh {session.faces.shape[0]} faces -> {out}/mesh.ply"
+              + (f", {out}/field.pt" if self.method == "nerf" else ""))
         if self.profile:
             from studio.precision import cpu_description
 

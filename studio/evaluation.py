@@ -90,19 +90,34 @@ def error_panel(true: np.ndarray, pred: np.ndarray, mask: np.ndarray) -> np.ndar
     return _to_u8(np.concatenate([true, pred, np.clip(heat, 0, 1)], 1))
 
 
+def run_and_snapshot(run_dir: Path, device: str = "cpu", need_model: bool = True):
+    """A run folder of either method: (its ``Run`` record with mesh.ply and config.json, and
+    what renders it -- the mesh + shader ``RenderSnapshot``, or a NeRF run's field
+    (``studio.nerf``: its ``FieldSnapshot``, the same contract); None when ``need_model`` is
+    False and the folder has no model."""
+    from studio.nerf.run import is_nerf_run
+
+    if is_nerf_run(run_dir):
+        from studio.nerf.run import load_nerf_run
+
+        run = load_run(run_dir, need_shader=False)
+        return run, load_nerf_run(run_dir, device)[0]
+    run = load_run(run_dir, need_shader=need_model)
+    return run, snapshot_of(run, device)
+
+
 def evaluate_run(
     run_dir: Path, data: Path | None = None, gt_mesh: Path | None = None, samples: int = 100_000, device: str = "cpu"
 ) -> dict:
     """Write ``metrics.json`` and ``heldout.png`` into the run folder and return the metrics."""
     from studio.data import load_dataset
 
-    run = load_run(run_dir)
+    run, snap = run_and_snapshot(run_dir, device)
     data = Path(data) if data is not None else (Path(run.data) if run.data else None)
     if data is None:
         raise RunError(f"{Path(run_dir) / 'config.json'}: no dataset recorded; pass --data")
     ds = load_dataset(data, downscale=run.downscale, holdout=run.holdout, pixel_offset=run.pixel_offset)
     views = ds.heldout if ds.heldout is not None else ds
-    snap = snapshot_of(run, device)
     per_view, panels = [], []
     for i, (pred, view_scores) in enumerate(scored_views(snap, views)):
         per_view.append(view_scores)
@@ -151,8 +166,9 @@ def render_command(args) -> int:
     from studio.data import load_dataset
 
     src = Path(args.source)
+    snap = None
     if src.is_dir():
-        run = load_run(src, need_shader=args.mode == "shaded")
+        run, snap = run_and_snapshot(src, args.device, need_model=args.mode == "shaded")
         data = args.data or (Path(run.data) if run.data else None)
     else:
         if args.mode == "shaded":
@@ -175,7 +191,7 @@ def render_command(args) -> int:
         raise RunError("render: pass --data DATA (whose cameras to render)")
     offset = run.pixel_offset if args.pixel_offset is None else args.pixel_offset
     ds = load_dataset(data, downscale=args.downscale, pixel_offset=offset)
-    snap = snapshot_of(run, args.device)
+    snap = snap if snap is not None else snapshot_of(run, args.device)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.orbit:

@@ -54,6 +54,37 @@ def build_config(preset_name: str = "default", iterations: int | None = None, se
     return cfg
 
 
+def build_nerf_config(preset_name: str = "default", iterations: int | None = None, sets: tuple[str, ...] | list[str] = (),
+                      seed: int = 0):
+    """A NeRF preset (``studio.nerf``: default, fast), its iteration count, then the overrides."""
+    from studio.nerf import NERF_PRESETS, nerf_preset
+
+    if preset_name not in NERF_PRESETS:
+        raise ValueError(f"--method nerf: preset {preset_name!r} is a mesh preset; NeRF presets: {', '.join(NERF_PRESETS)}")
+    cfg = nerf_preset(preset_name)
+    if iterations is not None:
+        cfg.optim.iterations = int(iterations)
+    if hasattr(cfg, "seed"):
+        cfg.seed = seed
+    try:
+        apply_overrides(cfg, list(sets))
+    except ValueError as e:
+        raise ValueError(f"--set {e}") from None
+    return cfg
+
+
+def saver_of(session) -> Callable:
+    """The run-folder writer of a session: ``studio.runio.save_run`` for the mesh method,
+    ``studio.nerf.save_nerf_run`` for a radiance field."""
+    from studio.reconstruct import ReconstructionSession
+
+    if isinstance(session, ReconstructionSession):
+        return save_run
+    from studio.nerf import save_nerf_run
+
+    return save_nerf_run
+
+
 def train_to_folder(session, out: str | Path, info: RunInfo, snapshot_every: int = 500, checkpoint_seconds: float = 60.0,
                     on_step: Callable | None = None, on_polish: Callable[[int, float], None] | None = None) -> None:
     """Train ``session`` to ``config.optim.iterations``, polish its shader, and write the run folder.
@@ -66,6 +97,7 @@ def train_to_folder(session, out: str | Path, info: RunInfo, snapshot_every: int
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    save = saver_of(session)
     n = session.config.optim.iterations
     last_save = time.monotonic()
     try:
@@ -81,18 +113,18 @@ def train_to_folder(session, out: str | Path, info: RunInfo, snapshot_every: int
                 V, F = session.mesh_world()
                 save_mesh(out / "snapshots" / f"mesh_{session.iteration:05d}.ply", V, F)
             if snapshot or overdue or r.remeshed:
-                save_run(session, out, info)
+                save(session, out, info)
                 last_save = time.monotonic()
     except KeyboardInterrupt:
-        save_run(session, out, info)
+        save(session, out, info)
         raise TrainingInterrupted("training", session.iteration) from None
     if session.polish_pending:
-        save_run(session, out, info)  # the NDS result is safe before the polish starts
+        save(session, out, info)  # the NDS result is safe before the polish starts
         try:
             session.polish(on_polish)
         except KeyboardInterrupt:
             raise TrainingInterrupted("polish", session.iteration) from None
-    save_run(session, out, info)
+    save(session, out, info)
 
 
 @dataclass
@@ -117,6 +149,8 @@ class RunSpec:
     seed: int = 0
     samples: int = 100_000
     """Surface samples per mesh for the distances to ``gt_mesh``."""
+    method: str = "mesh"
+    """"mesh" (Neural Deferred Shading) or "nerf" (the volumetric baseline, ``studio.nerf``)."""
     checkpoint_seconds: float = 60.0
     resume: bool = False
     """Continue from ``out/session.pt`` when it is there (a batch rerun after a kill)."""
@@ -145,8 +179,14 @@ def fit_run(spec: RunSpec, log: Callable[[str], None] | None = None) -> dict:
             log(msg)
 
     ds = load_dataset(spec.data, downscale=spec.downscale, holdout=spec.holdout, pixel_offset=spec.pixel_offset)
-    cfg = build_config(spec.preset, spec.iterations, spec.sets, spec.seed)
-    session = ReconstructionSession.from_dataset(ds, cfg, device=spec.device, log=note)
+    if spec.method == "nerf":
+        from studio.nerf import NerfSession
+
+        session = NerfSession.from_dataset(ds, build_nerf_config(spec.preset, spec.iterations, spec.sets, spec.seed),
+                                           device=spec.device, log=note)
+    else:
+        cfg = build_config(spec.preset, spec.iterations, spec.sets, spec.seed)
+        session = ReconstructionSession.from_dataset(ds, cfg, device=spec.device, log=note)
     out = Path(spec.out)
     if spec.resume and (out / "session.pt").is_file():
         session.load_state_dict(load_session_state(out, spec.device))

@@ -21,7 +21,7 @@ from studio.reconstruct import ReconstructionSession
 from studio.shader import load_shader, read_shader_checkpoint  # noqa: E402
 from studio.runio import RunInfo, mesh_bytes, save_run  # noqa: E402
 from studio.ui import RenderOptions, Studio, StudioOptions, camera_from_viser  # noqa: E402
-from studio.ui.runner import parse_schedule  # noqa: E402
+from studio.ui.panels.remesh import parse_schedule  # noqa: E402
 from studio.ui.demo import sphere_dataset  # noqa: E402
 from studio.ui.render_thread import VISER_MAX_DEPTH, ClientRenderer, background_depth  # noqa: E402
 

@@ -17,6 +17,7 @@ import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import tyro
 
@@ -73,6 +74,8 @@ class Batch:
     """Ray cluster to join: auto or HOST:PORT (default: a Ray started on this machine only, on loopback)."""
     cpus_per_task: int | None = None
     """CPUs (and OpenMP threads) of each run (default: all cores of the largest machine, so runs do not fight over threads)."""
+    method: Literal["mesh", "nerf"] = "mesh"
+    """Every run's method: mesh (Neural Deferred Shading) or nerf (the volumetric baseline)."""
     preset: str = "default"
     """Preset of the entries that name none."""
     iterations: int | None = None
@@ -98,9 +101,7 @@ class Batch:
 
     def specs(self) -> tuple[list[BatchRun], dict[str, dict]]:
         """The runs and their task specs; checks the batch's own settings (ValueError: exit 2)."""
-        from studio.fit import build_config
-
-        build_config(self.preset, self.iterations, self.set)  # a bad --preset / --set is the command's error
+        self._config(self.preset, self.iterations, self.set)  # a bad --preset / --set is the command's error
         runs = runs_of(read_catalogue(self.catalogue), list(self.sweep))
         out = self.out.resolve()
         specs = {}
@@ -110,16 +111,21 @@ class Batch:
                 iterations=self.iterations, sets=tuple(r.entry.sets) + tuple(self.set) + tuple(r.sets),
                 holdout=self.holdout, downscale=self.downscale, pixel_offset=self.pixel_offset,
                 gt_mesh=str(r.entry.gt_mesh) if r.entry.gt_mesh else None, device=self.device, samples=self.samples,
+                method=self.method,
             )
         return runs, specs
+
+    def _config(self, preset: str, iterations: int | None, sets):
+        from studio.fit import build_config, build_nerf_config
+
+        return (build_nerf_config if self.method == "nerf" else build_config)(preset, iterations, sets)
 
     def check(self, spec: dict) -> str | None:
         """Why a run cannot start (its dataset does not load, its settings are wrong), or None."""
         from studio.data import load_dataset
-        from studio.fit import build_config
 
         try:
-            build_config(spec["preset"], spec["iterations"], spec["sets"])
+            self._config(spec["preset"], spec["iterations"], spec["sets"])
             load_dataset(spec["data"], downscale=spec["downscale"], holdout=spec["holdout"], pixel_offset=spec["pixel_offset"])
         except Exception as e:  # noqa: BLE001 - any reason a dataset does not load is this run's failure
             return _one_line(e)

@@ -95,20 +95,6 @@ class Published:
     """End of the oldest step this mesh shows that no earlier publication showed (lag)."""
 
 
-def parse_schedule(text: str) -> tuple[int, ...]:
-    """"500, 1000 1500" -> (500, 1000, 1500); raises ValueError naming the bad entry."""
-    out = []
-    for tok in text.replace(",", " ").replace(";", " ").split():
-        try:
-            v = int(float(tok))
-        except ValueError:
-            raise ValueError(f"{tok!r} is not an iteration number") from None
-        if v < 0 or v != float(tok):
-            raise ValueError(f"{tok!r} is not a non-negative whole iteration number")
-        out.append(v)
-    return tuple(sorted(set(out)))
-
-
 class Runner:
     """Trains a session in a background thread; see the module doc for the threading contract.
 

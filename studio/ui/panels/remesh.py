@@ -2,7 +2,19 @@
 
 from __future__ import annotations
 
-from studio.ui.runner import parse_schedule
+
+def parse_schedule(text: str) -> tuple[int, ...]:
+    """"500, 1000 1500" -> (500, 1000, 1500); raises ValueError naming the bad entry."""
+    out = []
+    for tok in text.replace(",", " ").replace(";", " ").split():
+        try:
+            v = int(float(tok))
+        except ValueError:
+            raise ValueError(f"{tok!r} is not an iteration number") from None
+        if v < 0 or v != float(tok):
+            raise ValueError(f"{tok!r} is not a non-negative whole iteration number")
+        out.append(v)
+    return tuple(sorted(set(out)))
 
 
 class RemeshPanel:
