@@ -62,6 +62,21 @@ def test_transmittance_is_per_ray_even_after_a_long_opaque_prefix():
     assert torch.allclose(T[1000:], want, atol=1e-7)
 
 
+def test_distortion_loss_matches_its_quadratic_definition():
+    from studio.nerf.render import distortion
+
+    g = torch.Generator().manual_seed(4)
+    counts = [5, 0, 9, 1]
+    ray = torch.repeat_interleave(torch.arange(4), torch.tensor(counts))
+    t = torch.cat([torch.sort(torch.rand(c, generator=g)).values for c in counts]) + 2.0
+    w = torch.rand(len(t), generator=g, dtype=torch.float64).float()
+    got = distortion(w, t, 0.01, ray, 4)
+    for r in range(4):
+        wr, tr = w[ray == r].double(), t[ray == r].double()
+        want = (wr[:, None] * wr[None] * (tr[:, None] - tr[None]).abs()).sum() + (wr.square() * 0.01 / 3).sum()
+        assert got[r].item() == pytest.approx(want.item(), rel=1e-5, abs=1e-7)
+
+
 # ---------------------------------------------------------------------------------- hash grid
 LAYOUTS = [grid_layout(3, 2, 9, 4, 16), grid_layout(4, 3, 10, 3, 40)]  # dense and hashed levels
 

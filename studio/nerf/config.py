@@ -101,7 +101,15 @@ class NerfOptimConfig:
     iterations: int = 2000
     """Total iterations."""
     rays: int = 4096
-    """Rays per iteration, drawn from the training pixels whose rays meet the visual hull."""
+    """Rays per iteration, drawn from the training pixels whose rays meet the visual hull; with
+    ``samples`` > 0 the most rays an iteration may take."""
+    samples: int = 0
+    """Samples per iteration to aim at (0: always ``rays`` rays). The rays of the next batch
+    are this over the recent mean samples per ray (Instant-NGP keeps its batch at 2^18
+    samples the same way), at least ``min_rays``: the cost per iteration stays level while
+    the early, diffuse field needs many samples per ray and the sharp one few."""
+    min_rays: int = 1024
+    """Fewest rays per iteration with ``samples``."""
     lr: float = 1e-2
     """Peak Adam step size (Instant-NGP: 1e-2)."""
     lr_final: float = 5e-4
@@ -120,6 +128,9 @@ class NerfLossConfig:
     """Colour loss of each ray against its pixel, background black (LEO: Huber)."""
     opacity: float = 1.0
     """Weight of the squared error between accumulated opacity and the mask."""
+    distortion: float = 0.0
+    """Weight of mip-NeRF 360's distortion loss (normalized units): concentrates each ray's
+    weights, so that surfaces sharpen and rays terminate after fewer samples."""
 
 
 @dataclass

@@ -147,38 +147,54 @@ def _scatter_grad(grad_table: Tensor, idx: Tensor, w: Tensor, go: Tensor) -> Non
         grad_table[f].scatter_add_(0, flat, (w * go[f][:, None]).reshape(-1))
 
 
+CHUNK = 4096
+"""Points per block of the encoding's forward and backward: every [L, 8, P] temporary then
+stays in the cache (4096 points: 2 MB at 16 levels). Whole batches of 150k samples made each
+elementwise op stream 70 MB through memory, 3-4x slower per point."""
+
+
 class _HashEncode(torch.autograd.Function):
-    """The encoding. With ``sink`` (a :class:`HashGrid`), the table's gradient is added in place
-    into ``sink.table.grad`` instead of being returned: a fresh 8.4M-entry gradient per step
-    (the default table) cost 20 ms of page faults alone, more than the scatter-add."""
+    """The encoding, in blocks of :data:`CHUNK` points; the backward recomputes each block's
+    corners (cheaper than reading saved [L, 8, P] indices and weights back from memory). With
+    ``sink`` (a :class:`HashGrid`), the table's gradient is added in place into
+    ``sink.table.grad`` instead of being returned: a fresh 8.4M-entry gradient per step (the
+    default table) cost 20 ms of page faults alone."""
 
     @staticmethod
     def forward(ctx, x: Tensor, table: Tensor, layout: GridLayout, sink) -> Tensor:
-        idx, w, frac = _corners(x, layout)
-        feats = _gather_sum(table, idx, w)  # [F, L, P]
+        P, F, L = x.shape[0], layout.features, layout.levels
+        out = x.new_empty(P, L * F, dtype=table.dtype)
+        for s in range(0, P, CHUNK):
+            idx, w, _ = _corners(x[s : s + CHUNK], layout)
+            out[s : s + CHUNK] = _gather_sum(table, idx, w).permute(2, 1, 0).reshape(-1, L * F)  # level-major
         ctx.layout, ctx.sink = layout, sink
-        ctx.save_for_backward(x, table, idx, w, frac)
-        return feats.permute(2, 1, 0).reshape(x.shape[0], -1)  # [P, L * F], level-major
+        ctx.save_for_backward(x, table)
+        return out
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out: Tensor):
-        x, table, idx, w, frac = ctx.saved_tensors
+        x, table = ctx.saved_tensors
         layout: GridLayout = ctx.layout
         F, L, P = layout.features, layout.levels, x.shape[0]
-        go = grad_out.reshape(P, L, F).permute(2, 1, 0)  # [F, L, P]
         grad_x = grad_table = None
         if ctx.sink is not None:
             param = ctx.sink.table
             if param.grad is None:
                 param.grad = torch.zeros_like(param)
-            _scatter_grad(param.grad, idx, w, go)
+            grad_table = param.grad
         elif ctx.needs_input_grad[1]:
             grad_table = torch.zeros_like(table)
-            _scatter_grad(grad_table, idx, w, go)
         if ctx.needs_input_grad[0]:
-            grad_x = _position_grad(table, idx, frac, go, layout).to(x.dtype)
-        return grad_x, grad_table, None, None
+            grad_x = torch.empty_like(x)
+        for s in range(0, P, CHUNK):
+            idx, w, frac = _corners(x[s : s + CHUNK], layout)
+            go = grad_out[s : s + CHUNK].reshape(-1, L, F).permute(2, 1, 0)  # [F, L, P]
+            if grad_table is not None:
+                _scatter_grad(grad_table, idx, w, go)
+            if grad_x is not None:
+                grad_x[s : s + CHUNK] = _position_grad(table, idx, frac, go, layout).to(x.dtype)
+        return grad_x, None if ctx.sink is not None else grad_table, None, None
 
 
 def _weight_derivatives(frac: Tensor, layout: GridLayout) -> Tensor:
@@ -218,17 +234,20 @@ def hash_encode_jacobian(x: Tensor, table: Tensor, layout: GridLayout) -> tuple[
         enc: [P, L * F] as :func:`hash_encode`.
         jac: [3, P, L * F], ``jac[k] = d enc / d x_k`` (inside cells).
     """
-    P = x.shape[0]
-    idx, w, frac = _corners(x, layout)
-    dw = _weight_derivatives(frac, layout)  # [3, L, 8, P]
-    flat = idx.reshape(-1)
-    enc, jac = [], []
-    for f in range(table.shape[0]):
-        g = table[f].index_select(0, flat).view_as(w)
-        enc.append((g * w).sum(1))  # [L, P]
-        jac.append((g[None] * dw).sum(2))  # [3, L, P]
-    enc_t = torch.stack(enc).permute(2, 1, 0).reshape(P, -1)
-    jac_t = torch.stack(jac, 1).permute(0, 3, 2, 1).reshape(3, P, -1)  # [3, F, L, P] -> [3, P, L, F]
+    P, E = x.shape[0], layout.out_features
+    enc_t = x.new_empty(P, E, dtype=table.dtype)
+    jac_t = x.new_empty(3, P, E, dtype=table.dtype)
+    for s in range(0, P, CHUNK):
+        idx, w, frac = _corners(x[s : s + CHUNK], layout)
+        dw = _weight_derivatives(frac, layout)  # [3, L, 8, p]
+        flat = idx.reshape(-1)
+        enc, jac = [], []
+        for f in range(table.shape[0]):
+            g = table[f].index_select(0, flat).view_as(w)
+            enc.append((g * w).sum(1))  # [L, p]
+            jac.append((g[None] * dw).sum(2))  # [3, L, p]
+        enc_t[s : s + CHUNK] = torch.stack(enc).permute(2, 1, 0).reshape(-1, E)
+        jac_t[:, s : s + CHUNK] = torch.stack(jac, 1).permute(0, 3, 2, 1).reshape(3, -1, E)  # [3, F, L, p] -> [3, p, L, F]
     return enc_t, jac_t
 
 

@@ -19,13 +19,16 @@ the small optical depths of a ray behind the large running total of the rays bef
 
 Training and rendering share :func:`render_rays`: a density pass without autograd finds the
 samples that matter (transmittance above ``early_stop``, opacity above ``alpha_min``:
-nerfacc's early termination), and only those are evaluated again with autograd and coloured.
+nerfacc's early termination), only those are coloured, and in training only those are
+evaluated again with autograd, in cache-sized blocks.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import torch
@@ -36,7 +39,7 @@ from studio.nerf.field import RadianceField
 from studio.nerf.occupancy import OccupancyGrid
 from studio.snapshot import HEADLIGHT, Normalization
 
-__all__ = ["FieldSnapshot", "composite", "march", "pixel_rays", "ray_box", "render_rays", "transmittance"]
+__all__ = ["FieldSnapshot", "composite", "distortion", "march", "pixel_rays", "ray_box", "render_rays", "transmittance"]
 
 
 def pixel_rays(cameras: Cameras, view: Tensor, uv: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -127,6 +130,24 @@ def transmittance(tau: Tensor, ray: Tensor, n_rays: int) -> Tensor:
     return torch.exp(-(cs - base[ray])).to(tau.dtype)
 
 
+def distortion(w: Tensor, t: Tensor, step: float, ray: Tensor, n_rays: int) -> Tensor:
+    """[R] mip-NeRF 360's distortion loss (Barron et al. 2022, Eq. 15) of packed weights:
+    ``sum_ij w_i w_j |t_i - t_j| + 1/3 sum_i w_i^2 step``, in O(S) with per-ray exclusive sums
+    (``sum_ij = 2 sum_i w_i (t_i W_<i - S_<i)``, samples sorted by t within each ray). Small
+    when each ray's weight sits in one short interval: a sharp surface, early termination."""
+    if w.numel() == 0:
+        return w.new_zeros(n_rays)
+    counts = torch.bincount(ray, minlength=n_rays)
+    starts = torch.cumsum(counts, 0) - counts
+
+    def excl(v: Tensor) -> Tensor:  # per-ray exclusive cumulative sum (float64: see transmittance)
+        cs = torch.cumsum(v.double(), 0) - v.double()
+        return (cs - cs[starts.clamp(max=len(cs) - 1)][ray]).to(v.dtype)
+
+    inter = 2 * w * (t * excl(w) - excl(w * t))
+    return w.new_zeros(n_rays).index_add(0, ray, inter + w.square() * (step / 3))
+
+
 def composite(sigma: Tensor, rgb: Tensor, t: Tensor, step: float, ray: Tensor, n_rays: int) -> dict[str, Tensor]:
     """Volume rendering of packed samples (see the module docstring).
 
@@ -143,7 +164,7 @@ def composite(sigma: Tensor, rgb: Tensor, t: Tensor, step: float, ray: Tensor, n
     color = rgb.new_zeros(n_rays, 3).index_add(0, ray, w[:, None] * rgb)
     acc = sigma.new_zeros(n_rays).index_add(0, ray, w)
     depth = sigma.new_zeros(n_rays).index_add(0, ray, w * t)
-    return {"color": color, "opacity": acc, "depth": depth, "weights": w}
+    return {"color": color, "opacity": acc, "depth": depth, "weights": w, "t": t, "ray": ray}
 
 
 @torch.no_grad()
@@ -195,38 +216,82 @@ def _terminate(field: RadianceField, s: RaySamples, n_rays: int, step: float, ea
     return alive, sigma, geo
 
 
+FIELD_CHUNK = 8192
+"""Samples per block when the field is evaluated for the gradient: each block's activations
+(8192 x 64 floats: 2 MB a layer) stay in the cache. One autograd graph over a whole batch
+(150k samples early in training) streamed 37 MB per MLP activation through memory and spent
+more in the MLPs' matmuls and ReLUs than in the hash encoding."""
+
+
+def _null_profiler(name: str):
+    return contextlib.nullcontext()
+
+
 def render_rays(field: RadianceField, grid: OccupancyGrid, o: Tensor, d: Tensor, step: float,
                 light: Tensor | None = None, jitter: Tensor | None = None, early_stop: float = 1e-4,
-                alpha_min: float = 1e-4, normals: bool = False) -> dict[str, Tensor]:
-    """Render rays (o, d) [R, 3] (normalized space) through ``field``.
+                alpha_min: float = 1e-4, normals: bool = False,
+                loss_fn: Callable[[dict[str, Tensor]], dict[str, Tensor]] | None = None,
+                profiler: Callable | None = None) -> dict[str, Tensor]:
+    """Render rays (o, d) [R, 3] (normalized space) through ``field``; with ``loss_fn``, also
+    put the gradient of its ``"total"`` into the field's parameters' ``.grad``.
+
+    Training in two passes, so that every tensor stays small: the samples are rendered without
+    autograd, the loss is differentiated with respect to the kept samples' densities and
+    colours only (the compositing), and then the field is evaluated again with autograd in
+    blocks of :data:`FIELD_CHUNK` samples, each block backpropagating its share of those
+    gradients. The parameters' gradients are exactly those of one big graph.
 
     Args:
         light: [R, 3] unit sun directions for fields with ``light_input``.
         jitter: [R] sample-lattice offsets (training); None: 1/2.
         normals: also composite the density normals ("normal" [R, 3], unnormalized).
+        loss_fn: composite dict -> dict of scalar tensors with "total" (training).
+        profiler: a ``studio.profiling.Profiler`` for the stages' times.
 
     Returns:
-        :func:`composite`'s dict (differentiable when grad is enabled) plus "samples": the
-        samples coloured after early termination, and "candidates": those marched.
+        :func:`composite`'s dict (detached) plus "samples" (kept after early termination),
+        "candidates" (marched), and with ``loss_fn`` "losses" (its terms, detached).
     """
+    prof = profiler if profiler is not None else _null_profiler
     R = o.shape[0]
-    s = march(o, d, grid, step, jitter)
-    alive, sigma0, geo0 = _terminate(field, s, R, step, early_stop, alpha_min)
+    with prof("marching"):
+        s = march(o, d, grid, step, jitter)
+    with prof("early termination"):
+        alive, sigma0, geo0 = _terminate(field, s, R, step, early_stop, alpha_min)
     ray, t, x = s.ray[alive], s.t[alive], s.x[alive]
     dirs = d[ray]
     lt = None if light is None else light[ray]
-    need_normal = normals or field.config.normal_input
-    normal = field.density_and_normal(x)[2] if need_normal and len(x) else None
-    if torch.is_grad_enabled():
-        sigma, geo = field.density(x)
-    else:  # rendering: the termination pass's densities and features of the kept samples
-        sigma, geo = sigma0[alive], geo0[alive]
-    if len(x):
-        rgb = field.color(geo, dirs, lt, normal if field.config.normal_input else None)
+    normal = None
+    if (normals or field.config.normal_input) and len(x):
+        with prof("normals"):
+            normal = torch.cat([field.density_and_normal(x[c : c + FIELD_CHUNK])[2] for c in range(0, len(x), FIELD_CHUNK)])
+    n_in = normal if field.config.normal_input else None
+    sigma, geo = sigma0[alive], geo0[alive]
+    with prof("colour"), torch.no_grad():
+        rgb = x.new_zeros(len(x), 3)
+        for c in range(0, len(x), FIELD_CHUNK):
+            sl = slice(c, c + FIELD_CHUNK)
+            rgb[sl] = field.color(geo[sl], dirs[sl], None if lt is None else lt[sl], None if n_in is None else n_in[sl])
+    out: dict[str, Tensor]
+    if loss_fn is None:
+        with torch.no_grad():
+            out = composite(sigma, rgb, t, step, ray, R)
     else:
-        rgb = o.new_zeros(0, 3)
-        sigma = o.new_zeros(0)
-    out = composite(sigma, rgb, t, step, ray, R)
+        with prof("compositing and loss"), torch.enable_grad():
+            sigma_l, rgb_l = sigma.detach().requires_grad_(), rgb.detach().requires_grad_()
+            out = composite(sigma_l, rgb_l, t, step, ray, R)
+            losses = loss_fn(out)
+            if losses["total"].requires_grad:
+                losses["total"].backward()
+        out = {k: v.detach() for k, v in out.items()}
+        out["losses"] = {k: v.detach() for k, v in losses.items()}
+        if sigma_l.grad is not None:
+            with prof("field backward"), torch.enable_grad():
+                for c in range(0, len(x), FIELD_CHUNK):
+                    sl = slice(c, c + FIELD_CHUNK)
+                    sg, gf = field.density(x[sl])
+                    col = field.color(gf, dirs[sl], None if lt is None else lt[sl], None if n_in is None else n_in[sl])
+                    torch.autograd.backward([sg, col], [sigma_l.grad[sl], rgb_l.grad[sl]])
     if normals:
         nrm = o.new_zeros(R, 3)
         if normal is not None:

@@ -36,7 +36,7 @@ from studio.nerf.config import NerfConfig, nerf_config_to_dict
 from studio.nerf.field import RadianceField
 from studio.nerf.mesh import extract_mesh
 from studio.nerf.occupancy import OccupancyGrid, footprint
-from studio.nerf.render import FieldSnapshot, pixel_rays, render_rays
+from studio.nerf.render import FieldSnapshot, distortion, pixel_rays, render_rays
 from studio.precision import PrecisionChoice, resolve_precision
 from studio.profiling import Profiler
 from studio.snapshot import HEADLIGHT, Normalization
@@ -228,8 +228,18 @@ class NerfSession:
             return self._mesh[1].copy(), self._mesh[2].copy()
 
     # ------------------------------------------------------------------ the iteration
+    def rays_per_batch(self) -> int:
+        """The next batch's rays: ``optim.rays``, or with ``optim.samples`` the rays that make that
+        many samples at the mean of the last 10 iterations' samples per ray."""
+        o = self.config.optim
+        recent = self.history["samples"][-10:]
+        if o.samples <= 0 or not recent:
+            return o.rays if o.samples <= 0 else min(o.rays, max(o.min_rays, o.samples // 32))
+        per_ray = max(1.0, sum(recent) / len(recent))
+        return int(min(o.rays, max(o.min_rays, o.samples / per_ray)))
+
     def _batch(self) -> tuple[Tensor, ...]:
-        n = self.config.optim.rays
+        n = self.rays_per_batch()
         pick = self.pixels[torch.randint(len(self.pixels), (n,), generator=self.generator).to(self.device)]
         hw = self.H * self.W
         view, pix = pick // hw, pick % hw
@@ -257,31 +267,35 @@ class NerfSession:
                     updated = True
                 with prof("sampling rays"):
                     view, o, d, jitter, rgb, mask, light = self._batch()
-                with prof("rendering"):
-                    out = render_rays(self.field, self.grid, o, d, self.step_size, light, jitter,
-                                      cfg.march.early_stop, cfg.march.alpha_min)
-                with prof("objective"):
-                    err = out["color"] - rgb
+
+                def objective(out: dict[str, Tensor]) -> dict[str, Tensor]:
                     if cfg.loss.color == "huber":
                         color = torch.nn.functional.huber_loss(out["color"], rgb, delta=0.1)
                     else:
-                        color = err.square().mean()
+                        color = (out["color"] - rgb).square().mean()
                     opacity = (out["opacity"] - mask).square().mean()
+                    mse = (out["color"] - rgb).detach().square().mean()
                     total = color + cfg.loss.opacity * opacity
-                with prof("computing gradients"):
-                    self.optimizer.zero_grad(set_to_none=False)  # the table's gradient stays allocated (HashGrid.forward)
-                    if total.requires_grad:
-                        total.backward()
+                    if cfg.loss.distortion > 0:
+                        dist = distortion(out["weights"], out["t"], self.step_size, out["ray"], len(rgb)).mean()
+                        total = total + cfg.loss.distortion * dist
+                    return {"total": total, "color": color, "opacity": opacity, "mse": mse}
+
+                self.optimizer.zero_grad(set_to_none=False)  # the table's gradient stays allocated (HashGrid.forward)
+                with prof("rendering and gradients"):
+                    out = render_rays(self.field, self.grid, o, d, self.step_size, light, jitter, cfg.march.early_stop,
+                                      cfg.march.alpha_min, loss_fn=objective, profiler=prof)
+                terms = out["losses"]
                 with prof("descent step"):
                     lr = self.lr_at(self.iteration)
                     for g in self.optimizer.param_groups:
                         g["lr"] = lr
-                    if total.requires_grad and bool(torch.isfinite(total)):
+                    if bool(torch.isfinite(terms["total"])):
                         self.optimizer.step()
             self.iteration += 1
-            mse = float(err.detach().square().mean())
-            losses = {"total": float(total.detach()), "color": float(color.detach()), "opacity": float(opacity.detach()),
-                      "psnr": -10 * math.log10(max(mse, 1e-10)), "samples": float(out["samples"]) / len(o)}
+            losses = {k: float(terms[k]) for k in ("total", "color", "opacity")}
+            losses["psnr"] = -10 * math.log10(max(float(terms["mse"]), 1e-10))
+            losses["samples"] = float(out["samples"]) / len(o)
             self.history["iteration"].append(self.iteration)
             for k in NERF_LOSS_TERMS:
                 self.history[k].append(losses[k])
