@@ -1,13 +1,15 @@
 """Reconstruction quality and time on the DTU scans in ../shared/data (issue 3).
 
     python benchmarks/dtu.py [--scans 65 24 37] [--presets default fast] [--iterations N]
+                             [--methods mesh nerf] [--nerf-presets default] [--nerf-set K=V ...]
                              [--set KEY=VALUE ...]   # e.g. shader.encoding=gaussian
                              [--pixel-offset 0.375]  # the folders' pixel convention (see below)
 
 Every 8th view held out; 400x300 images; prints held-out mask IoU, PSNR and SSIM inside the
 true mask, the wall time of the whole run (loading, training, polish, scoring), iterations per
 second of it and the final face count per scan and preset. Each run is ``studio.fit.fit_run``,
-what a ``studio batch`` task runs.
+what a ``studio batch`` task runs. ``--methods mesh nerf`` adds the volumetric baseline
+(``studio.nerf``) on the same split with the same scoring code (rows ``nerf``, ``nerf-fast``).
 Goals: IoU >= 0.97 and PSNR >= 25 dB (default preset); 2000 iterations <= 10 min on 2 cores;
 `fast` within 0.01 IoU of `default` in a third of the time.
 """
@@ -42,21 +44,23 @@ PIXEL_OFFSET = 0.5 - 0.5 * 400 / 1600
 
 
 def run(scan: str, preset_name: str, iterations: int | None, holdout: int, out: Path | None,
-        assignments: list[str] | None = None, pixel_offset: float = PIXEL_OFFSET) -> dict:
+        assignments: list[str] | None = None, pixel_offset: float = PIXEL_OFFSET, method: str = "mesh") -> dict:
     """One scan with ``studio.fit.fit_run``, the function a batch task runs (reconstruct into a
     run folder, then ``evaluate``): the same code path and scoring as ``studio batch``."""
-    from studio.fit import RunSpec, build_config, fit_run
+    from studio.fit import RunSpec, build_config, build_nerf_config, fit_run
 
     try:
-        build_config(preset_name, iterations, assignments or [])
+        (build_nerf_config if method == "nerf" else build_config)(preset_name, iterations, assignments or [])
     except ValueError as e:
         raise SystemExit(str(e)) from None
     with tempfile.TemporaryDirectory() as tmp:
-        folder = (out if out is not None else Path(tmp)) / f"scan{scan}_{preset_name}"
-        spec = RunSpec(f"scan{scan}_{preset_name}", str(DATA / f"dtu_scan{scan}_400"), str(folder), preset_name, iterations,
-                       tuple(assignments or ()), holdout=holdout, pixel_offset=pixel_offset, checkpoint_seconds=0.0)
+        name = f"scan{scan}_{preset_name}" if method == "mesh" else f"scan{scan}_nerf_{preset_name}"
+        folder = (out if out is not None else Path(tmp)) / name
+        spec = RunSpec(name, str(DATA / f"dtu_scan{scan}_400"), str(folder), preset_name, iterations,
+                       tuple(assignments or ()), holdout=holdout, pixel_offset=pixel_offset, checkpoint_seconds=0.0,
+                       method=method)
         res = fit_run(spec)
-    res.update(scan=scan, preset=preset_name, its=res["iterations"] / res["seconds"])
+    res.update(scan=scan, preset=preset_name, method=method, its=res["iterations"] / res["seconds"])
     return res
 
 
@@ -64,6 +68,10 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scans", nargs="+", default=["65", "24", "37"])
     ap.add_argument("--presets", nargs="+", default=["default"])
+    ap.add_argument("--methods", nargs="+", default=["mesh"], choices=["mesh", "nerf"],
+                    help="mesh: the --presets of the mesh method; nerf: also the volumetric baseline's --nerf-presets")
+    ap.add_argument("--nerf-presets", nargs="+", default=["default"], help="presets of studio.nerf (with --methods nerf)")
+    ap.add_argument("--nerf-set", nargs="+", default=[], metavar="KEY=VALUE", help="override config fields of every NeRF run")
     ap.add_argument("--iterations", type=int, default=None)
     ap.add_argument("--holdout", type=int, default=8)
     ap.add_argument("--out", type=Path, default=None, help="also save each run folder here")
@@ -82,11 +90,15 @@ def main() -> None:
     print(f"{'scan':>5} {'preset':>16} {'IoU':>7} {'PSNR':>7} {'SSIM':>6} {'time s':>8} {'it/s':>6} {'faces':>8}")
     rows = []
     for scan in args.scans:
-        for p in args.presets:
-            r = run(scan, p, args.iterations, args.holdout, args.out, args.set, args.pixel_offset)
+        jobs = [("mesh", p) for p in args.presets] if "mesh" in args.methods else []
+        jobs += [("nerf", p) for p in args.nerf_presets] if "nerf" in args.methods else []
+        for method, p in jobs:
+            r = run(scan, p, args.iterations, args.holdout, args.out, args.nerf_set if method == "nerf" else args.set,
+                    args.pixel_offset, method)
             rows.append(r)
+            label = p if method == "mesh" else "nerf" + ("" if p == "default" else f"-{p}")
             print(
-                f"{scan:>5} {p:>16} {r['iou']:>7.4f} {r['psnr']:>7.2f} {r['ssim']:>6.3f} {r['seconds']:>8.1f} "
+                f"{scan:>5} {label:>16} {r['iou']:>7.4f} {r['psnr']:>7.2f} {r['ssim']:>6.3f} {r['seconds']:>8.1f} "
                 f"{r['its']:>6.2f} {r['faces']:>8d}",
                 flush=True,
             )

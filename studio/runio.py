@@ -31,6 +31,7 @@ import numpy as np
 import torch
 import trimesh
 
+from studio.checkpoint import atomic_write_bytes
 from studio.config import config_to_dict
 from studio.shader import NeuralShader, load_shader, read_shader_checkpoint, save_shader
 from studio.snapshot import LOSS_TERMS, Normalization
@@ -69,23 +70,6 @@ class RunInfo:
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write via a temporary file in the same folder and rename: never a half-written file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def mesh_bytes(V: np.ndarray, F: np.ndarray, fmt: MeshFormat = "ply") -> bytes:

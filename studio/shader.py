@@ -30,7 +30,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import tempfile
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -40,6 +39,7 @@ import torch
 from torch import Tensor, nn
 
 import studio.numerics  # noqa: F401  (MKL VML set up from one thread; see the module)
+from studio.checkpoint import atomic_torch_save, check_plain
 from studio.precision import resolve_precision
 
 __all__ = [
@@ -359,29 +359,6 @@ def shade(
 CHECKPOINT_FORMAT = "studio-shader"
 CHECKPOINT_VERSION = 1
 
-_SAFE_SCALARS = (type(None), bool, int, float, str)
-
-
-def _check_extra(obj: Any, where: str = "extra") -> None:
-    """Reject what ``torch.load(weights_only=True)`` could not read back (numpy arrays, objects)."""
-    if isinstance(obj, _SAFE_SCALARS) or isinstance(obj, Tensor):
-        return
-    if isinstance(obj, (list, tuple)):
-        for i, v in enumerate(obj):
-            _check_extra(v, f"{where}[{i}]")
-        return
-    if isinstance(obj, dict):
-        for k, v in obj.items():
-            if not isinstance(k, _SAFE_SCALARS):
-                raise TypeError(f"{where}: key {k!r} is not a plain Python scalar")
-            _check_extra(v, f"{where}[{k!r}]")
-        return
-    raise TypeError(
-        f"{where} is a {type(obj).__name__}; checkpoint extras must be None/bool/int/float/str, "
-        "tensors, or lists/tuples/dicts of them (convert numpy arrays with torch.from_numpy)"
-    )
-
-
 def save_shader(shader: NeuralShader, path: str | os.PathLike, extra: dict | None = None) -> Path:
     """Write a self-describing shader checkpoint atomically; returns the path.
 
@@ -395,7 +372,7 @@ def save_shader(shader: NeuralShader, path: str | os.PathLike, extra: dict | Non
     if extra is not None:
         if not isinstance(extra, dict):
             raise TypeError(f"extra must be a dict or None, got {type(extra).__name__}")
-        _check_extra(extra)
+        check_plain(extra)
     payload = {
         "format": CHECKPOINT_FORMAT,
         "version": CHECKPOINT_VERSION,
@@ -403,21 +380,7 @@ def save_shader(shader: NeuralShader, path: str | os.PathLike, extra: dict | Non
         "state_dict": {k: v.detach().cpu() for k, v in shader.state_dict().items()},
         "extra": extra,
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    return path
+    return atomic_torch_save(payload, path)
 
 
 def read_shader_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> dict:

@@ -85,7 +85,7 @@ LAYOUTS = [grid_layout(3, 2, 9, 4, 16), grid_layout(4, 3, 10, 3, 40)]  # dense a
 def test_hash_encoding_matches_the_int64_reference(layout: GridLayout):
     assert any(layout.dense) and not all(layout.dense)
     g = torch.Generator().manual_seed(0)
-    table = torch.randn(layout.features, layout.levels * layout.table_size, generator=g)
+    table = torch.randn(layout.levels * layout.table_size, layout.features, generator=g)
     x = torch.rand(300, 3, generator=g)
     x[:4] = torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [0.5, 0.25, 1 - 1e-7], [1e-9, 0.999, 0.3]])
     fast = hash_encode(x, table, layout)
@@ -97,7 +97,7 @@ def test_hash_encoding_matches_the_int64_reference(layout: GridLayout):
 @pytest.mark.parametrize("layout", LAYOUTS, ids=["dense+hashed", "hashed-F3"])
 def test_hash_encoding_gradients_match_finite_differences(layout: GridLayout):
     g = torch.Generator().manual_seed(1)
-    table = torch.randn(layout.features, layout.levels * layout.table_size, generator=g, dtype=torch.float64)
+    table = torch.randn(layout.levels * layout.table_size, layout.features, generator=g, dtype=torch.float64)
     x = (torch.rand(12, 3, generator=g, dtype=torch.float64) * 0.9 + 0.05).requires_grad_()
     tab = table.clone().requires_grad_()
     # the table: the encoding is linear in it, central differences are exact up to rounding
@@ -198,6 +198,30 @@ def test_a_few_hundred_iterations_fit_a_tiny_scene(tiny):
     assert np.mean(h["samples"][-20:]) < np.mean(h["samples"][:20])  # the occupancy grid shrank
 
 
+def test_front_to_back_marching_keeps_what_evaluating_every_sample_keeps(tiny):
+    from studio.nerf.render import march, march_terminate, terminate_reference
+
+    s, cams, *_ = tiny
+    v, u = torch.meshgrid(torch.arange(24), torch.arange(24), indexing="ij")
+    uv = torch.stack([u, v], -1).reshape(-1, 2).float()
+    o, d, _ = pixel_rays(s.cameras, torch.full((len(uv),), 2), uv)
+    jitter = torch.rand(len(uv), generator=torch.Generator().manual_seed(5))
+    from studio.nerf.occupancy import OccupancyGrid
+
+    state = s.grid.state_dict()
+    state["coarse_factor"] = 2  # short intervals: the opaque sphere stops rays after a few
+    grid = OccupancyGrid.from_state_dict(state)
+    stop = 0.05  # the tiny fit's sphere is not opaque enough for rays to reach 1e-4
+    fast = march_terminate(s.field, grid, o, d, s.step_size, jitter, early_stop=stop)
+    every = march(o, d, grid, s.step_size, jitter)
+    keep = terminate_reference(s.field, every, len(uv), s.step_size, early_stop=stop)
+    assert fast.evaluated <= fast.candidates < len(every.t)
+    assert len(fast.t) == int(keep.sum()) > 100
+    assert torch.equal(fast.ray, every.ray[keep])
+    torch.testing.assert_close(fast.t, every.t[keep])
+    torch.testing.assert_close(fast.sigma, s.field.density(every.x[keep])[0].detach())
+
+
 def test_field_snapshot_renders_the_render_snapshot_contract(tiny):
     s, cams, *_ = tiny
     snap = s.snapshot()
@@ -256,7 +280,7 @@ def test_run_folder_and_checkpoint_round_trip_in_a_fresh_process(tiny, tmp_path)
     assert cfg["method"] == "nerf" and cfg["iteration"] == s.iteration and cfg["run"]["holdout"] == 6
     assert nerf_config_from_dict(cfg["recon"]) == s.config and set(cfg) >= {"normalization", "precision"}
     header = (out / "losses.csv").read_text().splitlines()[0].split(",")
-    assert header == ["iteration", "total", "color", "opacity", "psnr", "samples"]
+    assert header == ["iteration", "total", "color", "opacity", "psnr", "samples", "evaluated"]
     assert is_nerf_run(out)
     snap, _ = load_nerf_run(out)
     a, b = snap.render(cams[1]), s.snapshot().render(cams[1])

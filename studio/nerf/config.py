@@ -54,13 +54,20 @@ class FieldConfig:
     normal_input: bool = False
     """Also give the colour MLP the unit normal from the density gradient and its cosine with the
     sun (detached: the colour loss does not move geometry through them)."""
-    density_bias: float = -1.0
-    """Added to the raw density before ``exp`` (a low initial density, as in nerfacc's NGP)."""
+    density_bias: float | None = None
+    """Added to the raw density before ``exp`` (nerfacc's NGP: -1). None: set by the session so
+    that the young field absorbs ``march.initial_alpha`` per step, whatever the scene's scale."""
 
 
 @dataclass
 class MarchConfig:
     """Ray marching inside the bounding box."""
+
+    initial_alpha: float = 0.09
+    """Opacity of one step of the untrained field (sets ``field.density_bias``). At the
+    satellite's half-pixel step nerfacc's bias (-1, 0.2% a step) left the young field so
+    transparent that every ray crossed the whole hull; 9% a step (bias 3 there) met the masks
+    sooner (128 px, 200 iterations: 21.3 dB against 16.8 dB on the batches)."""
 
     step_pixels: float = 0.5
     """Step along the ray in pixel footprints at the box centre (median over training views)."""
@@ -88,10 +95,13 @@ class OccupancyConfig:
     """Iterations before the first update (the grid stays the visual hull until then)."""
     decay: float = 0.95
     """Cached density decays by this factor per update (Instant-NGP: 0.95)."""
+    update_fraction: float = 0.5
+    """Share of the hull's cells whose density is sampled at each update (the rest only decay)."""
     alpha_threshold: float = 0.01
     """A cell is occupied while one step through it would absorb at least this much light."""
-    dilation: int = 1
-    """Cells by which the occupied set is grown after each update (room for the surface to move)."""
+    dilation: int = 0
+    """Cells by which the occupied set is grown after each update (Instant-NGP: none). A cell
+    of the grown shell in front of a surface costs density evaluations on every ray through it."""
 
 
 @dataclass
@@ -100,14 +110,14 @@ class NerfOptimConfig:
 
     iterations: int = 2000
     """Total iterations."""
-    rays: int = 4096
+    rays: int = 8192
     """Rays per iteration, drawn from the training pixels whose rays meet the visual hull; with
     ``samples`` > 0 the most rays an iteration may take."""
-    samples: int = 0
-    """Samples per iteration to aim at (0: always ``rays`` rays). The rays of the next batch
-    are this over the recent mean samples per ray (Instant-NGP keeps its batch at 2^18
-    samples the same way), at least ``min_rays``: the cost per iteration stays level while
-    the early, diffuse field needs many samples per ray and the sharp one few."""
+    samples: int = 65536
+    """Density evaluations per iteration to aim at (0: always ``rays`` rays). The rays of the
+    next batch are this over the recent mean evaluations per ray (Instant-NGP keeps its batch
+    at 2^18 samples the same way), at least ``min_rays``: the cost per iteration stays level
+    while the early, diffuse field needs many samples per ray and the sharp one few."""
     min_rays: int = 1024
     """Fewest rays per iteration with ``samples``."""
     lr: float = 1e-2
@@ -128,9 +138,11 @@ class NerfLossConfig:
     """Colour loss of each ray against its pixel, background black (LEO: Huber)."""
     opacity: float = 1.0
     """Weight of the squared error between accumulated opacity and the mask."""
-    distortion: float = 0.0
+    distortion: float = 0.3
     """Weight of mip-NeRF 360's distortion loss (normalized units): concentrates each ray's
-    weights, so that surfaces sharpen and rays terminate after fewer samples."""
+    weights, so that surfaces sharpen and rays terminate after fewer samples (satellite at
+    128 px, 200 iterations: 18 -> 9 samples a ray at 0.5 with 0.3 dB less; 6 at 2.0 with 4 dB
+    less)."""
 
 
 @dataclass

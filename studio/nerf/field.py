@@ -17,13 +17,13 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
+from studio.checkpoint import atomic_torch_save, check_plain
 from studio.nerf.config import FieldConfig, HashGridConfig
 from studio.nerf.hashgrid import HashGrid, grid_layout, hash_encode_jacobian
 
@@ -110,13 +110,18 @@ class RadianceField(nn.Module):
         self.color_net = _mlp(n_in, c.color_hidden, c.color_layers, 3)
 
     # ------------------------------------------------------------------ density
+    @property
+    def _bias(self) -> float:
+        b = self.config.density_bias
+        return -1.0 if b is None else float(b)
+
     def _unit(self, x: Tensor) -> Tensor:
         return (x + 1) * 0.5  # [-1, 1]^3 -> the encoding's unit cube
 
     def density(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """x [P, 3] normalized -> (sigma [P] >= 0 per normalized length, geo [P, geo_features])."""
         h = self.density_net(self.encoding(self._unit(x)))
-        return trunc_exp(h[:, 0] + self.config.density_bias), h[:, 1:]
+        return trunc_exp(h[:, 0] + self._bias), h[:, 1:]
 
     @torch.no_grad()
     def density_and_normal(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -136,7 +141,7 @@ class RadianceField(nn.Module):
                 jac = jac * on
         grad = jac[:, :, 0].t()  # [P, 3] d raw / dx (sigma = exp(raw + bias): same direction)
         normal = -torch.nn.functional.normalize(grad, dim=-1)
-        return trunc_exp(h[:, 0] + self.config.density_bias), h[:, 1:], normal
+        return trunc_exp(h[:, 0] + self._bias), h[:, 1:], normal
 
     # ------------------------------------------------------------------ colour
     def color(self, geo: Tensor, view_dir: Tensor, light_dir: Tensor | None = None, normal: Tensor | None = None) -> Tensor:
@@ -176,26 +181,6 @@ class RadianceField(nn.Module):
 
 
 # ---------------------------------------------------------------------------------- checkpoints
-_SAFE = (type(None), bool, int, float, str)
-
-
-def _check_plain(obj: Any, where: str) -> None:
-    """Only what ``torch.load(weights_only=True)`` reads back: scalars, tensors, lists, dicts."""
-    if isinstance(obj, _SAFE) or isinstance(obj, Tensor):
-        return
-    if isinstance(obj, (list, tuple)):
-        for i, v in enumerate(obj):
-            _check_plain(v, f"{where}[{i}]")
-        return
-    if isinstance(obj, dict):
-        for k, v in obj.items():
-            if not isinstance(k, _SAFE):
-                raise TypeError(f"{where}: key {k!r} is not a plain Python scalar")
-            _check_plain(v, f"{where}[{k!r}]")
-        return
-    raise TypeError(f"{where} is a {type(obj).__name__}; use plain values and tensors")
-
-
 def save_field(field: RadianceField, path: str | os.PathLike, normalization: dict | None = None,
                extra: dict | None = None) -> Path:
     """Write ``{"format": "studio-nerf-field", "version", "config": {"grid", "field"},
@@ -211,21 +196,9 @@ def save_field(field: RadianceField, path: str | os.PathLike, normalization: dic
         "normalization": normalization,
         "extra": extra,
     }
-    _check_plain(payload["normalization"], "normalization")
-    _check_plain(payload["extra"], "extra")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    check_plain(payload["normalization"], "normalization")
+    check_plain(payload["extra"], "extra")
+    return atomic_torch_save(payload, path)
 
 
 def read_field_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> dict:
@@ -258,7 +231,11 @@ def field_from_checkpoint(data: dict, where: str = "field.pt") -> RadianceField:
 
     try:
         field = RadianceField(build(HashGridConfig, data["config"].get("grid")), build(FieldConfig, data["config"].get("field")))
-        field.load_state_dict(data["state_dict"], strict=True)
+        state = dict(data["state_dict"])
+        table = state.get("encoding.table")
+        if table is not None and tuple(table.shape[::-1]) == tuple(field.encoding.table.shape) and table.shape[0] < table.shape[1]:
+            state["encoding.table"] = table.t().contiguous()  # the first files stored it feature-major, [F, L*T]
+        field.load_state_dict(state, strict=True)
     except (RuntimeError, TypeError, KeyError) as e:
         raise ValueError(f"{where}: weights do not match the field's config ({type(e).__name__}: {e})") from None
     return field.eval()

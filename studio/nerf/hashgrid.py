@@ -7,19 +7,19 @@ by the paper's spatial hash ``(x * 1) xor (y * 2654435761) xor (z * 805459861) m
 is encoded by trilinear interpolation of its cell's 8 corner features on every level, the
 levels concatenated: ``[P, 3] -> [P, L * F]``.
 
-Why the layout (measured on the 2-core AVX2 EPYC, torch 2.13): PyTorch's gathers and
-scatter-adds are fast only for 1-D float32 tensors. ``index_select`` of 16-byte rows ([M, 4]
-float32 or complex128) cost 11-26 ns an element against 1-2 ns for a float32 vector with an
-int32 index, and ``index_add_`` of [M, F] rows was 2-4x slower than ``scatter_add_`` on a
-flat vector. So the table is stored feature-major, ``[F, L * T]`` (one flat plane per
-feature), every gather and scatter is a 1-D float32 op, and the per-corner tensors are laid
-out ``[L, 8, P]`` with the points innermost: broadcasting over size-2 inner dimensions (corner
-bits last) made the index arithmetic 2-3x slower. Dense levels use power-of-two strides
-``(1, 2^a, 2^2a)``, so that dense and hashed levels share one formula (xor of the three axis
-terms, which equals their sum when the bit fields do not overlap) and one pass over all
-levels. Hash products are computed in int32, whose wrap-around keeps the low bits of the
-int64 product: the same index modulo any ``T <= 2^31`` (the tests compare with an int64
-reference).
+Why the layout (measured on the 2-core AVX2 EPYC, torch 2.13): PyTorch's gathers are fast
+for 1-D tensors of 4- or 8-byte elements and slow for rows: ``index_select`` of [M, 4] float32
+rows cost 11-26 ns an element against 1-3 ns for a 1-D vector. The table is stored as
+``[L * T, F]`` float32, and with F = 2 (Instant-NGP's choice) each entry's two features are
+fetched as one float64 through a reinterpreting view: one cache access per corner, 2.3x faster
+than two gathers from separate feature planes on the satellite's samples. The per-corner
+tensors are laid out ``[L, 8, P]`` with the points innermost: broadcasting over size-2 inner
+dimensions (corner bits last) made the index arithmetic 2-3x slower. Dense levels use
+power-of-two strides ``(1, 2^a, 2^2a)``, so that dense and hashed levels share one formula (xor
+of the three axis terms, which equals their sum when the bit fields do not overlap) and one
+pass over all levels. Hash products are computed in int32, whose wrap-around keeps the low
+bits of the int64 product: the same index modulo any ``T <= 2^31`` (the tests compare with an
+int64 reference).
 """
 
 from __future__ import annotations
@@ -130,21 +130,46 @@ def _corners(x: Tensor, layout: GridLayout) -> tuple[Tensor, Tensor, Tensor]:
     return idx, w, frac
 
 
+def _pairs(table: Tensor) -> Tensor | None:
+    """A [M] complex64 view of a contiguous [M, 2] float32 table (each entry's two features as
+    one element), else None."""
+    if table.dim() == 2 and table.shape[1] == 2 and table.dtype == torch.float32 and table.is_contiguous():
+        return torch.view_as_complex(table)
+    return None
+
+
+def _gather(table: Tensor, flat: Tensor) -> Tensor:
+    """[n, F] rows ``table[flat]`` of a [M, F] table: for float32 pairs one float64 gather (see
+    the module docstring), else a row gather."""
+    if _pairs(table) is not None:
+        return table.view(torch.float64).reshape(-1).index_select(0, flat).view(torch.float32).reshape(-1, 2)
+    if table.shape[1] == 1:
+        return table.reshape(-1).index_select(0, flat)[:, None]
+    return table.index_select(0, flat)
+
+
 def _gather_sum(table: Tensor, idx: Tensor, w: Tensor) -> Tensor:
-    """[F, L*T] table, [L, 8, P] corners -> [F, L, P] interpolated features."""
-    flat = idx.reshape(-1)
-    out = []
-    for f in range(table.shape[0]):
-        g = table[f].index_select(0, flat).view_as(w)
-        out.append((g * w).sum(1))
-    return torch.stack(out)
+    """[L*T, F] table, [L, 8, P] corners -> [L, P, F] interpolated features. Float32 pairs are
+    weighted as complex64 numbers: a real weight times a complex value scales both features,
+    5x faster than broadcasting the weights over a trailing dimension of 2."""
+    g = _gather(table, idx.reshape(-1)).view(*idx.shape, table.shape[1])
+    if _pairs(table) is not None:
+        return torch.view_as_real((torch.view_as_complex(g) * w).sum(1))
+    return (g * w[..., None]).sum(1)
 
 
 def _scatter_grad(grad_table: Tensor, idx: Tensor, w: Tensor, go: Tensor) -> None:
-    """grad_table [F, L*T] += the table gradient of ``go`` [F, L, P] (in place)."""
-    flat = idx.reshape(-1).long()  # scatter_add_ wants int64; still 1.4x faster than index_add_ with int32
-    for f in range(grad_table.shape[0]):
-        grad_table[f].scatter_add_(0, flat, (w * go[f][:, None]).reshape(-1))
+    """grad_table [L*T, F] += the table gradient of ``go`` [L, P, F], in place: one 1-D
+    ``scatter_add_`` (of complex64 pairs for F = 2: 1.6x faster than of floats; ``index_add_``
+    of rows was slower still)."""
+    pairs = _pairs(grad_table)
+    if pairs is not None:
+        src = w * torch.view_as_complex(go.contiguous())[:, None]  # [L, 8, P]
+        pairs.scatter_add_(0, idx.reshape(-1).long(), src.reshape(-1))
+        return
+    F = grad_table.shape[1]
+    index = idx.long()[..., None] * F + torch.arange(F, device=idx.device)  # [L, 8, P, F]
+    grad_table.view(-1).scatter_add_(0, index.reshape(-1), (w[..., None] * go[:, None]).reshape(-1))
 
 
 CHUNK = 4096
@@ -166,7 +191,7 @@ class _HashEncode(torch.autograd.Function):
         out = x.new_empty(P, L * F, dtype=table.dtype)
         for s in range(0, P, CHUNK):
             idx, w, _ = _corners(x[s : s + CHUNK], layout)
-            out[s : s + CHUNK] = _gather_sum(table, idx, w).permute(2, 1, 0).reshape(-1, L * F)  # level-major
+            out[s : s + CHUNK] = _gather_sum(table, idx, w).transpose(0, 1).reshape(-1, L * F)  # level-major
         ctx.layout, ctx.sink = layout, sink
         ctx.save_for_backward(x, table)
         return out
@@ -189,7 +214,7 @@ class _HashEncode(torch.autograd.Function):
             grad_x = torch.empty_like(x)
         for s in range(0, P, CHUNK):
             idx, w, frac = _corners(x[s : s + CHUNK], layout)
-            go = grad_out[s : s + CHUNK].reshape(-1, L, F).permute(2, 1, 0)  # [F, L, P]
+            go = grad_out[s : s + CHUNK].reshape(-1, L, F).transpose(0, 1)  # [L, P, F]
             if grad_table is not None:
                 _scatter_grad(grad_table, idx, w, go)
             if grad_x is not None:
@@ -214,13 +239,9 @@ def _position_grad(table: Tensor, idx: Tensor, frac: Tensor, go: Tensor, layout:
     """[P, 3] d(sum go * encoding)/dx: the derivative of trilinear interpolation inside each cell
     (the encoding is continuous and piecewise polynomial; on cell faces one side's derivative)."""
     L, P = layout.levels, frac.shape[-1]
-    dw = _weight_derivatives(frac, layout)
-    flat = idx.reshape(-1)
-    gx = torch.zeros(3, P, dtype=frac.dtype, device=frac.device)
-    for f in range(table.shape[0]):
-        g = table[f].index_select(0, flat).view(L, 8, P) * go[f][:, None]  # [L, 8, P]
-        gx += (g[None] * dw).sum((1, 2))
-    return gx.t()
+    dw = _weight_derivatives(frac, layout)  # [3, L, 8, P]
+    g = (_gather(table, idx.reshape(-1)).view(L, 8, P, -1) * go[:, None]).sum(-1)  # [L, 8, P]
+    return (g[None] * dw).sum((1, 2)).t()
 
 
 @torch.no_grad()
@@ -240,14 +261,10 @@ def hash_encode_jacobian(x: Tensor, table: Tensor, layout: GridLayout) -> tuple[
     for s in range(0, P, CHUNK):
         idx, w, frac = _corners(x[s : s + CHUNK], layout)
         dw = _weight_derivatives(frac, layout)  # [3, L, 8, p]
-        flat = idx.reshape(-1)
-        enc, jac = [], []
-        for f in range(table.shape[0]):
-            g = table[f].index_select(0, flat).view_as(w)
-            enc.append((g * w).sum(1))  # [L, p]
-            jac.append((g[None] * dw).sum(2))  # [3, L, p]
-        enc_t[s : s + CHUNK] = torch.stack(enc).permute(2, 1, 0).reshape(-1, E)
-        jac_t[:, s : s + CHUNK] = torch.stack(jac, 1).permute(0, 3, 2, 1).reshape(3, -1, E)  # [3, F, L, p] -> [3, p, L, F]
+        g = _gather(table, idx.reshape(-1)).view(*idx.shape, -1)  # [L, 8, p, F]
+        enc_t[s : s + CHUNK] = (g * w[..., None]).sum(1).transpose(0, 1).reshape(-1, E)
+        jac = (g[None] * dw[..., None]).sum(2)  # [3, L, p, F]
+        jac_t[:, s : s + CHUNK] = jac.transpose(1, 2).reshape(3, -1, E)
     return enc_t, jac_t
 
 
@@ -256,7 +273,7 @@ def hash_encode(x: Tensor, table: Tensor, layout: GridLayout) -> Tensor:
 
     Args:
         x: [P, 3] points in the unit cube [0, 1]^3 (clamped into it).
-        table: [F, L * T] features, feature-major (see the module docstring).
+        table: [L * T, F] features (level l's entries at rows l * T ... (l + 1) * T - 1).
         layout: the grid's static shape (:func:`grid_layout`).
 
     Returns:
@@ -264,7 +281,7 @@ def hash_encode(x: Tensor, table: Tensor, layout: GridLayout) -> Tensor:
         respect to ``table`` and (first order, inside cells) ``x``.
     """
     assert x.dim() == 2 and x.shape[1] == 3, x.shape
-    assert table.shape == (layout.features, layout.levels * layout.table_size), (table.shape, layout)
+    assert table.shape == (layout.levels * layout.table_size, layout.features), (table.shape, layout)
     if x.shape[0] == 0:
         return table.new_zeros(0, layout.out_features)
     return _HashEncode.apply(x, table, layout, None)
@@ -292,7 +309,7 @@ def hash_encode_reference(x: Tensor, table: Tensor, layout: GridLayout) -> Tenso
                 e = (v[:, 0] * PRIMES[0]) ^ (v[:, 1] * PRIMES[1]) ^ (v[:, 2] * PRIMES[2])
             e = (e % T) + level * T
             wk = torch.where(bits.bool(), frac, 1 - frac).prod(-1)  # [P]
-            acc = acc + wk[:, None] * table[:, e].t()
+            acc = acc + wk[:, None] * table[e]
         out.append(acc)
     return torch.cat(out, -1)
 
@@ -308,7 +325,7 @@ class HashGrid(torch.nn.Module):
     def __init__(self, layout: GridLayout, generator: torch.Generator | None = None) -> None:
         super().__init__()
         self.layout = layout
-        init = torch.rand(layout.features, layout.levels * layout.table_size, generator=generator) * 2e-4 - 1e-4
+        init = torch.rand(layout.levels * layout.table_size, layout.features, generator=generator) * 2e-4 - 1e-4
         self.table = torch.nn.Parameter(init)
 
     @property

@@ -191,43 +191,45 @@ class OccupancyGrid:
         c = torch.nn.functional.max_pool3d(occ, f, stride=f, ceil_mode=True)[0, 0] > 0
         self.coarse = _dilate3d(c, 1)
 
-    def _cell_index(self, x: Tensor, factor: int = 1) -> tuple[Tensor, Tensor]:
-        """Flat index into the (coarse when factor > 1) grid of points x [P, 3], and whether they
-        are inside it."""
-        size = self.cell * factor
-        shape = self.shape if factor == 1 else tuple(self.coarse.shape)
-        ijk = ((x - self.lo.to(x)) / size).floor().long()
-        dims = torch.tensor(shape, device=x.device)
-        inside = ((ijk >= 0) & (ijk < dims)).all(-1)
-        ijk = torch.minimum(ijk.clamp(min=0), dims - 1)
-        return (ijk[:, 0] * shape[1] + ijk[:, 1]) * shape[2] + ijk[:, 2], inside
+    def _cell_index(self, x: Tensor, factor: int = 1) -> Tensor:
+        """[P] flat index into the (coarse when factor > 1) grid of the cells of points x [P, 3];
+        points outside the grid take the nearest cell (the marcher only asks about points of
+        the box, which rounding may put a hair outside it)."""
+        X, Y, Z = self.shape if factor == 1 else tuple(self.coarse.shape)
+        u = ((x - self.lo.to(x)) * (1.0 / (self.cell * factor))).floor_().clamp_(min=0)
+        # per column with scalar bounds: 2x faster than one broadcast minimum over [P, 3]
+        i, j, k = (u[:, a].clamp(max=n - 1).long() for a, n in enumerate((X, Y, Z)))
+        return (i * Y + j) * Z + k
 
     def lookup(self, x: Tensor) -> Tensor:
         """[P] bool: x [P, 3] lies in an occupied cell."""
-        idx, inside = self._cell_index(x)
-        return self.occupied.reshape(-1)[idx] & inside
+        return self.occupied.reshape(-1).index_select(0, self._cell_index(x))
 
     def lookup_coarse(self, x: Tensor) -> Tensor:
-        idx, inside = self._cell_index(x, self.coarse_factor)
-        return self.coarse.reshape(-1)[idx] & inside
+        return self.coarse.reshape(-1).index_select(0, self._cell_index(x, self.coarse_factor))
 
     @torch.no_grad()
     def update(self, density_fn: Callable[[Tensor], Tensor], threshold: float, decay: float, dilation: int,
-               generator: torch.Generator | None = None, chunk: int = 1 << 16) -> None:
-        """Instant-NGP's update: the density at one random point in every hull cell, a moving
-        maximum with ``decay``, occupied where above ``min(threshold, mean over the hull)``
-        (the mean keeps a young field from emptying the grid), grown by ``dilation`` cells."""
+               generator: torch.Generator | None = None, fraction: float = 1.0, chunk: int = 8192) -> None:
+        """Instant-NGP's update: every hull cell's cached density decays by ``decay``, and a random
+        ``fraction`` of them takes the maximum with the density at a random point inside; cells
+        are occupied where above ``min(threshold, mean over the hull)`` (the mean keeps a young
+        field from emptying the grid), grown by ``dilation`` cells."""
         cells = self.hull.reshape(-1).nonzero()[:, 0]
         if len(cells) == 0:
             return
+        flat = self.density.reshape(-1)
+        flat[cells] *= decay
+        if fraction < 1:
+            n = max(1, int(round(fraction * len(cells))))
+            cells = cells[torch.randperm(len(cells), generator=generator)[:n].to(self.device)]
         new = torch.empty(len(cells), device=self.device)
-        for s in range(0, len(cells), chunk):
+        for s in range(0, len(cells), chunk):  # cache-sized blocks (see studio.nerf.render.FIELD_CHUNK)
             c = cells[s : s + chunk]
             jitter = torch.rand(len(c), 3, generator=generator).to(self.device) - 0.5
             new[s : s + chunk] = density_fn(self.centers(c) + jitter * self.cell)
-        flat = self.density.reshape(-1)
-        flat[cells] = torch.maximum(flat[cells] * decay, new)
-        thr = min(float(threshold), float(flat[cells].mean()))
+        flat[cells] = torch.maximum(flat[cells], new)
+        thr = min(float(threshold), float(self.density[self.hull].mean()))
         occ = (self.density > thr) & self.hull
         self.occupied = _dilate3d(occ, dilation) & self.hull
         self.refresh_coarse()

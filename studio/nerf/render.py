@@ -17,15 +17,18 @@ background, opacity ``sum w_i``, depth ``sum w_i t_i``. The per-ray exclusive su
 one float64 cumulative sum over the packed samples minus each ray's start (float32 would lose
 the small optical depths of a ray behind the large running total of the rays before it).
 
-Training and rendering share :func:`render_rays`: a density pass without autograd finds the
-samples that matter (transmittance above ``early_stop``, opacity above ``alpha_min``:
-nerfacc's early termination), only those are coloured, and in training only those are
-evaluated again with autograd, in cache-sized blocks.
+Training and rendering share :func:`render_rays`: :func:`march_terminate` marches front to back
+without autograd and finds the samples that matter (transmittance above ``early_stop``,
+opacity above ``alpha_min``: nerfacc's early termination) without generating the samples
+behind opaque surfaces; only those are coloured, and in training only those are evaluated
+again with autograd, in cache-sized blocks. :func:`march` (every sample in occupied cells)
+and :func:`terminate_reference` are the slow reference it is tested against.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Callable
@@ -39,7 +42,7 @@ from studio.nerf.field import RadianceField
 from studio.nerf.occupancy import OccupancyGrid
 from studio.snapshot import HEADLIGHT, Normalization
 
-__all__ = ["FieldSnapshot", "composite", "distortion", "march", "pixel_rays", "ray_box", "render_rays", "transmittance"]
+__all__ = ["FieldSnapshot", "composite", "distortion", "march", "march_terminate", "terminate_reference", "pixel_rays", "ray_box", "render_rays", "transmittance"]
 
 
 def pixel_rays(cameras: Cameras, view: Tensor, uv: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -107,13 +110,14 @@ def march(o: Tensor, d: Tensor, grid: OccupancyGrid, step: float, jitter: Tensor
     if len(rr) == 0:
         return empty
     u = torch.full((R,), 0.5, device=dev, dtype=o.dtype) if jitter is None else jitter.to(o)
-    j = torch.arange(n_f, device=dev, dtype=o.dtype)
+    j = torch.arange(n_f, device=dev)
     ray = hit[rr]
-    t = th0[rr, None] + kk[:, None].to(o.dtype) * span + (j[None] + u[ray][:, None]) * step  # [M, n_f]
+    m = kk[:, None] * n_f + j[None]  # [M, n_f] lattice index of each fine sample on its ray
+    t = t0[ray, None] + (m.to(o.dtype) + u[ray, None]) * step
     ok = t < t1[ray][:, None]
     ray = ray[:, None].expand(-1, n_f)[ok]
     t = t[ok]
-    x = o[ray] + d[ray] * t[:, None]
+    x = torch.addcmul(o.index_select(0, ray), d.index_select(0, ray), t[:, None])  # as march_terminate, bit for bit
     keep = grid.lookup(x)
     return RaySamples(ray[keep], t[keep], x[keep])
 
@@ -126,8 +130,8 @@ def transmittance(tau: Tensor, ray: Tensor, n_rays: int) -> Tensor:
     cs = torch.cumsum(tau.double(), 0) - tau.double()  # exclusive, over all rays
     counts = torch.bincount(ray, minlength=n_rays)
     starts = torch.cumsum(counts, 0) - counts
-    base = cs[starts.clamp(max=len(cs) - 1)]  # the running total where each ray begins
-    return torch.exp(-(cs - base[ray])).to(tau.dtype)
+    base = cs.index_select(0, starts.clamp(max=len(cs) - 1))  # the running total where each ray begins
+    return torch.exp(-(cs - base.index_select(0, ray))).to(tau.dtype)
 
 
 def distortion(w: Tensor, t: Tensor, step: float, ray: Tensor, n_rays: int) -> Tensor:
@@ -167,53 +171,151 @@ def composite(sigma: Tensor, rgb: Tensor, t: Tensor, step: float, ray: Tensor, n
     return {"color": color, "opacity": acc, "depth": depth, "weights": w, "t": t, "ray": ray}
 
 
+@dataclass
+class KeptSamples:
+    """The samples that matter (after early termination), sorted by ray then distance, with the
+    densities and features the termination pass computed for them."""
+
+    ray: Tensor  # [S] long
+    t: Tensor  # [S]
+    x: Tensor  # [S, 3]
+    sigma: Tensor  # [S]
+    geo: Tensor  # [S, G]
+    candidates: int  # samples in occupied cells the marcher generated
+    evaluated: int  # of those, whose density was computed
+
+
+def _density(field: RadianceField, x: Tensor) -> tuple[Tensor, Tensor]:
+    """Density and features in cache-sized blocks (no autograd)."""
+    if len(x) <= FIELD_CHUNK:
+        return field.density(x)
+    parts = [field.density(x[c : c + FIELD_CHUNK]) for c in range(0, len(x), FIELD_CHUNK)]
+    return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+
+
 @torch.no_grad()
-def _terminate(field: RadianceField, s: RaySamples, n_rays: int, step: float, early_stop: float, alpha_min: float,
-               first: int = 8) -> tuple[Tensor, Tensor, Tensor]:
-    """Early ray termination without autograd: which samples matter.
+def march_terminate(field: RadianceField, grid: OccupancyGrid, o: Tensor, d: Tensor, step: float,
+                    jitter: Tensor | None = None, early_stop: float = 1e-4, alpha_min: float = 1e-4) -> KeptSamples:
+    """:func:`march` and early termination in one front-to-back pass, without autograd.
 
-    The samples are evaluated front to back in rounds (the first ``first`` of every ray, then
-    twice as many of the rays still transparent enough, ...), so that the inside of a solid
-    body behind its opaque surface costs no density evaluations at all.
-
-    Returns:
-        alive [S] bool (transmittance before the sample above ``early_stop`` and opacity above
-        ``alpha_min``), and the densities [S] and features [S, G] of the evaluated samples
-        (-1 / 0 where not evaluated).
+    The coarse grid gives every ray its occupied intervals in order; then in rounds (each
+    ray's first occupied interval, the next one, then 2, 4, ... more of the rays still
+    transparent) the fine samples of those intervals are generated, looked up and their
+    density evaluated. A ray stops once its transmittance is below ``early_stop``, so neither
+    the samples behind an opaque surface nor their densities are ever computed (generating all
+    of them first cost more than evaluating the ones that matter). A sample is kept when the
+    transmittance before it is above ``early_stop`` and its opacity above ``alpha_min``: the
+    same set as evaluating every sample of :func:`march` (:func:`terminate_reference`).
     """
-    S = len(s.t)
-    dev = s.t.device
-    G = field.config.geo_features
-    sigma = torch.full((S,), -1.0, device=dev)
-    geo = torch.zeros(S, G, device=dev)
-    alive = torch.zeros(S, dtype=torch.bool, device=dev)
-    if S == 0:
-        return alive, sigma, geo
-    counts = torch.bincount(s.ray, minlength=n_rays)
-    starts = torch.cumsum(counts, 0) - counts
-    rank = torch.arange(S, device=dev) - starts[s.ray]  # position of each sample on its ray
-    depth = torch.zeros(n_rays, dtype=torch.float64, device=dev)  # optical depth so far
-    tau_min = -math.log1p(-alpha_min)
-    lo, width, top = 0, first, int(counts.max())
-    order = torch.argsort(rank, stable=True)  # samples by rank: each round is a contiguous range
-    bounds = torch.searchsorted(rank[order], torch.arange(0, top + 2 * first + 1, device=dev))
+    R, dev, G = o.shape[0], o.device, field.config.geo_features
+    # integer gathers by index_select throughout: advanced indexing (v[idx], v[mask]) cost
+    # ~0.25 ms a call here and was a quarter of this function's time
+    t0, t1 = ray_box(o, d, grid.lo, grid.hi)
+    hit = _nz(t1 > t0)
+    none = KeptSamples(torch.zeros(0, dtype=torch.long, device=dev), o.new_zeros(0), o.new_zeros(0, 3), o.new_zeros(0),
+                       o.new_zeros(0, G), 0, 0)
+    if len(hit) == 0:
+        return none
+    n_f = max(1, int(round(grid.cell * grid.coarse_factor / step)))
+    span = n_f * step
+    th0 = t0.index_select(0, hit)
+    length = t1.index_select(0, hit) - th0
+    K = int(math.ceil(float(length.max()) / span))
+    k = torch.arange(K, device=dev, dtype=o.dtype)
+    mid = th0[:, None] + (k[None] + 0.5) * span
+    pts = o.index_select(0, hit)[:, None] + d.index_select(0, hit)[:, None] * mid[..., None]
+    occ = (k[None] * span < length[:, None]) & grid.lookup_coarse(pts.reshape(-1, 3)).reshape(len(hit), K)
+    flat = _nz(occ.reshape(-1))  # occupied intervals, by ray then by distance
+    if len(flat) == 0:
+        return none
+    rr, kk = flat // K, flat % K
+    ray_of = hit.index_select(0, rr)
+    counts = torch.bincount(rr, minlength=len(hit))
+    rank = torch.arange(len(rr), device=dev) - (torch.cumsum(counts, 0) - counts).index_select(0, rr)
+    order = torch.argsort(rank, stable=True)
+    top = int(counts.max())
+    bounds = torch.searchsorted(rank.index_select(0, order), torch.arange(top + 1, device=dev)).tolist()
+    u = torch.full((R,), 0.5, device=dev, dtype=o.dtype) if jitter is None else jitter.to(o)
+    j = torch.arange(n_f, device=dev)
+    depth = torch.zeros(R, dtype=torch.float64, device=dev)  # optical depth so far
+    stop, tau_min = -math.log(early_stop), -math.log1p(-alpha_min)
+    kept: list[tuple[Tensor, ...]] = []
+    counts_ce = [0, 0]
+    lo, width = 0, 2
     while lo < top:
-        hi = lo + width
-        idx = order[bounds[lo] : bounds[min(hi, len(bounds) - 1)]]
-        live = depth[s.ray[idx]] < -math.log(early_stop)
-        idx = idx[live]
+        hi = min(lo + width, top)
+        sel = order[bounds[lo] : bounds[hi]]
+        sel = sel.index_select(0, _nz(depth.index_select(0, ray_of.index_select(0, sel)) < stop)).sort().values
+        lo, width = hi, width * 2  # live rays' next intervals, back in (ray, distance) order
+        if len(sel) == 0:
+            break
+        ray = ray_of.index_select(0, sel)
+        m = kk.index_select(0, sel)[:, None] * n_f + j[None]  # [I, n_f] lattice index on the ray
+        t = t0.index_select(0, ray)[:, None] + (m.to(o.dtype) + u.index_select(0, ray)[:, None]) * step
+        ok = _nz((t < t1.index_select(0, ray)[:, None]).reshape(-1))
+        ray, m, t = ray.index_select(0, ok // n_f), m.reshape(-1).index_select(0, ok), t.reshape(-1).index_select(0, ok)
+        x = torch.addcmul(o.index_select(0, ray), d.index_select(0, ray), t[:, None])
+        occd = _nz(grid.lookup(x))
+        ray, m, t, x = ray.index_select(0, occd), m.index_select(0, occd), t.index_select(0, occd), x.index_select(0, occd)
+        counts_ce[0] += len(t)
+        if len(t):
+            kept += _front_to_back(field, ray, m, t, x, depth, step, stop, tau_min, counts_ce)
+    candidates, evaluated = counts_ce
+    if not kept:
+        return dataclasses.replace(none, candidates=candidates, evaluated=evaluated)
+    key = torch.cat([kp[0] * (K * n_f) + kp[1] for kp in kept])
+    idx = torch.argsort(key)
+    cat = [torch.cat([kp[i] for kp in kept]).index_select(0, idx) for i in range(2, 6)]
+    return KeptSamples(key.index_select(0, idx) // (K * n_f), cat[0], cat[1], cat[2], cat[3], candidates, evaluated)
+
+
+def _nz(mask: Tensor) -> Tensor:
+    """[n] long indices of the true entries of a 1-D bool tensor."""
+    return mask.nonzero().squeeze(1)
+
+
+def _front_to_back(field: RadianceField, ray: Tensor, m: Tensor, t: Tensor, x: Tensor, depth: Tensor, step: float,
+                   stop: float, tau_min: float, counts: list[int], first: int = 2) -> list[tuple[Tensor, ...]]:
+    """Evaluate candidates (sorted by ray, then distance) in rounds of each live ray's next
+    ``first``, 2 ``first``, 4 ``first``... samples, adding their optical depth into ``depth`` [R]
+    (float64) in place; returns the kept samples' (ray, m, t, x, sigma, geo) per round."""
+    n = len(t)
+    c = torch.bincount(ray)
+    rank = torch.arange(n, device=t.device) - (torch.cumsum(c, 0) - c).index_select(0, ray)
+    order = torch.argsort(rank, stable=True)
+    top = int(c.max())
+    bounds = torch.searchsorted(rank.index_select(0, order), torch.arange(top + 1, device=t.device)).tolist()
+    out = []
+    lo, width = 0, first
+    while lo < top:
+        hi = min(lo + width, top)
+        idx = order[bounds[lo] : bounds[hi]]
+        idx = idx.index_select(0, _nz(depth.index_select(0, ray.index_select(0, idx)) < stop)).sort().values
+        lo, width = hi, width * 2
         if len(idx) == 0:
             break
-        idx = idx.sort().values  # back to ray order within the round
-        sg, gf = field.density(s.x[idx])
-        sigma[idx], geo[idx] = sg, gf
-        tau = sg * step
-        ray = s.ray[idx]
-        T = transmittance(tau, ray, n_rays) * torch.exp(-depth[ray]).to(tau.dtype)
-        alive[idx] = (T > early_stop) & (tau > tau_min)
-        depth.index_add_(0, ray, tau.double())
-        lo, width = hi, width * 2
-    return alive, sigma, geo
+        r = ray.index_select(0, idx)
+        sigma, geo = _density(field, x.index_select(0, idx))
+        counts[1] += len(idx)
+        tau = sigma * step
+        T = transmittance(tau, r, len(depth)) * torch.exp(-depth.index_select(0, r)).to(tau.dtype)
+        keep = _nz((T > math.exp(-stop)) & (tau > tau_min))
+        depth.index_add_(0, r, tau.double())
+        ik = idx.index_select(0, keep)
+        out.append((r.index_select(0, keep), m.index_select(0, ik), t.index_select(0, ik), x.index_select(0, ik),
+                    sigma.index_select(0, keep), geo.index_select(0, keep)))
+    return out
+
+
+@torch.no_grad()
+def terminate_reference(field: RadianceField, s: RaySamples, n_rays: int, step: float, early_stop: float = 1e-4,
+                        alpha_min: float = 1e-4) -> Tensor:
+    """[S] bool: the samples of :func:`march` that :func:`march_terminate` keeps, found the slow
+    way (every density evaluated): the reference the tests compare with."""
+    if len(s.t) == 0:
+        return torch.zeros(0, dtype=torch.bool, device=s.t.device)
+    tau = field.density(s.x)[0] * step
+    return (transmittance(tau, s.ray, n_rays) > early_stop) & (tau > -math.log1p(-alpha_min))
 
 
 FIELD_CHUNK = 8192
@@ -250,15 +352,14 @@ def render_rays(field: RadianceField, grid: OccupancyGrid, o: Tensor, d: Tensor,
 
     Returns:
         :func:`composite`'s dict (detached) plus "samples" (kept after early termination),
-        "candidates" (marched), and with ``loss_fn`` "losses" (its terms, detached).
+        "candidates" (generated in occupied cells), "evaluated" (of those, with a density
+        evaluation), and with ``loss_fn`` "losses" (its terms, detached).
     """
     prof = profiler if profiler is not None else _null_profiler
     R = o.shape[0]
-    with prof("marching"):
-        s = march(o, d, grid, step, jitter)
-    with prof("early termination"):
-        alive, sigma0, geo0 = _terminate(field, s, R, step, early_stop, alpha_min)
-    ray, t, x = s.ray[alive], s.t[alive], s.x[alive]
+    with prof("marching and early termination"):
+        s = march_terminate(field, grid, o, d, step, jitter, early_stop, alpha_min)
+    ray, t, x = s.ray, s.t, s.x
     dirs = d[ray]
     lt = None if light is None else light[ray]
     normal = None
@@ -266,7 +367,7 @@ def render_rays(field: RadianceField, grid: OccupancyGrid, o: Tensor, d: Tensor,
         with prof("normals"):
             normal = torch.cat([field.density_and_normal(x[c : c + FIELD_CHUNK])[2] for c in range(0, len(x), FIELD_CHUNK)])
     n_in = normal if field.config.normal_input else None
-    sigma, geo = sigma0[alive], geo0[alive]
+    sigma, geo = s.sigma, s.geo
     with prof("colour"), torch.no_grad():
         rgb = x.new_zeros(len(x), 3)
         for c in range(0, len(x), FIELD_CHUNK):
@@ -298,7 +399,8 @@ def render_rays(field: RadianceField, grid: OccupancyGrid, o: Tensor, d: Tensor,
             nrm = nrm.index_add(0, ray, out["weights"][:, None] * normal)
         out["normal"] = nrm
     out["samples"] = torch.tensor(len(t))
-    out["candidates"] = torch.tensor(len(s.t))
+    out["candidates"] = torch.tensor(s.candidates)
+    out["evaluated"] = torch.tensor(s.evaluated)
     return out
 
 

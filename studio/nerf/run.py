@@ -38,7 +38,7 @@ if TYPE_CHECKING:
 
 __all__ = ["field_extra", "is_nerf_run", "load_nerf_run", "save_nerf_run", "snapshot_from_checkpoint"]
 
-LOSS_COLUMNS = ("total", "color", "opacity", "psnr", "samples")  # = studio.nerf.session.NERF_LOSS_TERMS
+LOSS_COLUMNS = ("total", "color", "opacity", "psnr", "samples", "evaluated")  # = studio.nerf.session.NERF_LOSS_TERMS
 
 
 def _normalization(norm: Normalization) -> dict:

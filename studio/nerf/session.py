@@ -41,9 +41,10 @@ from studio.precision import PrecisionChoice, resolve_precision
 from studio.profiling import Profiler
 from studio.snapshot import HEADLIGHT, Normalization
 
-NERF_LOSS_TERMS = ("total", "color", "opacity", "psnr", "samples")
+NERF_LOSS_TERMS = ("total", "color", "opacity", "psnr", "samples", "evaluated")
 """Recorded per iteration in ``NerfSession.history`` (besides "iteration"): the objective, its
-two terms, the batch's PSNR over black and the samples coloured per ray."""
+two terms, the batch's PSNR over black, the samples coloured (kept after early termination)
+and the density evaluations (of the termination pass), both per ray."""
 
 
 class NerfError(RuntimeError):
@@ -124,6 +125,8 @@ class NerfSession:
         self.log(f"occupancy grid {'x'.join(map(str, self.grid.shape))}, visual hull {n_hull} cells "
                  f"({100 * n_hull / self.grid.hull.numel():.1f}%), {len(self.pixels)} training rays "
                  f"({100 * len(self.pixels) / self.masks.numel():.1f}% of the pixels; {100 * missed:.2f}% of the mask pixels outside)")
+        if cfg.field.density_bias is None:  # the young field absorbs initial_alpha per step
+            cfg.field.density_bias = math.log(-math.log1p(-cfg.march.initial_alpha) / self.step_size)
         self.generator = torch.Generator().manual_seed(cfg.seed)
         torch.manual_seed(cfg.seed)
         self.field = RadianceField(cfg.grid, cfg.field, torch.Generator().manual_seed(cfg.seed)).to(self.device)
@@ -230,9 +233,9 @@ class NerfSession:
     # ------------------------------------------------------------------ the iteration
     def rays_per_batch(self) -> int:
         """The next batch's rays: ``optim.rays``, or with ``optim.samples`` the rays that make that
-        many samples at the mean of the last 10 iterations' samples per ray."""
+        many density evaluations at the mean of the last 10 iterations' evaluations per ray."""
         o = self.config.optim
-        recent = self.history["samples"][-10:]
+        recent = self.history["evaluated"][-10:]
         if o.samples <= 0 or not recent:
             return o.rays if o.samples <= 0 else min(o.rays, max(o.min_rays, o.samples // 32))
         per_ray = max(1.0, sum(recent) / len(recent))
@@ -263,7 +266,8 @@ class NerfSession:
                 if self.iteration >= oc.warmup and self.iteration % oc.update_every == 0:
                     with prof("occupancy update"):
                         thr = -math.log1p(-oc.alpha_threshold) / self.step_size
-                        self.grid.update(lambda x: self.field.density(x)[0], thr, oc.decay, oc.dilation, self.generator)
+                        self.grid.update(lambda x: self.field.density(x)[0], thr, oc.decay, oc.dilation, self.generator,
+                                         oc.update_fraction)
                     updated = True
                 with prof("sampling rays"):
                     view, o, d, jitter, rgb, mask, light = self._batch()
@@ -296,6 +300,7 @@ class NerfSession:
             losses = {k: float(terms[k]) for k in ("total", "color", "opacity")}
             losses["psnr"] = -10 * math.log10(max(float(terms["mse"]), 1e-10))
             losses["samples"] = float(out["samples"]) / len(o)
+            losses["evaluated"] = float(out["evaluated"]) / len(o)
             self.history["iteration"].append(self.iteration)
             for k in NERF_LOSS_TERMS:
                 self.history[k].append(losses[k])
