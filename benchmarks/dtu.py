@@ -1,12 +1,13 @@
 """Reconstruction quality and time on the DTU scans in ../shared/data (issue 3).
 
-    python benchmarks/dtu.py [--scans 65 24 37] [--presets default fast] [--iterations N]
+    python benchmarks/dtu.py [--scans 65 24 37 lego] [--presets default fast] [--iterations N]
                              [--methods mesh nerf] [--nerf-presets default] [--nerf-set K=V ...]
                              [--set KEY=VALUE ...]   # e.g. shader.encoding=gaussian
                              [--pixel-offset 0.375]  # the folders' pixel convention (see below)
 
-Every 8th view held out; 400x300 images; prints held-out mask IoU, PSNR and SSIM inside the
-true mask, the wall time of the whole run (loading, training, polish, scoring), iterations per
+``lego`` is ``../shared/data/nerf_synthetic_lego_400`` (100 views, 400x400, its alpha the
+mask; no pixel offset). Every 8th view held out; 400x300 images (DTU); prints held-out mask
+IoU, PSNR and SSIM inside the true mask, the wall time of the whole run (loading, training, polish, scoring), iterations per
 second of it and the final face count per scan and preset. Each run is ``studio.fit.fit_run``,
 what a ``studio batch`` task runs. ``--methods mesh nerf`` adds the volumetric baseline
 (``studio.nerf``) on the same split with the same scoring code (rows ``nerf``, ``nerf-fast``).
@@ -53,10 +54,13 @@ def run(scan: str, preset_name: str, iterations: int | None, holdout: int, out: 
         (build_nerf_config if method == "nerf" else build_config)(preset_name, iterations, assignments or [])
     except ValueError as e:
         raise SystemExit(str(e)) from None
+    data, label = (DATA / "nerf_synthetic_lego_400", scan) if scan == "lego" else (DATA / f"dtu_scan{scan}_400", f"scan{scan}")
+    if scan == "lego":
+        pixel_offset = 0.0
     with tempfile.TemporaryDirectory() as tmp:
-        name = f"scan{scan}_{preset_name}" if method == "mesh" else f"scan{scan}_nerf_{preset_name}"
+        name = f"{label}_{preset_name}" if method == "mesh" else f"{label}_nerf_{preset_name}"
         folder = (out if out is not None else Path(tmp)) / name
-        spec = RunSpec(name, str(DATA / f"dtu_scan{scan}_400"), str(folder), preset_name, iterations,
+        spec = RunSpec(name, str(data), str(folder), preset_name, iterations,
                        tuple(assignments or ()), holdout=holdout, pixel_offset=pixel_offset, checkpoint_seconds=0.0,
                        method=method)
         res = fit_run(spec)
@@ -87,9 +91,14 @@ def main() -> None:
     from studio.precision import machine_line
 
     print(f"machine: {machine_line()}, pixel offset {args.pixel_offset}")
-    print(f"{'scan':>5} {'preset':>16} {'IoU':>7} {'PSNR':>7} {'SSIM':>6} {'time s':>8} {'it/s':>6} {'faces':>8}")
+    print("IoU: the rendered silhouettes (a NeRF's opacity > 1/2); meshIoU: a NeRF's mesh.ply; fit s: load, train, write"
+          " the run folder (the reconstruct command); time s: with the scoring; it/s: iterations / time s")
+    print(f"{'scan':>5} {'preset':>16} {'IoU':>7} {'meshIoU':>7} {'PSNR':>7} {'SSIM':>6} {'fit s':>7} {'time s':>8} {'it/s':>6} {'faces':>8}")
     rows = []
     for scan in args.scans:
+        if not (DATA / ("nerf_synthetic_lego_400" if scan == "lego" else f"dtu_scan{scan}_400")).exists():
+            print(f"{scan:>5}: skipped (not in {DATA})")
+            continue
         jobs = [("mesh", p) for p in args.presets] if "mesh" in args.methods else []
         jobs += [("nerf", p) for p in args.nerf_presets] if "nerf" in args.methods else []
         for method, p in jobs:
@@ -98,7 +107,8 @@ def main() -> None:
             rows.append(r)
             label = p if method == "mesh" else "nerf" + ("" if p == "default" else f"-{p}")
             print(
-                f"{scan:>5} {label:>16} {r['iou']:>7.4f} {r['psnr']:>7.2f} {r['ssim']:>6.3f} {r['seconds']:>8.1f} "
+                f"{scan:>5} {label:>16} {r['iou']:>7.4f} {r.get('mesh_iou', r['iou']):>7.4f} {r['psnr']:>7.2f} {r['ssim']:>6.3f} "
+                f"{r['fit_seconds']:>7.1f} {r['seconds']:>8.1f} "
                 f"{r['its']:>6.2f} {r['faces']:>8d}",
                 flush=True,
             )

@@ -103,7 +103,10 @@ def main() -> None:
 
     print(f"machine: {machine_line()}")
     print("SSIM: LEO's image SSIM (whole frame, black background); SSIMm: inside the true mask only")
-    print(f"{'scene':>10} {'preset':>16} {'IoU':>7} {'SSIM':>6} {'SSIMm':>6} {'PSNR':>6} {'Chamfer%':>9} {'F@0.5%':>7} {'F@1%':>6} {'NC':>6} {'time s':>7}")
+    print("IoU: the rendered silhouettes (a NeRF's opacity > 1/2); meshIoU: its mesh.ply's (the mesh method: the same);"
+          " fit s: the reconstruct command's part (load, train, write the run folder); time s: with the scoring")
+    print(f"{'scene':>10} {'preset':>16} {'IoU':>7} {'meshIoU':>7} {'SSIM':>6} {'SSIMm':>6} {'PSNR':>6} {'Chamfer%':>9} {'F@0.5%':>7} "
+          f"{'F@1%':>6} {'NC':>6} {'fit s':>6} {'time s':>7}")
     rows = []
     for name in args.scenes:
         root = scene_dir(name)
@@ -121,8 +124,9 @@ def main() -> None:
             rows.append(r)
             label = ("nerf" + ("" if p == "default" else f"-{p}") if method == "nerf" else p) + ("+sun" if r["light_input"] else "")
             print(
-                f"{name:>10} {label:>16} {r['iou']:>7.4f} {r['ssim_full']:>6.3f} {r['ssim']:>6.3f} {r['psnr']:>6.2f} {100 * r['chamfer_rel']:>9.3f} "
-                f"{r['fscore_0.5']:>7.3f} {r['fscore_1']:>6.3f} {r['normal_consistency']:>6.3f} {r['seconds']:>7.0f}",
+                f"{name:>10} {label:>16} {r['iou']:>7.4f} {r.get('mesh_iou', r['iou']):>7.4f} {r['ssim_full']:>6.3f} {r['ssim']:>6.3f} "
+                f"{r['psnr']:>6.2f} {100 * r['chamfer_rel']:>9.3f} {r['fscore_0.5']:>7.3f} {r['fscore_1']:>6.3f} {r['normal_consistency']:>6.3f} "
+                f"{r['fit_seconds']:>6.0f} {r['seconds']:>7.0f}",
                 flush=True,
             )
     if args.json:

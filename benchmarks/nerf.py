@@ -63,26 +63,12 @@ def scene_dir(name: str) -> Path | None:
     return Path(name)
 
 
-def mesh_iou(V: np.ndarray, F: np.ndarray, norm, views) -> float:
-    """Mean IoU of the mesh's rasterized silhouettes against the views' masks."""
-    import torch
-
-    from studio.metrics import mask_iou
-    from studio.snapshot import RenderSnapshot
-
-    if len(F) == 0:
-        return 0.0
-    snap = RenderSnapshot(norm.to_norm(torch.as_tensor(V)), torch.as_tensor(F, dtype=torch.int64), None, norm)
-    return float(np.mean([mask_iou(snap.render(views.cameras[i], "mask")["mask"], views.masks[i].numpy() > 0.5)
-                          for i in range(len(views))]))
-
-
 def score(snap, V, F, norm, ds) -> dict:
-    from studio.evaluation import METRIC_KEYS, scored_views
+    from studio.evaluation import METRIC_KEYS, mesh_iou, scored_views
 
     per = [m for _, m in scored_views(snap, ds.heldout)]
     res = {k: float(np.mean([p[k] for p in per])) for k in METRIC_KEYS}
-    res["mesh_iou"] = mesh_iou(V, F, norm, ds.heldout)
+    res["mesh_iou"] = mesh_iou(V, F, norm, ds.heldout)  # studio.evaluation.mesh_iou, as evaluate scores it
     res["faces"] = int(len(F))
     return res
 
@@ -145,7 +131,7 @@ def run_cli(root: Path, holdout: int, iterations: int | None, sets: list[str], o
 def run_mesh(root: Path, holdout: int) -> dict:
     from studio.config import preset
     from studio.data import load_dataset
-    from studio.evaluation import fit_and_score
+    from studio.evaluation import fit_and_score, mesh_iou
 
     t0 = time.perf_counter()
     ds = load_dataset(root, holdout=holdout)

@@ -90,6 +90,17 @@ def error_panel(true: np.ndarray, pred: np.ndarray, mask: np.ndarray) -> np.ndar
     return _to_u8(np.concatenate([true, pred, np.clip(heat, 0, 1)], 1))
 
 
+def mesh_iou(vertices: np.ndarray, faces: np.ndarray, norm: Normalization, views, device: str = "cpu") -> float:
+    """Mean IoU over the dataset ``views`` of the mesh's ray-cast silhouettes (vertices [V, 3] in
+    world units, faces [F, 3]) against their true masks: ``iou`` for a NeRF run's ``mesh.ply``."""
+    if len(faces) == 0:
+        return 0.0
+    V = norm.to_norm(torch.as_tensor(np.asarray(vertices), dtype=torch.float32)).to(device)
+    snap = RenderSnapshot(V, torch.as_tensor(np.asarray(faces), dtype=torch.int64, device=device), None, norm)
+    return float(np.mean([mask_iou(snap.render(views.cameras[i], "mask")["mask"], views.masks[i].numpy() > 0.5)
+                          for i in range(len(views))]))
+
+
 def run_and_snapshot(run_dir: Path, device: str = "cpu", need_model: bool = True):
     """A run folder of either method: (its ``Run`` record with mesh.ply and config.json, and
     what renders it -- the mesh + shader ``RenderSnapshot``, or a NeRF run's field
@@ -125,6 +136,8 @@ def evaluate_run(
             img, m = views.images[i].numpy(), views.masks[i].numpy()
             panels.append(error_panel(img * (m[..., None] > 0.5), pred["image"], m))
     metrics: dict = {k: float(np.mean([v[k] for v in per_view])) for k in METRIC_KEYS}
+    if not isinstance(snap, RenderSnapshot):  # a NeRF run: its mesh.ply's silhouettes as well
+        metrics["mesh_iou"] = mesh_iou(run.vertices, run.faces, run.norm, views, device)
     metrics["views"] = len(views)
     metrics["heldout"] = ds.heldout is not None
     metrics["faces"] = int(len(run.faces))

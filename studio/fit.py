@@ -10,6 +10,7 @@ iterations and every ``checkpoint_seconds`` of wall time; :func:`fit_run` does a
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -73,16 +74,17 @@ def build_nerf_config(preset_name: str = "default", iterations: int | None = Non
     return cfg
 
 
-def saver_of(session) -> Callable:
+def saver_of(session, checkpoint: bool = False) -> Callable:
     """The run-folder writer of a session: ``studio.runio.save_run`` for the mesh method,
-    ``studio.nerf.save_nerf_run`` for a radiance field."""
+    ``studio.nerf.save_nerf_run`` for a radiance field; with ``checkpoint`` the writer for
+    checkpoints during training (a field's then skips its marching-cubes mesh, seconds each)."""
     from studio.reconstruct import ReconstructionSession
 
     if isinstance(session, ReconstructionSession):
         return save_run
     from studio.nerf import save_nerf_run
 
-    return save_nerf_run
+    return functools.partial(save_nerf_run, mesh=False) if checkpoint else save_nerf_run
 
 
 def train_to_folder(session, out: str | Path, info: RunInfo, snapshot_every: int = 500, checkpoint_seconds: float = 60.0,
@@ -92,12 +94,13 @@ def train_to_folder(session, out: str | Path, info: RunInfo, snapshot_every: int
     The folder (and ``session.pt``, atomically) is written after each remesh, every
     ``snapshot_every`` iterations (with ``snapshots/mesh_NNNNN.ply``), whenever
     ``checkpoint_seconds`` of wall time passed since the last write (0: never by time), before
-    the polish and at the end. ``on_step(StepResult)`` and ``on_polish(step, loss)`` report
+    the polish and at the end; a radiance field's marching-cubes ``mesh.ply`` only at the end
+    (:func:`saver_of`). ``on_step(StepResult)`` and ``on_polish(step, loss)`` report
     progress. Raises :class:`TrainingInterrupted` on KeyboardInterrupt.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    save = saver_of(session)
+    save, checkpoint = saver_of(session), saver_of(session, checkpoint=True)
     n = session.config.optim.iterations
     last_save = time.monotonic()
     try:
@@ -113,13 +116,13 @@ def train_to_folder(session, out: str | Path, info: RunInfo, snapshot_every: int
                 V, F = session.mesh_world()
                 save_mesh(out / "snapshots" / f"mesh_{session.iteration:05d}.ply", V, F)
             if snapshot or overdue or r.remeshed:
-                save(session, out, info)
+                checkpoint(session, out, info)
                 last_save = time.monotonic()
     except KeyboardInterrupt:
-        save(session, out, info)
+        checkpoint(session, out, info)  # resumable at once (a field's mesh would take seconds more)
         raise TrainingInterrupted("training", session.iteration) from None
     if session.polish_pending:
-        save(session, out, info)  # the NDS result is safe before the polish starts
+        checkpoint(session, out, info)  # the NDS result is safe before the polish starts
         try:
             session.polish(on_polish)
         except KeyboardInterrupt:
@@ -163,7 +166,8 @@ def fit_run(spec: RunSpec, log: Callable[[str], None] | None = None) -> dict:
     """Reconstruct ``spec.data`` into ``spec.out`` and score it (``metrics.json``).
 
     Returns the scalar metrics (``studio.evaluation.evaluate_run``) plus ``seconds`` (wall time
-    of the whole run), ``iterations`` and ``faces``. Raises what ``reconstruct`` raises on bad
+    of the whole run), ``fit_seconds`` (of loading, training and writing the run folder: what
+    ``reconstruct`` does), ``iterations`` and ``faces``. Raises what ``reconstruct`` raises on bad
     input (DatasetError, ValueError, ...).
     """
     from studio.data import load_dataset
@@ -194,7 +198,9 @@ def fit_run(spec: RunSpec, log: Callable[[str], None] | None = None) -> dict:
     info = RunInfo(str(Path(spec.data).resolve()), spec.holdout, spec.downscale, spec.pixel_offset, spec.device,
                    f"batch run {spec.name}")
     train_to_folder(session, out, info, snapshot_every=0, checkpoint_seconds=spec.checkpoint_seconds)
+    fit_seconds = time.perf_counter() - t0
     (out / "log.txt").write_text("\n".join(logs) + "\n")
     metrics = evaluate_run(out, gt_mesh=Path(spec.gt_mesh) if spec.gt_mesh else None, samples=spec.samples, device=spec.device)
-    metrics.update(seconds=time.perf_counter() - t0, iterations=int(session.iteration), faces=int(session.faces.shape[0]))
+    metrics.update(seconds=time.perf_counter() - t0, fit_seconds=fit_seconds, iterations=int(session.iteration),
+                   faces=int(session.faces.shape[0]))
     return metrics

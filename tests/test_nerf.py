@@ -274,9 +274,16 @@ def test_run_folder_and_checkpoint_round_trip_in_a_fresh_process(tiny, tmp_path)
     from studio.runio import RunError, RunInfo
 
     s, cams, *_ = tiny
+    # a checkpoint during training skips the marching cubes: no mesh.ply, and the record says so
+    early = save_nerf_run(s, tmp_path / "early", RunInfo(data=None, holdout=6), mesh=False)
+    assert not (early / "mesh.ply").exists() and json.loads((early / "config.json").read_text())["mesh"] is None
+    assert (early / "field.pt").is_file() and (early / "session.pt").is_file()
     out = save_nerf_run(s, tmp_path / "run", RunInfo(data=None, holdout=6))
     assert {p.name for p in out.iterdir()} >= {"field.pt", "mesh.ply", "config.json", "losses.csv", "session.pt"}
     cfg = json.loads((out / "config.json").read_text())
+    assert cfg["mesh"]["iteration"] == s.iteration and cfg["mesh"]["threshold"] > 0
+    save_nerf_run(s, out, RunInfo(data=None, holdout=6), mesh=False)  # a later checkpoint keeps the mesh and its record
+    assert (out / "mesh.ply").is_file() and json.loads((out / "config.json").read_text())["mesh"] == cfg["mesh"]
     assert cfg["method"] == "nerf" and cfg["iteration"] == s.iteration and cfg["run"]["holdout"] == 6
     assert nerf_config_from_dict(cfg["recon"]) == s.config and set(cfg) >= {"normalization", "precision"}
     header = (out / "losses.csv").read_text().splitlines()[0].split(",")
@@ -330,6 +337,10 @@ def test_field_checkpoint_is_self_describing(tmp_path):
         g(x, v)
     with pytest.raises(TypeError, match="extra"):
         save_field(f, tmp_path / "bad.pt", None, {"a": np.zeros(3)})
+    # the first field.pt files stored the hash table feature-major, [F, L*T]: they still load
+    data["state_dict"]["encoding.table"] = data["state_dict"]["encoding.table"].t().contiguous()
+    torch.save(data, tmp_path / "old.pt")
+    torch.testing.assert_close(load_field(tmp_path / "old.pt")(x, v, v)[1], f(x, v, v)[1])
 
 
 def test_config_round_trip_and_the_package_stays_apart_from_the_cli_and_ui():

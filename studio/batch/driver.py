@@ -55,7 +55,7 @@ def run_task(spec: dict) -> dict:
     task.update(status="ok", seconds=metrics["seconds"])
     atomic_write_bytes(out / "task.json", json.dumps(task, indent=2).encode())
     scalars = {k: v for k, v in metrics.items() if isinstance(v, (int, float)) and not isinstance(v, bool)
-               and k not in ("seconds", "iterations")}
+               and k not in ("seconds", "fit_seconds", "iterations")}  # as a rerun reads metrics.json back
     return {"status": "ok", "error": "", "seconds": metrics["seconds"], "iterations": metrics["iterations"],
             "faces": metrics["faces"], "metrics": scalars}
 

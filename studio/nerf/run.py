@@ -72,24 +72,41 @@ def _losses_csv(history: dict[str, list[float]]) -> bytes:
     return buf.getvalue().encode()
 
 
-def save_nerf_run(session: "NerfSession", out: str | os.PathLike, info: RunInfo | None = None, state: bool = True) -> Path:
+def _previous_mesh_info(out: Path) -> dict | None:
+    try:
+        return json.loads((out / "config.json").read_text()).get("mesh")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def save_nerf_run(session: "NerfSession", out: str | os.PathLike, info: RunInfo | None = None, state: bool = True,
+                  mesh: bool = True) -> Path:
     """Write field.pt, mesh.ply, config.json, losses.csv (and session.pt) for ``session``, under its
-    lock (one consistent iteration), each file atomically. Extracting the mesh takes seconds
-    (marching cubes, cached per iteration). Returns the folder."""
+    lock (one consistent iteration), each file atomically. Returns the folder.
+
+    Extracting the mesh is a marching-cubes pass (15-50 s on the satellite at 0.5 px voxels on
+    2 cores, cached per iteration): with ``mesh=False`` (the checkpoints during training) it is
+    skipped, and a ``mesh.ply`` already in the folder stays with its record in config.json's
+    ``"mesh"`` (whose ``"iteration"`` says which field it came from; None without one)."""
     out = Path(out)
     info = info if info is not None else RunInfo()
     out.mkdir(parents=True, exist_ok=True)
     with session.lock:
         save_field(session.field, out / "field.pt", _normalization(session.norm), field_extra(session, info.data))
-        V, F = session.mesh_world()
-        save_mesh(out / "mesh.ply", V, F)
+        if mesh:
+            V, F = session.mesh_world()
+            save_mesh(out / "mesh.ply", V, F)
+            mesh_record = {k: (float(v) if isinstance(v, float) else v) for k, v in session.mesh_info.items()}
+            mesh_record["iteration"] = int(session.iteration)
+        else:
+            mesh_record = _previous_mesh_info(out) if (out / "mesh.ply").is_file() else None
         cfg = {
             "method": "nerf",
             "run": info.as_dict(),
             "iteration": int(session.iteration),
             "normalization": _normalization(session.norm),
             "precision": session.precision_choice.as_dict(),
-            "mesh": {k: (float(v) if isinstance(v, float) else v) for k, v in session.mesh_info.items()},
+            "mesh": mesh_record,
             "recon": nerf_config_to_dict(session.config),
         }
         atomic_write_bytes(out / "config.json", json.dumps(cfg, indent=2).encode())

@@ -111,6 +111,7 @@ class NerfSession:
             # the precision the project resolves (recorded in config.json); the field runs in float32
             self.precision_choice: PrecisionChoice = resolve_precision("fp32", self.device)
             self.precision = self.precision_choice.precision
+        self.log("precision fp32 (the radiance field always trains and renders in float32)")
         with self.profiler("visual hull"):
             box = self.norm.to_norm(self.bbox.to(self.device))
             self.grid = OccupancyGrid.over_box(box, cfg.occupancy.resolution, cfg.march.coarse_factor)
