@@ -1,11 +1,13 @@
 """The reconstruction studio: ``python app.py [DATA | RUN_DIR] [--port 8080] [--preset fast] ...``.
 
 Loads a multi-view dataset (the embedded satellite scene when DATA is not given), starts the
-NDS optimization in a background thread and serves the viser studio: the live mesh, the
-cameras, neural novel views, the controls, plots and exports. Open the printed URL. Images with
-masks but no cameras (``views/*.png`` RGBA or ``images/`` + ``masks/``) first go through pose
-recovery from the silhouettes, with the frusta converging live in the browser. A run folder
-(``reconstruct``'s, or one saved by the studio) opens for inspection, without training.
+NDS optimization (``--method nerf``: the radiance-field baseline, ``studio.nerf``) in a
+background thread and serves the viser studio: the live mesh, the cameras, novel views, the
+controls, plots and exports. Open the printed URL. Images with masks but no cameras
+(``views/*.png`` RGBA or ``images/`` + ``masks/``) first go through pose recovery from the
+silhouettes, with the frusta converging live in the browser. A run folder of either method
+(``reconstruct``'s, a batch's, or one saved by the studio) opens for inspection, without
+training; ``RUN_A --compare RUN_B`` renders two runs of the same data side by side.
 """
 
 from __future__ import annotations
@@ -36,8 +38,11 @@ class AppArgs:
     """Port of the web server (the next free one if it is taken)."""
     host: str = "127.0.0.1"
     """Interface to listen on (0.0.0.0 to serve other machines)."""
+    method: Literal["mesh", "nerf"] = "mesh"
+    """mesh: Neural Deferred Shading; nerf: the volumetric baseline (a hash-grid radiance field,
+    studio/nerf), its marching-cubes mesh shown every --mesh-every iterations."""
     preset: PresetName = "default"
-    """Reconstruction preset (see studio.config.PRESETS)."""
+    """Reconstruction preset (see studio.config.PRESETS; with --method nerf: default or fast)."""
     iterations: int | None = None
     """Total iterations (default: the preset's)."""
     holdout: int = 8
@@ -59,6 +64,15 @@ class AppArgs:
     (runs/studio-<time> when omitted)."""
     eval_every: int = 100
     """Evaluate the held-out views every this many iterations."""
+    mesh_every: int = 250
+    """--method nerf: extract the field's mesh (marching cubes, seconds) for the 3-D view every
+    this many iterations, besides at completion and on request (0: not by iteration)."""
+    set: tuple[str, ...] = ()
+    """Settings after the preset, section.field=value (as `studio reconstruct --set`), e.g.
+    weights.laplacian=20 or, with --method nerf, optim.rays=4096."""
+    compare: Path | None = None
+    """With a run folder as DATA: a second run folder of the same data, rendered in the right
+    half of every novel view (DATA's run in the left half) with both runs' held-out scores."""
     fov: float | None = None
     """For images without cameras: vertical field of view guess in degrees (default: 25)."""
     poses_preset: Literal["default", "fast"] = "default"
@@ -89,35 +103,73 @@ def inspect(args: AppArgs) -> int:
     from studio.data import DatasetError
     from studio.runio import RunError
     from studio.ui import Studio, StudioOptions
-    from studio.ui.inspect import open_run
+    from studio.ui.compare import open_comparison
+    from studio.ui.inspect import inspect_method, open_run, run_method
 
+    compare = None
     try:
         session, ds, info = open_run(args.data, args.dataset, args.device, log=lambda m: print(m, flush=True))
+        method = inspect_method(session, args.data)
+        if args.compare is not None:
+            compare = open_comparison(args.data, info, run_method(args.data), args.compare, args.device)
     except (RunError, DatasetError, ValueError, FileNotFoundError) as e:
         print("error: " + " ".join(str(e).split()), file=sys.stderr)
         return 2
-    print(f"{args.data}: run at iteration {session.iteration}, {session.faces.shape[0]} faces; "
+    faces = len(method.mesh_world()[1]) if method is not None else session.faces.shape[0]
+    print(f"{args.data}: run at iteration {session.iteration}, {faces} faces ({run_method(args.data)}); "
           f"{len(ds)} training views" + (f", {len(ds.heldout)} held out" if ds.heldout is not None else ""), flush=True)
+    if compare is not None:
+        print(f"comparing with {args.compare}: left A = {compare.label_a}, right B = {compare.label_b}", flush=True)
+        for w in compare.warnings:
+            print(f"warning: {w}", file=sys.stderr, flush=True)
     opts = StudioOptions(autostart=False, eval_every=0)
     studio = Studio(session, ds, host=args.host, port=args.port, options=opts, info=info, run_dir=args.data,
-                    training=False).start()
-    if ds.heldout is not None:  # score the held-out views once, in the background
+                    training=False, method=method, compare=compare).start()
+    if ds.heldout is not None and compare is None:  # score the held-out views once, in the background
+        # (the "Compare" panel scores both runs itself)
         import threading
 
         threading.Thread(target=studio.runner.evaluate_heldout, name="studio-eval-once", daemon=True).start()
     return serve(studio)
 
 
+def make_session(args: AppArgs, ds):
+    """The session of ``--method`` on the training views: ValueError (a bad preset or --set) or
+    the session's own error (an empty visual hull, ...) with a message for the user."""
+    log = lambda m: print(m, flush=True)  # noqa: E731
+    if args.method == "nerf":
+        from studio.fit import build_nerf_config
+        from studio.nerf import NerfSession
+
+        cfg = build_nerf_config(args.preset, args.iterations, args.set)
+        return NerfSession.from_dataset(ds, cfg, device=args.device, log=log)
+    from studio.config import apply_overrides, preset, scale_iterations
+    from studio.reconstruct import ReconstructionSession
+
+    cfg = preset(args.preset)
+    cfg.optim.precision = args.precision
+    if args.iterations is not None:
+        scale_iterations(cfg, int(args.iterations))  # the remesh schedule scales along
+    try:
+        apply_overrides(cfg, list(args.set))
+    except ValueError as e:
+        raise ValueError(f"--set {e}") from None
+    return ReconstructionSession.from_dataset(ds, cfg, device=args.device, log=log)
+
+
 def main(args: AppArgs) -> int:
-    from studio.config import preset, scale_iterations
     from studio.data import DatasetError, load_dataset
-    from studio.reconstruct import ReconstructionError, ReconstructionSession
+    from studio.reconstruct import ReconstructionError
     from studio.runio import RunInfo
     from studio.ui import Studio, StudioOptions
     from studio.ui.inspect import is_run_folder
 
     if args.data is not None and is_run_folder(args.data):
         return inspect(args)
+    if args.compare is not None:
+        print(f"error: --compare needs a run folder as DATA (mesh.ply and config.json); {args.data} is not one",
+              file=sys.stderr)
+        return 2
     data = args.data
     if data is None:
         print("no dataset given: using the embedded satellite scene (rendered on first use) ...", flush=True)
@@ -151,26 +203,20 @@ def main(args: AppArgs) -> int:
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    cfg = preset(args.preset)
-    cfg.optim.precision = args.precision
-    if args.iterations is not None:
-        scale_iterations(cfg, int(args.iterations))  # the remesh schedule scales along
     print(f"{data}: {len(ds)} training views of {ds.width}x{ds.height} ({ds.format})"
           + (f", {len(ds.heldout)} held out" if ds.heldout is not None else ""), flush=True)
     try:
-        session = ReconstructionSession.from_dataset(ds, cfg, device=args.device, log=lambda m: print(m, flush=True))
-    except ReconstructionError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except ValueError as e:  # e.g. an empty visual hull, with its diagnosis
-        print(f"error: {e}", file=sys.stderr)
+        session = make_session(args, ds)
+    except (ReconstructionError, ValueError, RuntimeError) as e:  # e.g. an empty visual hull, with its diagnosis
+        print("error: " + " ".join(str(e).split()), file=sys.stderr)
         return 2
     info = RunInfo(str(Path(data).resolve()), args.holdout if ds.heldout is not None else 0, args.downscale,
                    args.pixel_offset, args.device, " ".join(sys.argv))
-    opts = StudioOptions(autostart=not args.paused, eval_every=args.eval_every)
+    opts = StudioOptions(autostart=not args.paused, eval_every=args.eval_every, mesh_every=max(0, args.mesh_every))
     studio = Studio(session, ds, host=args.host, port=args.port, options=opts, info=info, run_dir=args.run_dir,
                     autosave=True).start(server)
-    print(f"checkpointing the run into {studio.run_dir} (every {opts.checkpoint_seconds:.0f} s and after each remesh; "
+    when = "after each remesh" if args.method == "mesh" else "at the mesh extractions"
+    print(f"checkpointing the {args.method} run into {studio.run_dir} (every {opts.checkpoint_seconds:.0f} s, {when}; "
           f"reopen it with `python app.py {studio.run_dir}`)", flush=True)
     return serve(studio)
 

@@ -343,7 +343,7 @@ def test_snapshot_pool_never_overwrites_a_shader_in_use(studio):
         n = torch.nn.functional.normalize(torch.randn(1500, 3), dim=-1)
         with torch.no_grad():
             torch.testing.assert_close(snap.shader(x, n, -n), studio.session.shader(x, n, -n))
-    assert len(studio.runner._shader_pool) <= 3
+    assert len(studio.runner._model_pool) <= 3
 
 
 # ------------------------------------------------------------------------- export and server

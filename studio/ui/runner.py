@@ -1,39 +1,45 @@
-"""The studio's training runner: one :class:`ReconstructionSession` driven by background
-threads, with no viser (and no GUI) anywhere in it. The browser view (``studio/ui/server.py``)
-and the tests drive it through its methods.
+"""The studio's training runner: one session driven by background threads, with no viser (and
+no GUI) anywhere in it. The browser view (``studio/ui/server.py``) and the tests drive it
+through its methods.
+
+The session is either method's -- a :class:`~studio.reconstruct.ReconstructionSession` or a
+:class:`~studio.nerf.session.NerfSession` -- and the runner treats both alike; what differs
+(how the view's mesh is made and how often, what a render snapshot copies, reset, steering,
+the run-folder writer) is the session's :class:`~studio.ui.methods.Method`, ``runner.method``.
 
 Threading contract
 ------------------
 Shared state and who guards it:
 
-- **the model** (mesh, shader, optimizers, loss weights, learning rates, schedule): the
-  session's own ``session.lock`` (re-entrant). The training thread holds it for one step at a
+- **the model** (mesh, shader or field, optimizers, loss weights, learning rates, schedule):
+  the session's own ``session.lock`` (re-entrant); ``runner.method`` takes it too. The training thread holds it for one step at a
   time and releases it between steps, so callers get it within a step.
 - **the run state** (``state``, ``started``, ``resets``, the last evaluated iteration, the
   held-out history): ``Runner._cv``, one condition. These change only inside the runner's
   methods, always under ``_cv``; readers get a consistent value through the properties.
 - **what the view shows**: :class:`Published`, an immutable record (iteration, topology, the
   world-unit mesh, times) replaced as a whole under ``_cv`` and never modified; the view waits
-  for a new one with :meth:`Runner.wait_published`.
-- **render snapshots** (:meth:`Runner.render_snapshot`): a pooled copy of mesh and shader
-  under ``_snap_lock``; a render never holds ``session.lock``.
+  for a new one with :meth:`Runner.wait_published`. The mesh method publishes at ``mesh_hz``;
+  a radiance field's mesh (marching cubes, seconds) every ``mesh_every`` iterations, at
+  completion and after :meth:`Runner.request_mesh`, always in the training thread.
+- **render snapshots** (:meth:`Runner.render_snapshot`): a pooled copy of the network (shader
+  or field, ``method.module()``) and what renders with it, under ``_snap_lock``; a render
+  never holds ``session.lock``.
 
 Lock order: ``session.lock`` before ``_cv`` and before ``_snap_lock``; a thread holding
 ``_cv`` never waits for ``session.lock``.
 
 Threads: *train* (steps while the state is "training", then the shader polish a few steps a
-turn, then "completed"), *eval* (scores the held-out views every ``eval_every`` iterations
+turn, then "completed"; while paused it extracts a requested mesh), *eval* (scores the held-out views every ``eval_every`` iterations
 from a snapshot). Callers (GUI callbacks on viser's thread pool, tests) use the public
 methods from any thread. Notices for people ("training stopped: ...") go to ``on_notice``.
 """
 
 from __future__ import annotations
 
-import collections
 import contextlib
 import copy
 import dataclasses
-import math
 import threading
 import time
 import traceback
@@ -45,11 +51,9 @@ import torch
 
 from studio.cameras import Cameras
 from studio.data import Dataset
-from studio.data.images import shrink_views
-from studio.geometry.remesh import init_pymeshlab
-from studio.reconstruct import ReconstructionSession
-from studio.runio import RunInfo, load_session_state, save_run
-from studio.snapshot import RenderSnapshot
+from studio.runio import RunInfo, load_session_state
+from studio.ui.methods import Method, method_for
+from studio.ui.runstats import StepRate, TimingWindow, eval_views, mean_scores
 
 State = Literal["training", "paused", "completed"]
 
@@ -59,7 +63,10 @@ class RunnerOptions:
     """How often the runner publishes and evaluates."""
 
     mesh_hz: float = 4.0
-    """Mesh publications per second at most while training."""
+    """Mesh publications per second at most while training (the mesh method)."""
+    mesh_every: int = 250
+    """A radiance field's mesh (marching cubes) is extracted for the view every this many
+    iterations, at completion and on request (0: not by iteration)."""
     eval_every: int = 100
     """Evaluate the held-out views every this many iterations (0: never)."""
     eval_resolution: int = 256
@@ -75,7 +82,7 @@ class RunnerOptions:
     checkpoint_seconds: float = 60.0
     """With an autosave folder: write the run folder (``studio.runio``, atomically) after each
     remesh, when training completes, and whenever this many seconds of training passed since
-    the last write (0: not by time)."""
+    the last write (0: not by time; a radiance field waits for its next mesh extraction)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,7 +93,7 @@ class Published:
     """+1 with every publication."""
     iteration: int
     topology: int
-    """``session.topology_version``: a new face list (send the whole mesh) when it changes."""
+    """``method.topology()``: a new face list (send the whole mesh) when it changes."""
     vertices: np.ndarray  # [V, 3] float32, world units
     faces: np.ndarray  # [F, 3] int32
     time: float
@@ -99,7 +106,7 @@ class Runner:
     """Trains a session in a background thread; see the module doc for the threading contract.
 
     Args:
-        session: the optimization to run.
+        session: the optimization to run (either method's session).
         dataset: its views (``dataset.heldout`` for the held-out metrics).
         options: publication and evaluation rates.
         info: where the views came from (written into saved run folders).
@@ -107,20 +114,25 @@ class Runner:
             completion); called from the runner's threads.
         autosave_dir: checkpoint the run into this folder while training (see
             ``RunnerOptions.checkpoint_seconds``), as ``reconstruct`` does; None: only on request.
+        method: the session's :class:`~studio.ui.methods.Method` (default ``method_for(session)``).
     """
 
     def __init__(
         self,
-        session: ReconstructionSession,
+        session,
         dataset: Dataset,
         options: RunnerOptions | None = None,
         info: RunInfo | None = None,
         on_notice: Callable[[str, str, str | None], None] | None = None,
         autosave_dir: str | Path | None = None,
+        method: Method | None = None,
     ) -> None:
         self.session = session
         self.dataset = dataset
         self.options = options or RunnerOptions()
+        self.method = method if method is not None else method_for(session, self.options)
+        if self.method.options is None:
+            self.method.options = self.options
         self.info = info if info is not None else RunInfo()
         self.on_notice = on_notice
         self.autosave_dir = Path(autosave_dir) if autosave_dir is not None else None
@@ -135,28 +147,29 @@ class Runner:
         self._published: Published | None = None
         self._stop = threading.Event()
         self._eval_wanted = threading.Event()
+        self._mesh_wanted = False
         self.threads: list[threading.Thread] = []
         self._torch_threads = torch.get_num_threads()
         self.steps_done = 0
-        self._step_times: collections.deque[float] = collections.deque(maxlen=400)
+        self._rate = StepRate()
         self._unpushed_since: float | None = None  # end of the oldest step not published yet
         self._last_publish = 0.0
         # render snapshots
-        self._snap: tuple[tuple, float, RenderSnapshot] | None = None
-        self._snap_buf: dict | None = None  # the pooled shader of the published snapshot
-        self._shader_pool: list[dict] = []  # {"shader": NeuralShader, "users": renders using it}
+        self._snap: tuple[tuple, float, object] | None = None  # (model_version, time, snapshot)
+        self._snap_buf: dict | None = None  # the pooled network of the published snapshot
+        self._model_pool: list[dict] = []  # {"module": shader or field copy, "users": renders using it}
         self._snap_lock = threading.Lock()
         self._snapshot_wanted = False
         self._priority_renders = 0
         self._priority_cv = threading.Condition()
-        self._prof_window: collections.deque = collections.deque()
+        self._timing = TimingWindow()
         with session.lock:
             self._publish(time.perf_counter())
 
     # ================================================================== life cycle
     def start(self) -> "Runner":
         """Start the training and eval threads (training runs at once with ``autostart``)."""
-        init_pymeshlab()  # from this thread, before a remesh in the training thread loads it
+        self.method.start()
         self._torch_threads = torch.get_num_threads()  # this thread's; render threads set their own
         for name, fn in (("train", self._train_loop), ("eval", self._eval_loop)):
             t = threading.Thread(target=self._guard(fn), name=f"studio-{name}", daemon=True)
@@ -248,9 +261,10 @@ class Runner:
                 self._after_step(force_publish=True)
 
     def reset(self) -> None:
-        """Back to the initial mesh and a fresh shader; held-out metrics cleared."""
+        """Back to the initial mesh and a fresh shader (a field: its initial state); held-out
+        metrics cleared."""
         with self.session.lock:
-            self.session.reset()
+            self.method.reset()
             with self._cv:
                 self._resets += 1
                 for v in self._eval_history.values():
@@ -262,9 +276,17 @@ class Runner:
 
     def remesh_now(self) -> bool:
         with self.session.lock:
-            ok = self.session.remesh()
-            self._publish(time.perf_counter())
+            ok = self.method.remesh()
+            if ok:
+                self._publish(time.perf_counter())
         return ok
+
+    def request_mesh(self) -> None:
+        """Have the training thread publish the current mesh soon (a radiance field's marching
+        cubes: seconds, so never in the caller's thread)."""
+        with self._cv:
+            self._mesh_wanted = True
+            self._cv.notify_all()
 
     # ------------------------------------------------------------------ settings
     def set_iterations(self, n: int) -> None:
@@ -277,32 +299,31 @@ class Runner:
                 self._state = "paused"
 
     def set_weight(self, key: str, value: float) -> None:
-        with self.session.lock:
-            setattr(self.session.weights, key, float(value))
+        self.method.set_weight(key, value)
 
-    def set_lr(self, vertices: float | None = None, shader: float | None = None) -> None:
-        self.session.set_lr(vertices=vertices, shader=shader)
+    def set_lr(self, **rates: float | None) -> None:
+        """Mesh: ``vertices=``, ``shader=``; radiance field: ``lr=``, ``lr_final=``."""
+        self.method.set_lr(**rates)
 
     def set_remesh(self, schedule: tuple[int, ...] | None = None, edge_length_factor: float | None = None) -> None:
-        with self.session.lock:
-            if schedule is not None:
-                self.session.config.remesh.iterations = tuple(schedule)
-            if edge_length_factor is not None:
-                self.session.config.remesh.edge_length_factor = float(edge_length_factor)
+        self.method.set_remesh(schedule, edge_length_factor)
+
+    def set_mesh_every(self, n: int) -> None:
+        self.options.mesh_every = max(0, int(n))
 
     def set_eval_every(self, n: int) -> None:
         self.options.eval_every = int(n)
 
     # ------------------------------------------------------------------ run folders
     def save_run(self, out_dir: str | Path) -> Path:
-        """Write the current state as a run folder (``studio.runio``, as ``reconstruct`` does)."""
-        return save_run(self.session, out_dir, self.info)
+        """Write the current state as a run folder (the writer ``reconstruct`` uses)."""
+        return self.method.save(out_dir, self.info)
 
     def resume_from(self, folder: str | Path) -> int:
         """Load ``session.pt`` of a run folder into the session; returns its iteration."""
         state = load_session_state(folder, self.session.device)
         with self.session.lock:
-            self.session.load_state_dict(state)
+            self.method.load_state(state)
             self._publish(time.perf_counter())
             return int(self.session.iteration)
 
@@ -314,12 +335,18 @@ class Runner:
         torch.set_num_threads(self._torch_threads)
         while not self._stop.is_set():
             with self._cv:
-                if self._state != "training":
+                idle = self._state != "training"
+                if idle and not self._mesh_wanted:
                     self._cv.wait(timeout=0.25)
                     continue
-            if self._priority_renders and self._unpushed_since is not None:
-                with s.lock:  # about to wait: show the last steps' mesh first
+            if idle:  # a requested mesh, extracted here rather than in a GUI callback
+                with s.lock:
                     self._publish(time.perf_counter())
+                continue
+            if self._priority_renders and self._unpushed_since is not None:
+                with s.lock:  # about to wait: show the last steps' mesh first (where that is cheap)
+                    if self.method.publish_due(self._published, time.perf_counter(), True):
+                        self._publish(time.perf_counter())
             with self._priority_cv:  # a person waits for a still view: let it have the CPU
                 self._priority_cv.wait_for(lambda: self._priority_renders == 0, timeout=self.options.priority_wait)
             with s.lock:
@@ -357,6 +384,8 @@ class Runner:
                     self._last_eval_iteration = -1  # score the polished shader once more
                 self._eval_wanted.set()
             return
+        if self._published.iteration != s.iteration:
+            self._publish(time.perf_counter())  # the final mesh (a field's: extracted once, saved below)
         self._autosave(True)  # before the state says so: whoever sees "completed" finds the folder written
         self._set_state("completed")
         s.log(f"training complete at iteration {s.iteration}")
@@ -366,12 +395,10 @@ class Runner:
         s = self.session
         now = time.perf_counter()
         self.steps_done += 1
-        self._step_times.append(now)
+        self._rate.tick(now)
         if self._unpushed_since is None:
             self._unpushed_since = now
-        pub = self._published
-        new_topology = pub is None or s.topology_version != pub.topology
-        if force_publish or new_topology or now - self._last_publish >= 1.0 / self.options.mesh_hz:
+        if self._mesh_wanted or self.method.publish_due(self._published, now, force_publish):
             self._publish(now)
         if self._snapshot_wanted:
             self._take_snapshot()
@@ -384,9 +411,10 @@ class Runner:
         if self.autosave_dir is None:
             return
         every = self.options.checkpoint_seconds
-        if now or (every > 0 and time.monotonic() - self._last_save >= every):
+        overdue = every > 0 and time.monotonic() - self._last_save >= every and self.method.mesh_current()
+        if now or overdue:
             try:
-                save_run(self.session, self.autosave_dir, self.info)
+                self.method.save(self.autosave_dir, self.info)
             except OSError as e:  # a full disk must not stop training; say it once per failure
                 msg = f"autosave to {self.autosave_dir} failed: {e}"
                 self.session.log(msg)
@@ -397,12 +425,13 @@ class Runner:
     def _publish(self, now: float) -> None:
         """Publish the current world-unit mesh for the view (session lock held)."""
         s = self.session
-        V, F = s.mesh_world()
+        V, F = self.method.mesh_world()
         with self._cv:
             version = self._published.version + 1 if self._published is not None else 1
             oldest = self._unpushed_since if self._unpushed_since is not None else now
-            self._published = Published(version, s.iteration, s.topology_version, V, F, now, oldest)
+            self._published = Published(version, s.iteration, self.method.topology(), V, F, now, oldest)
             self._unpushed_since = None
+            self._mesh_wanted = False
             self._last_publish = now
             self._cv.notify_all()
 
@@ -421,7 +450,7 @@ class Runner:
         with self._cv:
             self._cv.wait_for(lambda: self._published.version > after_version or self._stop.is_set(), timeout=timeout)
             pub, state = self._published, self._state
-        if state != "training" and pub.iteration != self.session.iteration:
+        if state != "training" and self.method.stale(pub):
             with self.session.lock:
                 self._publish(time.perf_counter())
             pub = self.published
@@ -430,31 +459,31 @@ class Runner:
     # ================================================================== snapshots for renders
     def model_version(self) -> tuple:
         """Changes whenever what a render shows may have changed (reset, step, remesh)."""
-        return (self._resets, self.session.iteration, self.session.topology_version)
+        return (self._resets, self.session.iteration, self.method.topology())
 
     def _take_snapshot(self) -> None:
-        """Publish a snapshot of the current mesh and shader (takes the lock: cheap between steps).
+        """Publish a snapshot of the current model (takes the lock: cheap between steps).
 
-        The shader is copied into a pooled module that no render is using (a fresh deep copy
-        only when all are busy), so publishing costs a parameter copy, not a module deepcopy.
+        The network (``method.module()``: the shader, or the field) is copied into a pooled
+        module that no render is using (a fresh deep copy only when all are busy), so publishing
+        costs a parameter copy, not a module deepcopy.
         """
         s = self.session
         with s.lock:
+            live = self.method.module()
             with self._snap_lock:
-                buf = next((b for b in self._shader_pool if b["users"] == 0 and b is not self._snap_buf), None)
+                buf = next((b for b in self._model_pool if b["users"] == 0 and b is not self._snap_buf), None)
                 if buf is not None:
                     buf["users"] = 1  # reserved for writing: readers only take the published one
             if buf is None:
-                shader = copy.deepcopy(s.shader).eval()
-                buf = {"shader": shader, "users": 1}
+                buf = {"module": copy.deepcopy(live).eval(), "users": 1}
                 with self._snap_lock:
-                    self._shader_pool.append(buf)
+                    self._model_pool.append(buf)
             else:
                 with torch.no_grad():
-                    for dst, src in zip(buf["shader"].state_dict().values(), s.shader.state_dict().values()):
+                    for dst, src in zip(buf["module"].state_dict().values(), live.state_dict().values()):
                         dst.copy_(src)
-            # session.vertices is a new tensor every call and faces are replaced, never edited
-            snap = RenderSnapshot(s.vertices, s.faces, buf["shader"], s.norm, s.precision, s.light_camera, s.neighbors)
+            snap = self.method.snapshot(buf["module"])
             key = self.model_version()
         with self._snap_lock:
             self._snap = (key, time.monotonic(), snap)
@@ -464,7 +493,8 @@ class Runner:
 
     @contextlib.contextmanager
     def render_snapshot(self):
-        """A recent ``RenderSnapshot`` to render from, without waiting for the step in progress.
+        """A recent render snapshot (``RenderSnapshot`` or ``FieldSnapshot``) to render from,
+        without waiting for the step in progress.
 
         While training runs, a snapshot up to ``max_snapshot_age`` seconds old is reused and a
         newer one is requested from the training thread (which publishes it between steps).
@@ -489,7 +519,7 @@ class Runner:
                 buf["users"] -= 1
 
     def render_view(self, camera: Cameras, mode: str, priority: bool = False, light_dir: torch.Tensor | None = None) -> dict:
-        """One world-unit camera in a ``RenderSnapshot`` mode.
+        """One world-unit camera in a ``RenderSnapshot.render`` mode.
 
         A ``priority`` render (the still view right after the camera stops: a person waits for
         it) holds the next training step back until it is done. It does not wait for the step in
@@ -513,7 +543,7 @@ class Runner:
         if held is None:
             return
         torch.set_num_threads(1)  # background work: leave the cores to training and the views
-        views = self._eval_views()
+        views = self.eval_views()
         while not self._stop.is_set():
             self._eval_wanted.wait(timeout=1.0)
             self._eval_wanted.clear()
@@ -525,32 +555,24 @@ class Runner:
                 continue
             self.evaluate_heldout(views)
 
-    def _eval_views(self) -> Dataset:
+    def eval_views(self) -> Dataset:
         """The held-out views at ``eval_resolution`` (their own lights kept)."""
-        held = self.dataset.heldout
-        img, msk, cams = shrink_views(held.images, held.masks, held.cameras, self.options.eval_resolution)
-        return dataclasses.replace(held, images=img.cpu(), masks=msk.cpu(), cameras=cams)
+        return eval_views(self.dataset.heldout, self.options.eval_resolution)
 
     def evaluate_heldout(self, views: Dataset | None = None) -> dict | None:
         """Mean mask IoU, PSNR and SSIM (inside the true mask) over the held-out views at
-        ``eval_resolution``, scored as ``evaluate`` scores (``studio.evaluation.scored_views``);
-        appended to ``eval_history`` unless a reset came in between."""
-        from studio.evaluation import scored_views
-
+        ``eval_resolution`` (``runstats.mean_scores``, as ``evaluate`` scores); appended to
+        ``eval_history`` unless a reset came in between."""
         if self.dataset.heldout is None:
             return None
-        views = views if views is not None else self._eval_views()
+        views = views if views is not None else self.eval_views()
         with self.session.lock:
-            snap = self.session.snapshot()
+            snap = self.method.snapshot(copy.deepcopy(self.method.module()).eval())
             it = self.session.iteration
             resets = self._resets
         with self._cv:
             self._last_eval_iteration = it
-        per = [m for _, m in scored_views(snap, views)]
-        res = {"iteration": it}
-        for k in ("iou", "psnr", "ssim"):
-            vals = [m[k] for m in per if math.isfinite(m[k])]
-            res[k] = float(np.mean(vals)) if vals else float("nan")
+        res = {"iteration": it, **mean_scores(snap, views)}
         with self._cv:
             if resets == self._resets:
                 for k, v in res.items():
@@ -559,28 +581,8 @@ class Runner:
 
     # ================================================================== statistics
     def iterations_per_second(self, window: float = 5.0) -> float:
-        t = list(self._step_times)
-        if len(t) < 2:
-            return 0.0
-        now = time.perf_counter()
-        recent = [x for x in t if now - x <= window]
-        if len(recent) < 2:
-            return 0.0 if now - t[-1] > window else 1.0 / max(t[-1] - t[-2], 1e-9)
-        return (len(recent) - 1) / max(recent[-1] - recent[0], 1e-9)
+        return self._rate.per_second(window)
 
     def timing_rows(self) -> list[dict]:
         """Profiler stages with their mean time over the last ``timing_window_seconds``."""
-        rows = self.session.profiler.rows()
-        now = time.monotonic()
-        totals = {r["stage"]: (r["total_s"], r["count"]) for r in rows}
-        self._prof_window.append((now, totals))
-        while len(self._prof_window) > 1 and now - self._prof_window[1][0] >= self.options.timing_window_seconds:
-            self._prof_window.popleft()
-        old = self._prof_window[0][1]
-        out = []
-        for r in rows:
-            t0, c0 = old.get(r["stage"], (0.0, 0))
-            dc = r["count"] - c0
-            mean = 1e3 * (r["total_s"] - t0) / dc if dc > 0 else r["mean_ms"]
-            out.append(dict(r, window_ms=mean, window_count=dc))
-        return out
+        return self._timing.rows(self.session.profiler.rows(), self.options.timing_window_seconds)

@@ -190,6 +190,8 @@ class SceneNodes:
         return (np.asarray(X, np.float64) / self.scale).astype(np.float32)
 
     def _add_mesh(self, V: np.ndarray, F: np.ndarray):
+        if len(F) == 0:  # nothing extracted yet (a radiance field before training): one degenerate triangle
+            V, F = np.repeat(np.asarray(self.center, np.float32)[None], 3, 0), np.array([[0, 1, 2]], np.int32)
         return self.server.scene.add_mesh_simple(
             "/recon/mesh", self.display(V), F, color=MESH_COLOR, wireframe=self.wireframe, side="double", visible=self.mesh_visible,
         )

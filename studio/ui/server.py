@@ -14,6 +14,12 @@ The scene is ``studio/ui/scene.py``; each folder of the side bar is a panel in
 ``studio/ui/panels/``. GUI handles live on ``server.gui`` and scene nodes on ``server.scene``,
 so a change made in one browser shows in all of them. With ``training=False`` (``python
 app.py RUN_DIR``) the view inspects a finished run: no run, weight or remesh controls.
+
+Either method trains here (``runner.method``, :mod:`studio.ui.methods`): the mesh method
+gets the "Loss weights" / "Learning rates" and "Remeshing" panels, a radiance field the
+"Radiance field" panel (learning rates, how often its mesh is extracted). With a
+:class:`~studio.ui.compare.Comparison` (``python app.py RUN_A --compare RUN_B``) every novel
+view is split: its left half rendered by this view's run, its right half by the other run.
 """
 
 from __future__ import annotations
@@ -34,10 +40,12 @@ from studio.cameras import Cameras
 from studio.data import Dataset
 from studio.data.images import shrink_views
 from studio.metrics import mask_iou, psnr
-from studio.reconstruct import ReconstructionSession
 from studio.runio import RunInfo
+from studio.ui.methods import Method
+from studio.ui.panels.compare import ComparePanel
 from studio.ui.panels.data import DataPanel
 from studio.ui.panels.export import ExportPanel
+from studio.ui.panels.nerf import NerfPanel
 from studio.ui.panels.plots import PlotsPanel
 from studio.ui.panels.remesh import RemeshPanel
 from studio.ui.panels.run import RunPanel
@@ -47,6 +55,9 @@ from studio.ui.render_thread import ClientRenderer, RenderBudget, RenderOptions
 from studio.ui.runner import Runner, RunnerOptions
 from studio.ui.scene import SceneNodes, object_sphere, overview_view
 from studio.ui.upload import UploadError, resolve_inside, safe_extract
+
+TRAINING_PANELS = {"mesh": (("weights", WeightsPanel), ("remesh", RemeshPanel)), "nerf": (("nerf", NerfPanel),)}
+"""The steering panels of each method (``Method.name``), shown while it trains."""
 
 
 @dataclasses.dataclass
@@ -95,7 +106,7 @@ class Studio:
     """The browser-based reconstruction studio.
 
     Args:
-        session: the optimization to run and show.
+        session: the optimization to run and show (either method's session).
         dataset: its training views (``dataset.heldout`` for the held-out metrics,
             ``dataset.gt_mesh`` for the ground-truth overlay).
         host, port: where to serve (a busy port moves to the next free one: read ``port``).
@@ -107,13 +118,15 @@ class Studio:
         training: False to inspect a finished run (no training controls; nothing trains).
         autosave: checkpoint the run into ``run_dir`` while it trains (after each remesh and
             every ``options.checkpoint_seconds``), as ``reconstruct`` does.
+        method: the session's :class:`~studio.ui.methods.Method` (default: the runner's choice).
+        compare: a second run rendered into the right half of every novel view.
 
     ``start()`` returns at once; ``stop()`` ends every thread and the server.
     """
 
     def __init__(
         self,
-        session: ReconstructionSession,
+        session,
         dataset: Dataset,
         host: str = "127.0.0.1",
         port: int = 8080,
@@ -122,6 +135,8 @@ class Studio:
         run_dir: str | Path | None = None,
         training: bool = True,
         autosave: bool = False,
+        method: Method | None = None,
+        compare=None,
     ) -> None:
         self.session = session
         self.dataset = dataset
@@ -136,7 +151,8 @@ class Studio:
                            pixel_offset=float(dataset.pixel_offset), device=str(session.device))
         self.run_dir = Path(run_dir) if run_dir is not None else Path("runs") / time.strftime("studio-%Y%m%d-%H%M%S")
         self.runner = Runner(session, dataset, self.options, info, on_notice=lambda t, b, c: self.notify(None, t, b, c),
-                             autosave_dir=self.run_dir if autosave and training else None)
+                             autosave_dir=self.run_dir if autosave and training else None, method=method)
+        self.compare = compare
         self.runs_root = self.run_dir.resolve().parent
         self.uploads_root = self.runs_root.parent / "uploads"  # the only place uploads are written
         self.max_upload_bytes = 512 * 1024 * 1024
@@ -187,9 +203,11 @@ class Studio:
         p.run = RunPanel(self)
         p.view = ViewPanel(self)
         p.plots = PlotsPanel(self)
+        if self.compare is not None:
+            p.compare = ComparePanel(self)
         if self.training:
-            p.weights = WeightsPanel(self)
-            p.remesh = RemeshPanel(self)
+            for name, cls in TRAINING_PANELS[self.runner.method.name]:
+                setattr(p, name, cls(self))
         p.export = ExportPanel(self)
         if self.training:
             p.data = DataPanel(self)
@@ -234,7 +252,11 @@ class Studio:
         s = self.scene.scale if self.scene is not None else 1.0
         if s != 1.0:
             camera = Cameras(camera.K, camera.R, camera.t * s, camera.width, camera.height)
-        out = self.runner.render_view(camera, mode, priority, light_dir=self.novel_light(camera))
+        light = self.novel_light(camera)
+        if self.compare is not None:
+            out = self.compare.render(camera, mode, light, lambda c: self.runner.render_view(c, mode, priority, light_dir=light))
+        else:
+            out = self.runner.render_view(camera, mode, priority, light_dir=light)
         if s != 1.0:
             out = dict(out, depth=out["depth"] / s)
         return out
@@ -275,7 +297,8 @@ class Studio:
     def _on_client_connect(self, client) -> None:
         cams = self.dataset.cameras
         sc = self.scene
-        center, radius = object_sphere(self.runner.published.vertices)
+        V = self.runner.published.vertices
+        center, radius = object_sphere(V) if len(V) else (sc.center, sc.radius)  # no mesh yet: the box
         eye, fov = overview_view(cams.centers.double().numpy(), center, sc.up, radius, float(cams.fov_y[0]),
                                  clearance=1.5 * sc.frustum_depth)
         with client.atomic():

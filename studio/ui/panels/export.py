@@ -1,5 +1,7 @@
 """The "Export" panel: mesh and shader downloads, and "Save run" / "Resume from run folder"
-into run folders inside ``view.runs_root`` (the same layout ``reconstruct`` writes)."""
+into run folders inside ``view.runs_root`` (the same layout ``reconstruct`` writes). A radiance
+field's mesh download is the mesh the view shows (its last extraction); its run folder holds
+``field.pt`` (no shader download)."""
 
 from __future__ import annotations
 
@@ -9,24 +11,29 @@ from studio.ui.upload import UploadError, resolve_inside
 
 class ExportPanel:
     def __init__(self, view) -> None:
-        gui, s = view.server.gui, view.session
+        gui, s, method = view.server.gui, view.session, view.runner.method
         with gui.add_folder("Export", expand_by_default=False):
             self.downloads = {fmt: gui.add_button(f"Download mesh ({fmt.upper()})") for fmt in ("ply", "obj", "glb")}
-            self.download_shader = gui.add_button("Download shader")
+            self.download_shader = gui.add_button("Download shader") if method.name == "mesh" else None
             self.run_dir = gui.add_text("Run folder", view.run_dir.name, hint=f"inside {view.runs_root}")
             self.save = gui.add_button("Save run")
             self.resume = gui.add_button("Resume from run folder")
 
         def download(fmt: str):
             def on_click(event) -> None:
-                V, F = s.mesh_world()
-                view.send(event.client, f"mesh_{s.iteration:05d}.{fmt}", mesh_bytes(V, F, fmt))
+                if method.live_mesh:
+                    V, F, it = *s.mesh_world(), s.iteration
+                else:  # no marching cubes in a GUI callback: the extracted mesh the view shows
+                    pub = view.runner.published
+                    V, F, it = pub.vertices, pub.faces, pub.iteration
+                view.send(event.client, f"mesh_{it:05d}.{fmt}", mesh_bytes(V, F, fmt))
 
             return on_click
 
         for fmt, h in self.downloads.items():
             h.on_click(download(fmt))
-        self.download_shader.on_click(lambda event: view.send(event.client, "shader.pt", shader_bytes(s, view.runner.info)))
+        if self.download_shader is not None:
+            self.download_shader.on_click(lambda event: view.send(event.client, "shader.pt", shader_bytes(s, view.runner.info)))
 
         @self.save.on_click
         def _(event) -> None:
@@ -36,7 +43,7 @@ class ExportPanel:
                 view.notify(event.client, "Run not saved", str(e), color="red")
                 view.save_errors.append(str(e))
                 return
-            view.notify(event.client, "Run saved", f"{out} (mesh.ply, shader.pt, config.json, losses.csv, session.pt)")
+            view.notify(event.client, "Run saved", f"{out} ({method.run_files})")
 
         @self.resume.on_click
         def _(event) -> None:

@@ -6,8 +6,6 @@ from __future__ import annotations
 import math
 import numpy as np
 
-from studio.snapshot import LOSS_TERMS
-
 LOSS_STROKES = ("#e8e8e8", "#4dabf7", "#ff922b", "#69db7c", "#da77f2", "#ffd43b")
 
 
@@ -35,14 +33,15 @@ class PlotsPanel:
 
         gui = view.server.gui
         self.view = view
+        self.terms = terms = view.runner.method.loss_terms  # the method's: NDS's or the NeRF's
         x_scale = {"x": viser.uplot.Scale(time=False)}
         with gui.add_folder("Plots"):
-            n = len(LOSS_TERMS) + 1
+            n = len(terms) + 1
             self.loss = gui.add_uplot(
                 tuple(np.zeros(1) for _ in range(n)),
                 (viser.uplot.Series(label="iteration"),)
-                + tuple(viser.uplot.Series(label=k, stroke=c, width=1.5) for k, c in zip(LOSS_TERMS, LOSS_STROKES)),
-                title="losses (terms unweighted, total weighted)",
+                + tuple(viser.uplot.Series(label=k, stroke=c, width=1.5) for k, c in zip(terms, LOSS_STROKES)),
+                title=view.runner.method.loss_title,
                 scales={**x_scale, "y": viser.uplot.Scale(distr=3)},
                 aspect=1.6,
             )
@@ -72,10 +71,10 @@ class PlotsPanel:
 
         opts = self.view.options
         h = self.view.session.history
-        n = min(len(h[k]) for k in ("iteration",) + LOSS_TERMS)
+        n = min(len(h[k]) for k in ("iteration",) + tuple(self.terms))
         if n >= 2:
             x = bucket(np.asarray(h["iteration"][:n], np.float64), opts.plot_points)
-            ys = [np.maximum(bucket(np.asarray(h[k][:n], np.float64), opts.plot_points), 1e-8) for k in LOSS_TERMS]
+            ys = [np.maximum(bucket(np.asarray(h[k][:n], np.float64), opts.plot_points), 1e-8) for k in self.terms]
             splits, labels = log_ticks(min(float(y.min()) for y in ys), max(float(y.max()) for y in ys))
             y_axis = viser.uplot.Axis(scale="y", splits=splits, values=labels)
             self._set(self.loss, (x, *ys), axes=(viser.uplot.Axis(), y_axis))
@@ -108,14 +107,15 @@ class PlotsPanel:
 
     def _refresh_timings(self) -> None:
         window = self.view.runner.options.timing_window_seconds
-        rows = [r for r in self.view.runner.timing_rows() if r["stage"].startswith("iteration") or r["stage"] == "remeshing"]
+        per_call = ("remeshing", "marching cubes")
+        rows = [r for r in self.view.runner.timing_rows() if r["stage"].startswith("iteration") or r["stage"] in per_call]
         if not rows:
             return
         it = next((r["window_ms"] for r in rows if r["stage"] == "iteration"), None)
         lines = ["| stage | ms | % |", "|:--|--:|--:|"]
         for r in rows:
             name = "\u00a0\u00a0\u00a0" * r["depth"] + r["stage"].rsplit("/", 1)[-1]
-            share = f"{100 * r['window_ms'] / it:.0f}" if it and r["stage"] != "remeshing" else ""
+            share = f"{100 * r['window_ms'] / it:.0f}" if it and r["stage"] not in per_call else ""
             lines.append(f"| {name} | {r['window_ms']:.1f} | {share} |")
-        lines.append(f"\nmean over the last {window:.0f} s of training (remeshing: per call)")
+        lines.append(f"\nmean over the last {window:.0f} s of training (remeshing, marching cubes: per call)")
         self.timings.content = "\n".join(lines)

@@ -22,7 +22,7 @@ class RunPanel:
     def _add_controls(self, gui, runner, s) -> None:
         self.button = gui.add_button("Pause", icon=None)
         self.step = gui.add_button("Step once")
-        self.reset = gui.add_button("Reset to the initial mesh", color="red")
+        self.reset = gui.add_button(runner.method.reset_label, color="red")
         self.iterations = gui.add_number("Iterations", int(s.config.optim.iterations), min=1, step=1)
         self.refresh_button()
 
@@ -59,7 +59,7 @@ class RunPanel:
         phase = f" · shader polish {s.polish_progress} / {s.polish_steps or s.config.polish.steps}" if polishing else ""
         self.status.content = (
             f"**{r.state}** · iteration **{s.iteration}** / {total} · {ips:.2f} it/s{phase}  \n"
-            f"{len(s.faces):,} faces · {s.remesh_count} remeshes · {len(view.renderers)} browser(s)"
+            f"{r.method.status()} · {len(view.renderers)} browser(s)"
         )
         self.progress.value = float(min(100.0, 100.0 * s.iteration / total))
         if not self.controls:

@@ -1,0 +1,79 @@
+"""The runner's measurements, apart from its threads: the training rate, stage times over a
+recent window, and the held-out scores of a render snapshot (``Runner.evaluate_heldout`` and
+the side-by-side comparison of two runs score alike through :func:`mean_scores`)."""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+import time
+
+import numpy as np
+
+from studio.data import Dataset
+from studio.data.images import shrink_views
+
+SCORE_KEYS = ("iou", "psnr", "ssim")
+
+
+def eval_views(heldout: Dataset, resolution: int) -> Dataset:
+    """The held-out views with their long side at ``resolution`` (their own lights kept), on the CPU."""
+    img, msk, cams = shrink_views(heldout.images, heldout.masks, heldout.cameras, resolution)
+    return dataclasses.replace(heldout, images=img.cpu(), masks=msk.cpu(), cameras=cams)
+
+
+def mean_scores(snap, views: Dataset) -> dict[str, float]:
+    """Mean mask IoU, PSNR and SSIM (inside the true mask) of ``snap`` (``RenderSnapshot.render``'s
+    contract) over ``views``, scored as ``evaluate`` scores (``studio.evaluation.scored_views``);
+    NaN scores of single views are left out."""
+    from studio.evaluation import scored_views
+
+    per = [m for _, m in scored_views(snap, views)]
+    out = {}
+    for k in SCORE_KEYS:
+        vals = [m[k] for m in per if math.isfinite(m[k])]
+        out[k] = float(np.mean(vals)) if vals else float("nan")
+    return out
+
+
+class StepRate:
+    """Iterations per second from the end times of the last steps."""
+
+    def __init__(self, keep: int = 400) -> None:
+        self.times: collections.deque[float] = collections.deque(maxlen=keep)
+
+    def tick(self, now: float) -> None:
+        self.times.append(now)
+
+    def per_second(self, window: float = 5.0) -> float:
+        t = list(self.times)
+        if len(t) < 2:
+            return 0.0
+        now = time.perf_counter()
+        recent = [x for x in t if now - x <= window]
+        if len(recent) < 2:
+            return 0.0 if now - t[-1] > window else 1.0 / max(t[-1] - t[-2], 1e-9)
+        return (len(recent) - 1) / max(recent[-1] - recent[0], 1e-9)
+
+
+class TimingWindow:
+    """Profiler stages (``Profiler.rows()``) with their mean time over the last ``seconds``."""
+
+    def __init__(self) -> None:
+        self._window: collections.deque = collections.deque()
+
+    def rows(self, rows: list[dict], seconds: float) -> list[dict]:
+        now = time.monotonic()
+        totals = {r["stage"]: (r["total_s"], r["count"]) for r in rows}
+        self._window.append((now, totals))
+        while len(self._window) > 1 and now - self._window[1][0] >= seconds:
+            self._window.popleft()
+        old = self._window[0][1]
+        out = []
+        for r in rows:
+            t0, c0 = old.get(r["stage"], (0.0, 0))
+            dc = r["count"] - c0
+            mean = 1e3 * (r["total_s"] - t0) / dc if dc > 0 else r["mean_ms"]
+            out.append(dict(r, window_ms=mean, window_count=dc))
+        return out
