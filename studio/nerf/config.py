@@ -113,11 +113,13 @@ class NerfOptimConfig:
     rays: int = 8192
     """Rays per iteration, drawn from the training pixels whose rays meet the visual hull; with
     ``samples`` > 0 the most rays an iteration may take."""
-    samples: int = 65536
+    samples: int = 24576
     """Density evaluations per iteration to aim at (0: always ``rays`` rays). The rays of the
     next batch are this over the recent mean evaluations per ray (Instant-NGP keeps its batch
     at 2^18 samples the same way), at least ``min_rays``: the cost per iteration stays level
-    while the early, diffuse field needs many samples per ray and the sharp one few."""
+    while the early, diffuse field needs many samples per ray and the sharp one few. Satellite,
+    LEO split, 2000 iterations (``benchmarks/leo.py --methods nerf``, 2 cores AVX2): 65536 took
+    ~770 s to fit (SSIM in mask 0.932, PSNR 28.06), 32768 611 s (0.936, 28.63)."""
     min_rays: int = 1024
     """Fewest rays per iteration with ``samples``."""
     lr: float = 1e-2
