@@ -119,7 +119,8 @@ class NerfOptimConfig:
     at 2^18 samples the same way), at least ``min_rays``: the cost per iteration stays level
     while the early, diffuse field needs many samples per ray and the sharp one few. Satellite,
     LEO split, 2000 iterations (``benchmarks/leo.py --methods nerf``, 2 cores AVX2): 65536 took
-    ~770 s to fit (SSIM in mask 0.932, PSNR 28.06), 32768 611 s (0.936, 28.63)."""
+    ~770 s to fit (SSIM in mask 0.932, PSNR 28.06), 32768 611 s (0.936, 28.63), 24576 509 s
+    (0.934, 28.42; the goal: the whole command in <= 600 s)."""
     min_rays: int = 1024
     """Fewest rays per iteration with ``samples``."""
     lr: float = 1e-2
