@@ -183,6 +183,17 @@ def tiny():
     return s, cams, img, mask, before
 
 
+def test_a_photo_background_outside_the_masks_is_taken_as_black(tiny):
+    from studio.nerf.session import NerfSession
+
+    s, cams, img, mask, _ = tiny
+    grey = torch.where(mask[..., None] > 0, img, 0.6)  # a photo's table and walls around the object
+    t = NerfSession(grey, mask, cams, torch.tensor([[-0.85] * 3, [0.85] * 3]), _tiny_config())
+    outside = mask == 0
+    assert bool(outside.any()) and float(t.images[outside].abs().max()) == 0.0
+    torch.testing.assert_close(t.images[~outside], img[~outside])  # inside (edges included) as given
+
+
 def test_a_few_hundred_iterations_fit_a_tiny_scene(tiny):
     from studio.metrics import mask_iou, psnr
 

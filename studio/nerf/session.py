@@ -74,7 +74,8 @@ class NerfSession:
     """One NeRF fit, advanced by :meth:`step`.
 
     Args:
-        images: [N, H, W, 3] training images in [0, 1] (background black).
+        images: [N, H, W, 3] training images in [0, 1]; pixels outside the masks (mask 0) are
+            taken as black, whatever the photo shows there.
         masks: [N, H, W] training masks.
         cameras: N training cameras (world units).
         bbox: [2, 3] object bounding box (world units).
@@ -101,8 +102,11 @@ class NerfSession:
             self.norm = Normalization.from_bbox(self.bbox)
             self.cameras_world = cameras.to(self.device, torch.float32)
             self.cameras = self.norm.cameras(self.cameras_world)
-            self.images = images.to(self.device, torch.float32)
             self.masks = masks.to(self.device, torch.float32)
+            # the colour target is the photo over black: a photo's background (DTU's table and
+            # walls) lies outside the mask, where the field must stay empty (and the scoring
+            # blackens it too); synthetic renders are black there already
+            self.images = torch.where(self.masks[..., None] > 0, images.to(self.device, torch.float32), 0.0)
             self.n_views, self.H, self.W = self.images.shape[:3]
             # normalized size of a pixel at the box centre, median over the views
             self.pixel_footprint = float((self.cameras.centers.norm(dim=-1) / self.cameras.K[:, 0, 0]).median())
