@@ -267,6 +267,19 @@ def test_marching_cubes_mesh_matches_the_masks(tiny):
     assert s.mesh_info["train_iou"] > 0.9
 
 
+def test_a_grid_copied_from_its_state_does_not_change_when_the_grid_updates(tiny):
+    from studio.nerf.occupancy import OccupancyGrid
+
+    s, *_ = tiny
+    live = OccupancyGrid.from_state_dict(s.grid.state_dict())  # a grid of its own, as the session's
+    copy = OccupancyGrid.from_state_dict(live.state_dict())  # what NerfSession.snapshot() does
+    before = copy.density.clone()
+    with torch.no_grad():
+        live.update(lambda x: s.field.density(x)[0], 1.0, 0.5, 0, torch.Generator().manual_seed(3))
+    assert not torch.equal(live.density, before)  # the live grid moved (decay 0.5, in place)
+    assert torch.equal(copy.density, before)  # the copy did not
+
+
 def test_session_state_round_trip_is_exact(tiny):
     from studio.nerf.session import NerfSession
 

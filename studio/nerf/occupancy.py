@@ -235,8 +235,11 @@ class OccupancyGrid:
         self.refresh_coarse()
 
     def state_dict(self) -> dict:
-        return {"lo": self.lo.cpu(), "cell": self.cell, "shape": list(self.shape), "hull": self.hull.cpu(),
-                "density": self.density.cpu(), "occupied": self.occupied.cpu(), "coarse_factor": self.coarse_factor}
+        """Copies (never the live tensors: ``update`` changes ``density`` in place, and a snapshot or a
+        checkpoint built from this must not change under it)."""
+        return {"lo": self.lo.cpu().clone(), "cell": self.cell, "shape": list(self.shape), "hull": self.hull.cpu().clone(),
+                "density": self.density.cpu().clone(), "occupied": self.occupied.cpu().clone(),
+                "coarse_factor": self.coarse_factor}
 
     @staticmethod
     def from_state_dict(s: dict, device: str | torch.device = "cpu") -> "OccupancyGrid":
