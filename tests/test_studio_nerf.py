@@ -195,6 +195,8 @@ def test_compare_renders_both_runs_split_in_one_view(runs, scene, tmp_path):
         panel.thread.join(timeout=60)
         assert panel.errors == [] and all(0.0 <= panel.scores[k]["iou"] <= 1.0 for k in "AB")
         assert "IoU" in panel.text.content and "mesh · mesh_run" in panel.text.content
+        st.panels.run.refresh()
+        assert st.panels.run.status.content.startswith("**inspecting a run** · iteration **40**")  # not "paused · 0 it/s"
     finally:
         st.stop()
     assert st.errors == [], st.errors

@@ -57,10 +57,9 @@ class RunPanel:
         ips = r.iterations_per_second() if training else 0.0
         polishing = s.polish_pending and training
         phase = f" · shader polish {s.polish_progress} / {s.polish_steps or s.config.polish.steps}" if polishing else ""
-        self.status.content = (
-            f"**{r.state}** · iteration **{s.iteration}** / {total} · {ips:.2f} it/s{phase}  \n"
-            f"{r.method.status()} · {len(view.renderers)} browser(s)"
-        )
+        head = (f"**{r.state}** · iteration **{s.iteration}** / {total} · {ips:.2f} it/s{phase}" if self.controls
+                else f"**inspecting a run** · iteration **{s.iteration}** / {total}")  # nothing trains here
+        self.status.content = f"{head}  \n{r.method.status()} · {len(view.renderers)} browser(s)"
         self.progress.value = float(min(100.0, 100.0 * s.iteration / total))
         if not self.controls:
             return
