@@ -251,10 +251,8 @@ class NerfMethod(Method):
         from studio.nerf.render import FieldSnapshot
 
         s = self.session
-        # cloned: on a CPU, state_dict() hands out the live tensors, which the grid updates in place
-        state = {k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in s.grid.state_dict().items()}
-        m = s.config.march
-        return FieldSnapshot(module, OccupancyGrid.from_state_dict(state, s.device), s.norm, s.step_size,
+        m = s.config.march  # OccupancyGrid.state_dict() copies: the live grid's in-place updates do not reach it
+        return FieldSnapshot(module, OccupancyGrid.from_state_dict(s.grid.state_dict(), s.device), s.norm, s.step_size,
                              s.light_camera, m.early_stop, m.alpha_min)
 
     def reset(self) -> None:
