@@ -122,17 +122,23 @@ def laplacian_loss(
 
 def normal_consistency_loss(
     face_normals: Tensor,  # [F, 3] face normals (need not be unit length)
-    face_pairs: Tensor,  # [P, 2] int64 pairs of faces sharing an edge
+    face_pairs: Tensor | MeshTopology,  # [P, 2] int64 pairs of faces sharing an edge, or the topology's
 ) -> Tensor:
     """``mean (1 - cos(n_a, n_b))^2`` over pairs of faces sharing an edge.
 
     The cosine is taken of the normalized normals (``F.normalize``, eps 1e-12), so raw cross
     products may be passed; a degenerate face (zero normal) has cosine 0 with every neighbour.
+    Given the :class:`MeshTopology`, its ``face_pairs`` through its CSR gathers (a faster backward).
     """
     assert face_normals.dim() == 2 and face_normals.shape[1] == 3, face_normals.shape
-    assert face_pairs.dim() == 2 and face_pairs.shape[1] == 2, face_pairs.shape
     n = F.normalize(face_normals, dim=1)
-    cos = (n.index_select(0, face_pairs[:, 0]) * n.index_select(0, face_pairs[:, 1])).sum(dim=1)
+    if isinstance(face_pairs, Tensor):
+        assert face_pairs.dim() == 2 and face_pairs.shape[1] == 2, face_pairs.shape
+        cos = (n.index_select(0, face_pairs[:, 0]) * n.index_select(0, face_pairs[:, 1])).sum(dim=1)
+    else:
+        assert face_pairs.num_faces == face_normals.shape[0], (face_pairs, face_normals.shape)
+        ga, gb = face_pairs.pair_faces
+        cos = (ga(n) * gb(n)).sum(dim=1)
     return (1.0 - cos).square().mean()
 
 

@@ -327,8 +327,8 @@ class ReconstructionSession:
                     pick = cand[sample_subset(len(cand), w.shading_fraction, w.shading_pixels, self.generator, self.device)]
                     sub = _subset_fragments(frags, pick)
                     with prof("interpolating positions and normals"):
-                        fc = face_cross(V, F)  # shared with the normal-consistency term
-                        vn = vertex_normals(V, F, fc)
+                        fc = face_cross(V, F, self.topology)  # shared with the normal-consistency term
+                        vn = vertex_normals(V, F, fc, self.topology)
                         g = interpolate_packed(torch.cat([V, vn], -1), sub, F)
                     p_px, n_px = g[:, :3], g[:, 3:]
         with prof("objective"):
@@ -346,8 +346,8 @@ class ReconstructionSession:
             with prof("laplacian"):
                 out["laplacian"] = laplacian_loss(V, self.topology)
             with prof("normal consistency"):
-                fc = face_cross(V, F) if fc is None else fc
-                out["normal"] = normal_consistency_loss(fc, self.topology.face_pairs)
+                fc = face_cross(V, F, self.topology) if fc is None else fc
+                out["normal"] = normal_consistency_loss(fc, self.topology)
             if w.edge > 0:
                 with prof("edge length"):
                     out["edge"] = edge_length_loss(V, self.topology.edges)

@@ -13,6 +13,7 @@ import torch
 from torch import Tensor
 
 import studio.numerics  # noqa: F401  (MKL VML set up from one thread; see the module)
+from studio.geometry.sparse import SparseSum
 
 __all__ = [
     "MeshTopology",
@@ -32,11 +33,15 @@ def _check_mesh(V: Tensor, F: Tensor) -> None:
     assert not F.dtype.is_floating_point, F.dtype
 
 
-def _face_cross(V: Tensor, F: Tensor) -> Tensor:
+def _face_cross(V: Tensor, F: Tensor, topology: "MeshTopology | None" = None) -> Tensor:
     """[F, 3] ``(v1 - v0) x (v2 - v0)``: the face normal scaled by twice the face area."""
-    # index_select, not V[F]: its backward is an index_add, ~2x faster on CPU than the
-    # accumulating index_put that advanced indexing falls back to.
-    v = V.index_select(0, F.reshape(-1)).reshape(-1, 3, 3)
+    if topology is not None:
+        # the topology's corner gather: its backward is a CSR product (studio/geometry/sparse.py)
+        v = topology.corners(V).reshape(-1, 3, 3)
+    else:
+        # index_select, not V[F]: its backward is an index_add, ~2x faster on CPU than the
+        # accumulating index_put that advanced indexing falls back to.
+        v = V.index_select(0, F.reshape(-1)).reshape(-1, 3, 3)
     v0 = v[:, 0]
     return torch.cross(v[:, 1] - v0, v[:, 2] - v0, dim=-1)
 
@@ -58,22 +63,38 @@ def face_areas(V: Tensor, F: Tensor) -> Tensor:
     return 0.5 * _face_cross(V, F).norm(dim=-1)
 
 
-def face_cross(V: Tensor, F: Tensor) -> Tensor:
-    """[F, 3] unnormalized face normals ``(v1 - v0) x (v2 - v0)`` (length = twice the area)."""
+def _same_faces(topology: "MeshTopology | None", V: Tensor, F: Tensor) -> "MeshTopology | None":
+    if topology is not None:
+        assert topology.faces.shape == F.shape and topology.num_vertices == V.shape[0], (
+            topology, tuple(F.shape), tuple(V.shape))
+    return topology
+
+
+def face_cross(V: Tensor, F: Tensor, topology: "MeshTopology | None" = None) -> Tensor:
+    """[F, 3] unnormalized face normals ``(v1 - v0) x (v2 - v0)`` (length = twice the area).
+
+    ``topology``: the :class:`MeshTopology` of ``F`` when there is one (the training loop): the
+    same values, a faster backward.
+    """
     _check_mesh(V, F)
-    return _face_cross(V, F)
+    return _face_cross(V, F, _same_faces(topology, V, F))
 
 
-def vertex_normals(V: Tensor, F: Tensor, cross: Tensor | None = None) -> Tensor:
+def vertex_normals(V: Tensor, F: Tensor, cross: Tensor | None = None, topology: "MeshTopology | None" = None) -> Tensor:
     """Area-weighted unit vertex normals [V, 3] (zero for vertices in no face).
 
     Each face adds its area-scaled normal (half the edge cross product) to its three vertices;
-    the sum is normalized. ``cross`` [F, 3]: :func:`face_cross` of (V, F) if already computed.
+    the sum is normalized. ``cross`` [F, 3]: :func:`face_cross` of (V, F) if already computed;
+    ``topology``: F's :class:`MeshTopology`, whose face-to-vertex sum replaces the index_add.
     """
     _check_mesh(V, F)
-    fn = _face_cross(V, F) if cross is None else cross  # [F, 3], |fn| = 2 * area: area weighting
-    # one index_add over all three corners (same sums as three passes, one kernel)
-    n = torch.zeros_like(V).index_add(0, F.reshape(-1), fn.repeat_interleave(3, dim=0))
+    topology = _same_faces(topology, V, F)
+    fn = _face_cross(V, F, topology) if cross is None else cross  # [F, 3], |fn| = 2 * area: area weighting
+    if topology is not None:
+        n = topology.face_to_vertex(fn)
+    else:
+        # one index_add over all three corners (same sums as three passes, one kernel)
+        n = torch.zeros_like(V).index_add(0, F.reshape(-1), fn.repeat_interleave(3, dim=0))
     return torch.nn.functional.normalize(n, dim=-1, eps=1e-20)
 
 
@@ -163,14 +184,23 @@ class MeshTopology:
         directed = (F * n + F.roll(-1, dims=1)).reshape(-1)
         self._directed_unique = int(torch.unique(directed).numel())
 
-        # Uniform Laplacian L = D^-1 A - I (NDS), stored as a symmetric neighbour list so that
-        # ``laplacian(V)`` is one gather and one index_add: forward + backward on 41k vertices
-        # took 10 ms against 17 ms for torch.sparse.mm on CPU; the tests compare both.
+        # Uniform Laplacian L = D^-1 A - I (NDS) from a symmetric neighbour list; ``laplacian(V)``
+        # is one CSR product A V (``self.adjacency`` below; a gather plus an index_add before, and
+        # a COO torch.sparse.mm before that, both slower on CPU); the tests compare them.
         self._nbr_src = torch.cat([edges[:, 0], edges[:, 1]])  # vertex receiving the sum
         self._nbr_dst = torch.cat([edges[:, 1], edges[:, 0]])  # neighbour contributing
         deg = torch.zeros(self.num_vertices, dtype=torch.int64, device=F.device)
         deg.index_add_(0, self._nbr_src, torch.ones_like(self._nbr_src))
         self.degree = deg
+        # The same sums as fixed CSR operators (studio/geometry/sparse.py), built here once:
+        # A V for the Laplacian (A symmetric), V[F] and its backward, faces onto their vertices,
+        # the two faces of each interior edge.
+        nv, nf = self.num_vertices, self.num_faces
+        self.adjacency = SparseSum(self._nbr_src, self._nbr_dst, nv, nv)
+        self.adjacency._transpose = self.adjacency  # A^T = A
+        self.corners = SparseSum.gather(F.reshape(-1), nv)
+        self.face_to_vertex = SparseSum(F.reshape(-1), torch.arange(3 * nf, device=F.device) // 3, nv, nf)
+        self.pair_faces = (SparseSum.gather(self.face_pairs[:, 0], nf), SparseSum.gather(self.face_pairs[:, 1], nf))
         self._sparse_cache: dict = {}
 
     # ------------------------------------------------------------- counts
@@ -225,7 +255,7 @@ class MeshTopology:
         A vertex without neighbours gets ``-V`` (its row of D^-1 A is zero), as in NDS.
         """
         assert V.dim() == 2 and V.shape[0] == self.num_vertices, (V.shape, self.num_vertices)
-        s = torch.zeros_like(V).index_add(0, self._nbr_src, V.index_select(0, self._nbr_dst))
+        s = self.adjacency(V)  # the neighbours' sum (a CSR product both ways)
         inv_deg = 1.0 / self.degree.clamp(min=1).to(V.dtype)
         return s * inv_deg[:, None] - V
 

@@ -86,122 +86,131 @@ def antialias(
     tri = tri.long()
     B, H, W, C = color.shape
     assert (B, H, W) == tuple(frags.tri_id.shape), (color.shape, frags.tri_id.shape)
-    T = frags.tri_id.reshape(-1)
+    tid = frags.tri_id
+    T = tid.reshape(-1)
     depth = frags.depth.detach().reshape(-1) if neighbors is not None else None
     idx = torch.arange(B * H * W, device=color.device).reshape(B, H, W)
+    col = color.detach()
 
+    # Pairs of neighbouring pixels with different faces (one of them background when there
+    # is no adjacency) and different colours (where both colours are equal, blending changes
+    # nothing and has no gradient, e.g. a coverage mask between two faces). Shifted views of
+    # the images, not gathers: one boolean selection per direction.
     pa_list, pb_list, horiz_list = [], [], []
     for horizontal in (True, False):
-        if horizontal:
-            a, b = idx[:, :, :-1].reshape(-1), idx[:, :, 1:].reshape(-1)
-        else:
-            a, b = idx[:, :-1, :].reshape(-1), idx[:, 1:, :].reshape(-1)
-        ta, tb = T[a], T[b]
+        sa = (slice(None), slice(None), slice(None, -1)) if horizontal else (slice(None), slice(None, -1))
+        sb = (slice(None), slice(None), slice(1, None)) if horizontal else (slice(None), slice(1, None))
+        ta, tb = tid[sa], tid[sb]
         diff = ta != tb
         if neighbors is None:
             diff &= (ta < 0) | (tb < 0)
-        a, b = a[diff], b[diff]
+        diff &= (col[sa] != col[sb]).any(-1)
+        a, b = idx[sa][diff], idx[sb][diff]
         pa_list.append(a)
         pb_list.append(b)
         horiz_list.append(torch.full_like(a, int(horizontal), dtype=torch.bool))
     pa, pb, horiz = torch.cat(pa_list), torch.cat(pb_list), torch.cat(horiz_list)
-    # where both colours are equal, blending changes nothing and has no gradient (e.g. a
-    # coverage mask between two faces): skip those pairs
-    flat_d = color.detach().reshape(-1, C)
-    differs = (flat_d.index_select(0, pa) != flat_d.index_select(0, pb)).any(-1)
-    pa, pb, horiz = pa[differs], pb[differs], horiz[differs]
     if len(pa) == 0:
         return color
 
-    ta, tb = T[pa], T[pb]
+    ta, tb = T.index_select(0, pa), T.index_select(0, pb)
     if depth is None:
         front_a = tb < 0
     else:
-        front_a = (tb < 0) | ((ta >= 0) & (depth[pa] < depth[pb]))
+        front_a = (tb < 0) | ((ta >= 0) & (depth.index_select(0, pa) < depth.index_select(0, pb)))
     p = torch.where(front_a, pa, pb)
     q = torch.where(front_a, pb, pa)
-    fp = T[p]
+    fp = T.index_select(0, p)
     view = p // (H * W)
     rem = p % (H * W)
     prow, pcol = (rem // W).to(pos.dtype), (rem % W).to(pos.dtype)
     sign = torch.where(front_a, 1.0, -1.0).to(pos.dtype)  # q - p along the axis
-    dirx = torch.where(horiz, sign, torch.zeros_like(sign))
-    diry = torch.where(horiz, torch.zeros_like(sign), sign)
-    dvec = torch.stack([dirx, diry], -1)  # [K, 2]
+    zero = torch.zeros_like(sign)
+    dvec = torch.stack([torch.where(horiz, sign, zero), torch.where(horiz, zero, sign)], -1)  # [K, 2]
     pxy = torch.stack([pcol, prow], -1)
 
     Vn = pos.shape[1]
     pos_flat = pos.reshape(-1, 4)
 
-    def corners(faces: Tensor) -> Tensor:  # [K] faces -> [K, 3, 4] clip vertices in their view
+    def corners(faces: Tensor, view: Tensor) -> Tensor:  # [K] faces -> [K, 3, 4] clip vertices in their view
         i = (tri.index_select(0, faces) + (view * Vn)[:, None]).reshape(-1)
         return pos_flat.index_select(0, i).reshape(-1, 3, 4)
 
-    def exit_edge(faces: Tensor, v: Tensor):
-        """Where the ray p -> q leaves each face: edge functions at p, their rate along the ray."""
-        s = _screen(v, H, W)  # [K, 3, 2]
+    def exit_edge(s: Tensor, pxy: Tensor, dvec: Tensor):
+        """Where the ray p -> q leaves each face of screen corners ``s`` [K, 3, 2]: edge
+        functions at p, their rate along the ray, the face's doubled signed area, the edges."""
         sj, sk = s[:, [1, 2, 0]], s[:, [2, 0, 1]]
         e = _cross(sj - pxy[:, None], sk - pxy[:, None])  # [K, 3] edge functions at p
         de = _cross(dvec[:, None].expand_as(sj), sj - sk)  # their derivative along p -> q
-        area = e.sum(-1)
-        return e, de, area, sk - sj
+        return e, de, e.sum(-1), sk - sj
 
     with torch.no_grad():
         # Walk from the front face along p -> q through faces of the same orientation until a
-        # silhouette edge (boundary, or the neighbour faces the other way) is crossed.
-        s0 = _screen(corners(fp), H, W)
-        ref_sign = torch.sign(_cross(s0[:, 1] - s0[:, 0], s0[:, 2] - s0[:, 0]))
-        fin_face, fin_k, fin_t = fp.clone(), torch.zeros_like(fp), torch.full_like(pcol, float("inf"))
-        ev_fin = torch.zeros(len(fp), 2, dtype=pos.dtype, device=pos.device)
+        # silhouette edge (boundary, or the neighbour faces the other way) is crossed. Screen
+        # positions of all vertices once; each step gathers only its faces' corners.
+        pd = pos.detach()
+        scr = _screen(pd, H, W).reshape(-1, 2)  # [B * V, 2]
+        w_ok = (pd[..., 3] > 0).reshape(-1)  # [B * V]
+        nbr_flat = neighbors.reshape(-1) if neighbors is not None else None
+
+        def screen_corners(faces: Tensor, view: Tensor) -> tuple[Tensor, Tensor]:
+            i = (tri.index_select(0, faces) + (view * Vn)[:, None]).reshape(-1)
+            return scr.index_select(0, i).reshape(-1, 3, 2), w_ok.index_select(0, i).reshape(-1, 3).all(-1)
+
+        s, s_ok = screen_corners(fp, view)
+        ref_sign = torch.sign(_cross(s[:, 1] - s[:, 0], s[:, 2] - s[:, 0]))
         steps = _MAX_WALK if neighbors is not None else 1
         act = torch.arange(len(fp), device=fp.device)  # pairs still walking
-        face = fp
-        all_view, all_pxy, all_dvec = view, pxy, dvec
+        face, a_view, a_pxy, a_dvec, a_ref = fp, view, pxy, dvec, ref_sign
+        done_ids, done_face, done_k, done_t, done_ev = [], [], [], [], []
         for step in range(steps):
-            view, pxy, dvec = all_view[act], all_pxy[act], all_dvec[act]
-            v = corners(face)
-            e, de, area, ev = exit_edge(face, v)
+            e, de, area, ev = exit_edge(s, a_pxy, a_dvec)
             leaving = (de / area[:, None]) < 0
             t_edge = torch.where(leaving, -e / de, torch.full_like(e, float("inf")))
             t_min, k = t_edge.min(-1)
-            good = (v[..., 3] > 0).all(-1) & (area.abs() > 1e-12)
+            good = s_ok & (area.abs() > 1e-12)
             if neighbors is None or step == steps - 1:
                 stop = torch.ones_like(good)
             else:
-                nb = neighbors[face, k]
-                vn = corners(nb.clamp(min=0))
-                sn = _screen(vn, H, W)
+                nb = nbr_flat.index_select(0, face * 3 + k)
+                sn, sn_ok = screen_corners(nb.clamp(min=0), a_view)
                 an = _cross(sn[:, 1] - sn[:, 0], sn[:, 2] - sn[:, 0])
-                stop = (nb < 0) | (torch.sign(an) != ref_sign[act]) | (vn[..., 3] <= 0).any(-1) | (t_min > 1) | ~good
-            done = act[stop]
-            fin_face[done] = face[stop]
-            fin_k[done] = k[stop]
-            fin_t[done] = torch.where(good[stop], t_min[stop], torch.full_like(t_min[stop], float("inf")))
-            ev_fin[done] = ev.gather(1, k[:, None, None].expand(-1, 1, 2))[:, 0][stop]
-            go = ~stop
-            if not go.any():
+                stop = (nb < 0) | (torch.sign(an) != a_ref) | ~sn_ok | (t_min > 1) | ~good
+            si = stop.nonzero()[:, 0]
+            done_ids.append(act.index_select(0, si))
+            done_face.append(face.index_select(0, si))
+            done_k.append(k.index_select(0, si))
+            t_s = t_min.index_select(0, si)
+            done_t.append(torch.where(good.index_select(0, si), t_s, torch.full_like(t_s, float("inf"))))
+            done_ev.append(ev.index_select(0, si).gather(1, done_k[-1][:, None, None].expand(-1, 1, 2))[:, 0])
+            if len(si) == len(stop):
                 break
-            face = neighbors[face[go], k[go]]
-            act = act[go]
-        view, pxy, dvec = all_view, all_pxy, all_dvec
+            gi = (~stop).nonzero()[:, 0]
+            act, face = act.index_select(0, gi), nb.index_select(0, gi)
+            s, s_ok = sn.index_select(0, gi), sn_ok.index_select(0, gi)
+            a_view, a_pxy, a_dvec, a_ref = (t.index_select(0, gi) for t in (a_view, a_pxy, a_dvec, a_ref))
+        ids = torch.cat(done_ids)
+        fin_face, fin_k, fin_t, ev_fin = torch.cat(done_face), torch.cat(done_k), torch.cat(done_t), torch.cat(done_ev)
         ok = torch.isfinite(fin_t) & (fin_t >= 0) & (fin_t <= 1)
         steep = ev_fin[:, 1].abs() >= ev_fin[:, 0].abs()
-        ok &= torch.where(horiz, steep, ~steep)
+        ok &= torch.where(horiz.index_select(0, ids), steep, ~steep)
 
-    sel = ok.nonzero()[:, 0]
-    if len(sel) == 0:
+    keep = ok.nonzero()[:, 0]
+    if len(keep) == 0:
         return color
+    sel = ids.index_select(0, keep)  # the pairs, in their finishing order (the sums below do not care)
     # the crossing point, now with gradients to the crossing edge's vertices
-    view, pxy, dvec = view[sel], pxy[sel], dvec[sel]
-    fs, ks = fin_face[sel], fin_k[sel]
-    e, de, _, _ = exit_edge(fs, corners(fs))
+    view, pxy, dvec = view.index_select(0, sel), pxy.index_select(0, sel), dvec.index_select(0, sel)
+    fs, ks = fin_face.index_select(0, keep), fin_k.index_select(0, keep)
+    e, de, _, _ = exit_edge(_screen(corners(fs, view), H, W), pxy, dvec)
     t_star = -(e.gather(1, ks[:, None]) / de.gather(1, ks[:, None]))[:, 0]
     flat = color.reshape(-1, C)
-    cp, cq = flat.index_select(0, p[sel]), flat.index_select(0, q[sel])
+    ps, qs = p.index_select(0, sel), q.index_select(0, sel)
+    cp, cq = flat.index_select(0, ps), flat.index_select(0, qs)
     alpha = (t_star - 0.5).to(color.dtype)[:, None]
     into_q = alpha > 0
     # edge inside q's pixel: q gains coverage alpha of p's colour; else p loses -alpha
-    target = torch.where(into_q[:, 0], q[sel], p[sel])
+    target = torch.where(into_q[:, 0], qs, ps)
     delta = torch.where(into_q, alpha * (cp - cq), (-alpha) * (cq - cp))
     out = flat.index_add(0, target, delta)
     return out.reshape(B, H, W, C)

@@ -207,7 +207,10 @@ def _visibility(pos: Tensor, tri: Tensor, H: int, W: int, cull_backfaces: bool) 
     if F == 0:
         return torch.full((B, H, W), -1, dtype=torch.int64, device=device)
 
-    fv = pos[:, tri]  # [B, F, 3, 4]
+    # [B, F, 3, 4] corner positions; index_select, ~3x faster on CPU than pos[:, tri]
+    Vn = pos.shape[1]
+    corner = (tri.reshape(1, -1) + (torch.arange(B, device=device) * Vn)[:, None]).reshape(-1)
+    fv = pos.reshape(-1, 4).index_select(0, corner).reshape(B, F, 3, 4)
     face_ids = torch.arange(F, device=device).expand(B, F)
     view_ids = torch.arange(B, device=device)[:, None].expand(B, F)
     fv, face_ids, view_ids = fv.reshape(-1, 3, 4), face_ids.reshape(-1), view_ids.reshape(-1)
