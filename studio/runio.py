@@ -25,7 +25,7 @@ import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Literal, Sequence
 
 import numpy as np
 import torch
@@ -87,16 +87,21 @@ def save_mesh(path: Path, V: np.ndarray, F: np.ndarray) -> None:
     atomic_write_bytes(Path(path), mesh_bytes(V, F, Path(path).suffix.lstrip(".") or "ply"))
 
 
-def write_losses_csv(path: Path, history: dict[str, list[float]]) -> None:
-    keys = ["iteration", *LOSS_TERMS]
-    n = len(history["iteration"])
-    rows = zip(*[history.get(k, [0.0] * n) for k in keys])
+def losses_csv_bytes(history: dict[str, list[float]], columns: Sequence[str] = LOSS_TERMS) -> bytes:
+    """losses.csv of a history: ``iteration`` and ``columns`` (the mesh method's loss terms by
+    default; a NeRF run passes its own), one row per iteration, a missing column as zeros."""
+    keys = ["iteration", *columns]
+    n = len(history.get("iteration", []))
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(keys)
-    for r in rows:
+    for r in zip(*[history.get(k, [0.0] * n) for k in keys]):
         w.writerow([int(r[0])] + [f"{x:.6g}" for x in r[1:]])
-    atomic_write_bytes(Path(path), buf.getvalue().encode())
+    return buf.getvalue().encode()
+
+
+def write_losses_csv(path: Path, history: dict[str, list[float]]) -> None:
+    atomic_write_bytes(Path(path), losses_csv_bytes(history))
 
 
 def normalization_dict(session: "ReconstructionSession") -> dict:

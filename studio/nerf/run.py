@@ -17,7 +17,6 @@ Every file goes through ``studio.runio.atomic_write_bytes`` (or ``save_field``, 
 
 from __future__ import annotations
 
-import csv
 import io
 import json
 import os
@@ -30,7 +29,7 @@ from studio.nerf.config import nerf_config_to_dict
 from studio.nerf.field import field_from_checkpoint, read_field_checkpoint, save_field
 from studio.nerf.occupancy import OccupancyGrid
 from studio.nerf.render import FieldSnapshot
-from studio.runio import RunError, RunInfo, atomic_write_bytes, save_mesh
+from studio.runio import RunError, RunInfo, atomic_write_bytes, losses_csv_bytes, save_mesh
 from studio.snapshot import Normalization
 
 if TYPE_CHECKING:
@@ -59,17 +58,6 @@ def field_extra(session: "NerfSession", dataset: str | None = None) -> dict:
     if session.light_camera is not None:
         extra["light_camera"] = [float(x) for x in session.light_camera.cpu().tolist()]
     return extra
-
-
-def _losses_csv(history: dict[str, list[float]]) -> bytes:
-    keys = ["iteration", *LOSS_COLUMNS]
-    n = len(history.get("iteration", []))
-    buf = io.StringIO()
-    w = csv.writer(buf)
-    w.writerow(keys)
-    for r in zip(*[history.get(k, [0.0] * n) for k in keys]):
-        w.writerow([int(r[0])] + [f"{x:.6g}" for x in r[1:]])
-    return buf.getvalue().encode()
 
 
 def _previous_mesh_info(out: Path) -> dict | None:
@@ -110,8 +98,8 @@ def save_nerf_run(session: "NerfSession", out: str | os.PathLike, info: RunInfo 
             "recon": nerf_config_to_dict(session.config),
         }
         atomic_write_bytes(out / "config.json", json.dumps(cfg, indent=2).encode())
-        # losses.csv with the NeRF's own columns (studio.runio.write_losses_csv writes the mesh method's)
-        atomic_write_bytes(out / "losses.csv", _losses_csv(session.history))
+        # losses.csv with the NeRF's own columns (the mesh method's by default)
+        atomic_write_bytes(out / "losses.csv", losses_csv_bytes(session.history, LOSS_COLUMNS))
         if state:
             buf = io.BytesIO()
             torch.save(session.state_dict(), buf)
