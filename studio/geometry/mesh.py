@@ -201,8 +201,7 @@ class MeshTopology:
         # A V for the Laplacian (A symmetric), V[F] and its backward, faces onto their vertices,
         # the two faces of each interior edge.
         nv, nf = self.num_vertices, self.num_faces
-        self.adjacency = SparseSum(self._nbr_src, self._nbr_dst, nv, nv)
-        self.adjacency._transpose = self.adjacency  # A^T = A
+        self.adjacency = SparseSum(self._nbr_src, self._nbr_dst, nv, nv, symmetric=True)
         self.corners = SparseSum.gather(F.reshape(-1), nv)
         self.face_to_vertex = SparseSum(F.reshape(-1), torch.arange(3 * nf, device=F.device) // 3, nv, nf)
         self.pair_faces = (SparseSum.gather(self.face_pairs[:, 0], nf), SparseSum.gather(self.face_pairs[:, 1], nf))

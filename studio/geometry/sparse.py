@@ -33,9 +33,10 @@ class SparseSum:
         rows: [K] int, in [0, n_out).
         cols: [K] int, in [0, n_in). Each (row, col) pair at most once.
         n_out, n_in: the matrix shape.
+        symmetric: ``M^T = M`` (then :attr:`T` is this operator itself).
     """
 
-    def __init__(self, rows: Tensor, cols: Tensor, n_out: int, n_in: int) -> None:
+    def __init__(self, rows: Tensor, cols: Tensor, n_out: int, n_in: int, symmetric: bool = False) -> None:
         assert rows.dim() == 1 and rows.shape == cols.shape, (rows.shape, cols.shape)
         self.rows, self.cols = rows.long(), cols.long()
         self.shape = (int(n_out), int(n_in))
@@ -44,7 +45,7 @@ class SparseSum:
         # a pure gather (one nonzero per output row, in order) runs forward as index_select
         self._gather = k == self.shape[0] and bool((self.rows == ar).all())
         self._csr: dict = {}
-        self._transpose: SparseSum | None = None
+        self._transpose: SparseSum | None = self if symmetric else None
 
     @classmethod
     def gather(cls, index: Tensor, n_in: int) -> "SparseSum":
