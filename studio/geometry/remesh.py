@@ -57,7 +57,7 @@ def _absolute(x: float):
     return cls(x)
 
 
-def isotropic_remesh(V, F, target_edge_length: float, iterations: int = 5, feature_angle: float = 60.0):
+def isotropic_remesh(V, F, target_edge_length: float, iterations: int = 5, feature_angle: float = 60.0, check_surface_distance: bool = False):
     """Remesh to edges of about ``target_edge_length`` (pymeshlab ``meshing_isotropic_explicit_remeshing``).
 
     Split / collapse / flip / tangential smoothing, with reprojection onto the input surface.
@@ -69,6 +69,11 @@ def isotropic_remesh(V, F, target_edge_length: float, iterations: int = 5, featu
         iterations: remeshing passes (5, like NDS's Botsch-Kobbelt call).
         feature_angle: dihedral angle (degrees) above which an edge is kept as a crease. MeshLab's
             30 would freeze the 45-degree steps of a marching-cubes hull; 60 lets them smooth.
+        check_surface_distance: MeshLab's ``checksurfdist`` (its default: on), which tests every
+            collapse and flip against the input surface. Off, as in Botsch & Kobbelt and NDS's
+            remesher: the reprojection keeps the vertices on the input surface either way
+            (measured on the satellite's 32k-face mesh: distances ~1e-16 both ways, the same
+            face count to 0.01 %), and it costs a third of the time (3.0 s -> 2.0 s).
 
     Returns:
         (V, F) of the same container type as the inputs (torch: same device, V's dtype, F int64).
@@ -84,6 +89,7 @@ def isotropic_remesh(V, F, target_edge_length: float, iterations: int = 5, featu
         iterations=int(iterations),
         targetlen=_absolute(float(target_edge_length)),  # world units, not % of the bbox
         featuredeg=float(feature_angle),
+        checksurfdist=bool(check_surface_distance),
     )
     ms.meshing_remove_unreferenced_vertices()
     m = ms.current_mesh()
