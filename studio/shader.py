@@ -5,7 +5,7 @@ architecture follows the paper and its public implementation (``nds/modules/neur
 
     encode(position)                 27 dims (positional encoding, frequencies 1, 2, 4, 8)
     -> 256 ReLU -> 3 x (256 ReLU)    "positional" part
-    -> 256 linear                    h
+    -> 256 linear                    h (``ShaderConfig.linear_output``; without it h is the last ReLU layer)
     [h, normal, view_dir]            262 dims
     -> 128 ReLU -> 128 ReLU -> 3 sigmoid
 
@@ -78,6 +78,12 @@ class ShaderConfig:
     hidden_layers: int = 3
     """Number of hidden width-to-width layers after the first layer of the positional part
     (NDS supplementary Fig. 4: 3 x 256 is the best compromise)."""
+    linear_output: bool = True
+    """NDS: the positional part ends in a linear layer, ``h = W a + b`` (``a`` its last ReLU
+    layer's output), whose result the head's first layer multiplies by its own matrix. False
+    drops that layer (``h = a``): two linear maps in a row are one, so the shader represents
+    the same functions with one width x width product fewer per point (-16 % of the
+    multiply-adds at width 128), though Adam's steps on the factored pair differ."""
     head_features: int = 128
     """Width of the colour head that sees [h, normal, view_dir]."""
     head_layers: int = 2
@@ -223,7 +229,11 @@ class NeuralShader(nn.Module):
             self.encoding = nn.Identity()
             enc_dims = 3
         w = config.hidden_features
-        self.positional = _mlp([enc_dims] + [w] * (config.hidden_layers + 2), config, None)
+        if config.linear_output:
+            self.positional = _mlp([enc_dims] + [w] * (config.hidden_layers + 2), config, None)
+        else:
+            activation = nn.ReLU() if config.activation == "relu" else Sine(config.siren_omega)
+            self.positional = _mlp([enc_dims] + [w] * (config.hidden_layers + 1), config, activation)
         hw = config.head_features
         n_light = (3 + 2 * config.light_cosines) if config.light_input else 0
         self.head = _mlp([w + 6 + n_light] + [hw] * config.head_layers + [3], config, nn.Sigmoid())

@@ -71,6 +71,38 @@ def test_nds_activation_layout():
     assert kinds == ["Linear", "ReLU", "Linear", "ReLU", "Linear", "Sigmoid"]
 
 
+def test_without_the_linear_output_the_shader_is_the_nds_function_with_the_two_maps_merged():
+    # NDS's h = W_h a + b_h feeds the head's first layer W_1 [h, n, v] + b_1: one linear map,
+    # W_1h W_h a + W_1r [n, v] + (W_1h b_h + b_1). A shader without the linear output layer,
+    # given those merged weights, must compute NDS's colours exactly (float64).
+    torch.manual_seed(0)
+    nds = NeuralShader(ShaderConfig(hidden_features=32, hidden_layers=2, head_features=16)).double()
+    merged = NeuralShader(ShaderConfig(hidden_features=32, hidden_layers=2, head_features=16, linear_output=False)).double()
+    pos_n, pos_m = _linears(nds.positional), _linears(merged.positional)
+    assert [tuple(l.weight.shape) for l in pos_m] == [(32, 27), (32, 32), (32, 32)]
+    assert [type(m).__name__ for m in merged.positional] == ["Linear", "ReLU"] * 3
+    head_n, head_m = _linears(nds.head), _linears(merged.head)
+    with torch.no_grad():
+        for a, b in zip(pos_m, pos_n[:-1]):
+            a.weight.copy_(b.weight)
+            a.bias.copy_(b.bias)
+        Wh, bh, W1 = pos_n[-1].weight, pos_n[-1].bias, head_n[0].weight
+        head_m[0].weight.copy_(torch.cat([W1[:, :32] @ Wh, W1[:, 32:]], 1))
+        head_m[0].bias.copy_(W1[:, :32] @ bh + head_n[0].bias)
+        for a, b in zip(head_m[1:], head_n[1:]):
+            a.weight.copy_(b.weight)
+            a.bias.copy_(b.bias)
+        # Random biases, so that the merged bias term is exercised too.
+        pos_n[-1].bias.normal_()
+        head_m[0].bias.copy_(W1[:, :32] @ pos_n[-1].bias + head_n[0].bias)
+    x = torch.rand(50, 3, dtype=torch.float64) * 2 - 1
+    n = torch.nn.functional.normalize(torch.randn(50, 3, dtype=torch.float64), dim=-1)
+    v = torch.nn.functional.normalize(torch.randn(50, 3, dtype=torch.float64), dim=-1)
+    torch.testing.assert_close(merged(x, n, v), nds(x, n, v), rtol=1e-12, atol=1e-12)
+    # One width x width layer fewer.
+    assert sum(p.numel() for p in nds.parameters()) - sum(p.numel() for p in merged.parameters()) == 32 * 32 + 32
+
+
 def test_relu_init_is_kaiming_normal_with_zero_bias():
     torch.manual_seed(0)
     s = NeuralShader()
