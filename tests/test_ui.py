@@ -291,6 +291,35 @@ def test_render_thread_low_res_while_moving_full_res_when_still(dataset):
         r.stop()
 
 
+def test_still_view_refreshes_keep_to_their_share_of_the_time(dataset):
+    # A model that changes all the time (training) and a still camera: the live refreshes of
+    # the still view may take at most refresh_duty of the time, however slow a render is here.
+    client = FakeClient(dataset.cameras.viser_poses()[0])
+    version = [0]
+
+    def render(cam, mode):
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < 0.05:  # a render that costs 50 ms of this thread
+            pass
+        version[0] += 1  # training moved on meanwhile
+        H, W = cam.height, cam.width
+        return {"image": np.zeros((H, W, 3)), "depth": np.ones((H, W)), "mask": np.ones((H, W), bool)}
+
+    duty = 0.25
+    opts = RenderOptions(still_resolution=16, still_delay=0.0, refresh_seconds=0.01, refresh_duty=duty)
+    r = ClientRenderer(client, render, lambda: "neural shading", lambda: version[0], opts).start()
+    try:
+        assert wait_until(lambda: r.rendered_full >= 6, timeout=60)
+    finally:
+        r.stop()
+    assert r.errors == []
+    sent = [im[2] for im in client.scene.images]
+    took = r.render_seconds
+    for i in range(1, min(len(sent), len(took))):
+        # between two sends: the wait after render i-1, then render i itself
+        assert sent[i] - sent[i - 1] >= 0.95 * (took[i - 1] * (1 / duty - 1) + took[i]), (i, sent, took)
+
+
 def test_studio_snapshot_does_not_wait_for_training(studio):
     with studio.runner.render_snapshot():
         pass

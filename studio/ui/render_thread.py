@@ -50,6 +50,10 @@ class RenderOptions:
     stays with training): after a render of ``dt`` seconds the next one waits ``dt (1/duty - 1)``."""
     refresh_seconds: float = 2.0
     """Re-render the still view at most this often while the model changes (live preview)."""
+    refresh_duty: float = 0.1
+    """Fraction of the time at most spent on those refreshes: after a still view of ``dt``
+    seconds the next refresh waits at least ``dt (1/duty - 1)`` (a 0.3 s view: 2.7 s). The
+    refreshes compete with training for the same cores; a moved camera is served at once."""
     max_total_duty: float = 0.3
     """Fraction of the time at most spent rendering by all clients together (a token bucket
     shared by their threads): one browser never meets it, eight moving cameras share it, and
@@ -204,6 +208,7 @@ class ClientRenderer:
         self.rendered_full = 0
         self.rendered_low = 0
         self.last_render_seconds = 0.0
+        self.last_full_seconds = 0.0  # of the last still (full-resolution) view
         self._last_low_seconds = 0.0
         self.last_latency_seconds = 0.0
         """Seconds from the camera's last update to the full-resolution image being sent."""
@@ -293,14 +298,20 @@ class ClientRenderer:
                     return min(self._budget_wait, 0.25)
             return max(0.01, opt.still_delay - (time.monotonic() - self._last_move))
         model = self.model_version_fn()
-        stale_model = model != self._shown_model and now - self._shown_time >= opt.refresh_seconds
+        stale_model = model != self._shown_model and now - self._shown_time >= self._refresh_gap()
         if cam != self._shown_full_cam or label != self._shown_mode or stale_model:
             # someone waits for this view unless it only refreshes a changed model
             if not self._show(opt.still_resolution, label, mode, full=True, priority=cam != self._shown_full_cam):
                 return min(self._budget_wait, 0.25)
         if self.model_version_fn() != self._shown_model:
-            return max(0.01, opt.refresh_seconds - (time.monotonic() - self._shown_time))
+            return max(0.01, self._refresh_gap() - (time.monotonic() - self._shown_time))
         return 0.25
+
+    def _refresh_gap(self) -> float:
+        """Seconds between live refreshes of the still view (``refresh_seconds``, ``refresh_duty``)."""
+        opt = self.options
+        duty = min(max(opt.refresh_duty, 1e-3), 1.0)
+        return max(opt.refresh_seconds, self.last_full_seconds * (1.0 / duty - 1.0))
 
     def _show(self, long_side: int, label: str, mode: str, full: bool, priority: bool = False) -> bool:
         """Render and send one view; False when the shared budget says not yet."""
@@ -340,6 +351,8 @@ class ClientRenderer:
         self._background_set = True
         self.rendered += 1
         self.last_render_seconds = dt
+        if full:
+            self.last_full_seconds = dt
         self.render_seconds.append(dt)
         del self.render_seconds[:-200]
         self._shown_cam = cam_version
