@@ -1,6 +1,7 @@
 """The studio's training rate against the CLI's, on the same mesh (issue 19: >= 80 %).
 
     python benchmarks/studio_rate.py [--data DIR] [--iterations 300] [--seconds 20] [--client browser|none]
+                                     [--options mesh_hz=2 render.refresh_duty=0.05]
 
 Both sides run the default preset on the same dataset from the same state: ``--iterations``
 steps first (the remesh schedule scaled to twice that, so the mesh is mid-run), then
@@ -30,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CHILD = r'''
 import json, sys, time
 sys.path.insert(0, {root!r})
-mode, data, iterations, seconds, client = {args!r}
+mode, data, iterations, seconds, client, options = {args!r}
 import studio
 if mode == "cli":
     studio.spin_if_idle()
@@ -58,7 +59,14 @@ if mode == "cli":
 else:
     from net_utils import free_port
     from studio.ui import Studio, StudioOptions
-    st = Studio(s, ds, port=free_port(), options=StudioOptions(autostart=True, eval_every=100)).start()
+    opts = StudioOptions(autostart=True, eval_every=100)
+    for key, value in options.items():  # --options mesh_hz=2 render.refresh_duty=0.05
+        *path, name = key.split(".")
+        obj = opts
+        for p in path:
+            obj = getattr(obj, p)
+        setattr(obj, name, type(getattr(obj, name))(__import__("ast").literal_eval(value)))
+    st = Studio(s, ds, port=free_port(), options=opts).start()
     try:
         if client in ("browser", "browser-mesh"):
             from studio.ui.browser import chromium, open_studio
@@ -83,10 +91,11 @@ print("RESULT " + json.dumps(out))
 '''
 
 
-def child(mode: str, data: str, iterations: int, seconds: float, client: str, env: dict | None = None) -> dict:
+def child(mode: str, data: str, iterations: int, seconds: float, client: str, env: dict | None = None,
+          options: dict | None = None) -> dict:
     import os
 
-    code = CHILD.format(root=str(ROOT), args=(mode, data, iterations, seconds, client))
+    code = CHILD.format(root=str(ROOT), args=(mode, data, iterations, seconds, client, options or {}))
     p = subprocess.run([sys.executable, "-c", code], cwd=ROOT / "tests", capture_output=True, text=True, env={**os.environ, **(env or {})})
     line = next((l for l in p.stdout.splitlines() if l.startswith("RESULT ")), None)
     if line is None:
@@ -102,15 +111,18 @@ def main() -> None:
     ap.add_argument("--client", choices=["browser", "browser-mesh", "none"], default="browser")
     ap.add_argument("--studio-env", nargs="*", default=[], metavar="KEY=VALUE",
                     help="environment of the studio process only, e.g. OMP_WAIT_POLICY=ACTIVE or GOMP_SPINCOUNT=20000")
+    ap.add_argument("--options", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="StudioOptions fields of the studio process, e.g. mesh_hz=2 render.refresh_duty=0.05")
     args = ap.parse_args()
     data = args.data or str(default_scene_path())
     cli = child("cli", data, args.iterations, args.seconds, args.client)
-    st = child("studio", data, args.iterations, args.seconds, args.client, dict(a.split("=", 1) for a in args.studio_env))
+    st = child("studio", data, args.iterations, args.seconds, args.client, dict(a.split("=", 1) for a in args.studio_env),
+               dict(a.split("=", 1) for a in args.options))
     print(f"machine: {cli['machine']}")
     print(f"{data}: {cli['faces']} faces after {args.iterations} iterations")
     print(f"{'':>8} {'policy':>8} {'it/s':>7}")
     print(f"{'CLI':>8} {cli['policy']:>8} {cli['rate']:>7.2f}")
-    print(f"{'studio':>8} {st['policy'] + (' ' + ' '.join(args.studio_env) if args.studio_env else ''):>8} {st['rate']:>7.2f}  (status line {st['status_rate']:.2f}; client {args.client})")
+    print(f"{'studio':>8} {st['policy'] + (' ' + ' '.join(args.studio_env) if args.studio_env else ''):>8} {st['rate']:>7.2f}  (status line {st['status_rate']:.2f}; client {args.client}{'; ' + ' '.join(args.options) if args.options else ''})")
     print(f"studio / CLI = {100 * st['rate'] / cli['rate']:.0f}%  (goal >= 80%)")
 
 
