@@ -109,16 +109,20 @@ def _preset_nds() -> ReconConfig:
 
 
 def _preset_default() -> ReconConfig:
-    # NDS's schedule and losses with four changes, each measured for time and held-out quality
+    # NDS's schedule and losses with five changes, each measured for time and held-out quality
     # (README "Performance", the lever table): a 128-wide shader (NDS: 256; 3.1x fewer FLOPs a
-    # point), at most 8192 shaded pixels an iteration (NDS's 75 % is ~30k at 400x300), no remesh
-    # to edges under a pixel, and the shader polish (not in NDS), 20 passes over the samples.
+    # point) without NDS's linear output layer in its positional part (the same functions, 16 %
+    # fewer FLOPs), at most 8192 shaded pixels an iteration (NDS's 75 % is ~30k at 400x300), no
+    # remesh to edges under a pixel, and the shader polish (not in NDS), 10 passes over the
+    # samples at twice NDS's step size.
     c = ReconConfig(preset="default")
     c.shader.hidden_features = 128
+    c.shader.linear_output = False
     c.weights.shading_pixels = 8192
     c.remesh.min_edge_pixels = 1.0
     c.polish.batch = 16384
-    c.polish.epochs = 20.0
+    c.polish.epochs = 10.0
+    c.polish.lr = 2e-3
     return c
 
 
@@ -131,7 +135,7 @@ def _preset_fast() -> ReconConfig:
     c.preset = "fast"
     c.optim.iterations = 640
     c.remesh.iterations = (160, 320, 480)
-    c.polish.epochs = 6.4  # the same share of the schedule as default's 20 epochs over 2000 iterations
+    c.polish.epochs *= 640 / 2000  # the same share of the schedule as default's over 2000 iterations
     c.remesh.max_faces = 60_000
     return c
 
