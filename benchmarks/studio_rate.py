@@ -59,13 +59,8 @@ if mode == "cli":
 else:
     from net_utils import free_port
     from studio.ui import Studio, StudioOptions
-    opts = StudioOptions(autostart=True, eval_every=100)
-    for key, value in options.items():  # --options mesh_hz=2 render.refresh_duty=0.05
-        *path, name = key.split(".")
-        obj = opts
-        for p in path:
-            obj = getattr(obj, p)
-        setattr(obj, name, type(getattr(obj, name))(__import__("ast").literal_eval(value)))
+    from studio.config import apply_overrides
+    opts = apply_overrides(StudioOptions(autostart=True, eval_every=100), options)  # mesh_hz=2 render.refresh_duty=0.05
     st = Studio(s, ds, port=free_port(), options=opts).start()
     try:
         if client in ("browser", "browser-mesh"):
@@ -92,10 +87,10 @@ print("RESULT " + json.dumps(out))
 
 
 def child(mode: str, data: str, iterations: int, seconds: float, client: str, env: dict | None = None,
-          options: dict | None = None) -> dict:
+          options: list[str] | None = None) -> dict:
     import os
 
-    code = CHILD.format(root=str(ROOT), args=(mode, data, iterations, seconds, client, options or {}))
+    code = CHILD.format(root=str(ROOT), args=(mode, data, iterations, seconds, client, list(options or ())))
     p = subprocess.run([sys.executable, "-c", code], cwd=ROOT / "tests", capture_output=True, text=True, env={**os.environ, **(env or {})})
     line = next((l for l in p.stdout.splitlines() if l.startswith("RESULT ")), None)
     if line is None:
@@ -117,7 +112,7 @@ def main() -> None:
     data = args.data or str(default_scene_path())
     cli = child("cli", data, args.iterations, args.seconds, args.client)
     st = child("studio", data, args.iterations, args.seconds, args.client, dict(a.split("=", 1) for a in args.studio_env),
-               dict(a.split("=", 1) for a in args.options))
+               args.options)
     print(f"machine: {cli['machine']}")
     print(f"{data}: {cli['faces']} faces after {args.iterations} iterations")
     print(f"{'':>8} {'policy':>8} {'it/s':>7}")

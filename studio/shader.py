@@ -179,6 +179,11 @@ class Sine(nn.Module):
 # The shader
 
 
+def _activation(config: ShaderConfig) -> nn.Module:
+    """The hidden activation of ``config``: ReLU or SIREN's sine."""
+    return nn.ReLU() if config.activation == "relu" else Sine(config.siren_omega)
+
+
 def _mlp(dims: list[int], config: ShaderConfig, last_activation: nn.Module | None) -> nn.Sequential:
     """Linear layers ``dims[0] -> dims[1] -> ... -> dims[-1]``; hidden ones activated.
 
@@ -200,7 +205,7 @@ def _mlp(dims: list[int], config: ShaderConfig, last_activation: nn.Module | Non
                 lin.weight.uniform_(-bound, bound)
         layers.append(lin)
         if i < n_linear - 1:
-            layers.append(nn.ReLU() if config.activation == "relu" else Sine(config.siren_omega))
+            layers.append(_activation(config))
         elif last_activation is not None:
             layers.append(last_activation)
     return nn.Sequential(*layers)
@@ -232,8 +237,7 @@ class NeuralShader(nn.Module):
         if config.linear_output:
             self.positional = _mlp([enc_dims] + [w] * (config.hidden_layers + 2), config, None)
         else:
-            activation = nn.ReLU() if config.activation == "relu" else Sine(config.siren_omega)
-            self.positional = _mlp([enc_dims] + [w] * (config.hidden_layers + 1), config, activation)
+            self.positional = _mlp([enc_dims] + [w] * (config.hidden_layers + 1), config, _activation(config))
         hw = config.head_features
         n_light = (3 + 2 * config.light_cosines) if config.light_input else 0
         self.head = _mlp([w + 6 + n_light] + [hw] * config.head_layers + [3], config, nn.Sigmoid())
