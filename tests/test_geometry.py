@@ -16,6 +16,7 @@ from studio.geometry import (
     MeshTopology,
     VisualHullError,
     check_remesh,
+    decimate,
     face_normals,
     isotropic_remesh,
     load_init_mesh,
@@ -347,3 +348,48 @@ def test_safe_remesh_caps_face_count():
     V2, F2, ok, _ = safe_remesh(V, F, 1e-4, log=logs.append, max_faces=3000)
     assert ok and len(F2) < 6000 and "max_faces" in logs[0]
     assert math.isfinite(float(V2.sum()))
+
+
+# --------------------------------------------------------------- decimation
+def _sphere_and_plate(n: int = 160) -> tuple[np.ndarray, np.ndarray, float]:
+    """Marching cubes of a sphere of radius 0.6 and a plate 0.03 thick (~2 voxels) beside it."""
+    from skimage.measure import marching_cubes
+
+    x = np.linspace(-1, 1, n)
+    X, Y, Z = np.meshgrid(x, x, x, indexing="ij")
+    sphere = np.sqrt(X**2 + Y**2 + Z**2) - 0.6
+    plate = np.maximum(np.abs(Z) - 0.015, np.maximum(np.abs(X - 0.8) - 0.15, np.abs(Y) - 0.3))
+    h = 2 / (n - 1)
+    V, F, _, _ = marching_cubes(np.minimum(sphere, plate), 0.0, spacing=(h,) * 3)
+    return V - 1, F, h
+
+
+def test_decimation_keeps_the_surface_its_thin_parts_and_its_winding():
+    V, F, h = _sphere_and_plate()
+    full = trimesh.Trimesh(V, F, process=False)
+    assert len(F) > 80_000 and full.volume > 0
+    V2, F2 = decimate(V, F, 20_000)
+    assert isinstance(V2, np.ndarray) and F2.dtype == np.int64
+    assert 18_000 <= len(F2) <= 20_000
+    assert np.isin(np.arange(len(V2)), F2).all()  # no vertex without a face
+    small = trimesh.Trimesh(V2, F2)  # merges nothing: closed and outward as marching cubes gave it
+    assert small.is_watertight and small.is_winding_consistent
+    assert small.volume == pytest.approx(full.volume, rel=0.01)
+    # Both ways within a fraction of a voxel (trimesh's closest points, not the decimator's error).
+    far = max(float(np.abs(trimesh.proximity.closest_point(small, full.sample(5000, seed=1))[1]).max()),
+              float(np.abs(trimesh.proximity.closest_point(full, small.sample(5000, seed=2))[1]).max()))
+    assert far < 0.5 * h, (far, h)
+    # The plate (two voxels thick) is still there: rays through it hit the decimated mesh.
+    o = np.stack([np.linspace(0.7, 0.9, 9), np.zeros(9), np.full(9, 1.0)], 1)
+    hits = trimesh.ray.ray_triangle.RayMeshIntersector(small).intersects_any(o, np.tile([0.0, 0, -1], (9, 1)))
+    assert hits.all()
+
+
+def test_decimation_leaves_small_meshes_and_keeps_the_container_type():
+    m = trimesh.creation.icosphere(2)
+    V, F = _torch(m, torch.float32)
+    assert decimate(V, F, 10_000) == (V, F)  # already small: the same objects
+    assert decimate(V, F, 0)[0] is V  # 0: no limit
+    V2, F2 = decimate(V, F, 100)
+    assert isinstance(V2, torch.Tensor) and V2.dtype == torch.float32 and F2.dtype == torch.int64
+    assert 80 <= len(F2) <= 100 and MeshTopology(F2, len(V2)).is_watertight

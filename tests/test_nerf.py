@@ -264,7 +264,18 @@ def test_marching_cubes_mesh_matches_the_masks(tiny):
     snap = RenderSnapshot(s.norm.to_norm(torch.tensor(V)), torch.tensor(F, dtype=torch.int64), None, s.norm)
     ious = [mask_iou(snap.render(cams[i], "mask")["mask"], mask[i].numpy() > 0.5) for i in range(0, 12, 3)]
     assert min(ious) > 0.9, ious
-    assert s.mesh_info["train_iou"] > 0.9
+    assert s.mesh_info["train_iou"] > 0.9 and s.mesh_info["faces_marching_cubes"] == len(F)
+    # With a face budget the mesh is decimated and still matches the masks.
+    budget, kept = len(F) // 3, s.config.mesh.max_faces
+    s.config.mesh.max_faces, s._mesh = budget, None
+    try:
+        V2, F2 = s.mesh_world()
+    finally:
+        s.config.mesh.max_faces, s._mesh = kept, None
+    assert 0.8 * budget <= len(F2) <= budget and s.mesh_info["faces_marching_cubes"] == len(F)
+    snap = RenderSnapshot(s.norm.to_norm(torch.tensor(V2)), torch.tensor(F2, dtype=torch.int64), None, s.norm)
+    ious2 = [mask_iou(snap.render(cams[i], "mask")["mask"], mask[i].numpy() > 0.5) for i in range(0, 12, 3)]
+    assert min(ious2) > min(ious) - 0.02, (ious, ious2)
 
 
 def test_a_grid_copied_from_its_state_does_not_change_when_the_grid_updates(tiny):

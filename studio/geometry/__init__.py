@@ -1,4 +1,4 @@
-"""Mesh operations: normals, topology and Laplacian, initial meshes (visual hull), remeshing."""
+"""Mesh operations: normals, topology and Laplacian, initial meshes (visual hull), remeshing, decimation."""
 
 from studio.geometry.mesh import (
     MeshTopology,
@@ -10,13 +10,14 @@ from studio.geometry.mesh import (
     topology_key,
     vertex_normals,
 )
-from studio.geometry.remesh import check_remesh, isotropic_remesh, safe_remesh
+from studio.geometry.remesh import check_remesh, decimate, isotropic_remesh, safe_remesh
 from studio.geometry.visual_hull import VisualHullError, load_init_mesh, sphere_mesh, visual_hull
 
 __all__ = [
     "MeshTopology",
     "VisualHullError",
     "check_remesh",
+    "decimate",
     "face_areas",
     "face_cross",
     "face_normals",

@@ -1,4 +1,5 @@
-"""Isotropic remeshing (Botsch & Kobbelt 2004, through pymeshlab) with a guard against bad results.
+"""Isotropic remeshing (Botsch & Kobbelt 2004, through pymeshlab) with a guard against bad
+results, and quadric decimation of large meshes (:func:`decimate`).
 
 NDS remeshes to half the mean edge length at iterations 500, 1000 and 1500. A remesh that
 returns a tangled mesh or NaNs is unrecoverable (NDS reports it as a failure mode), so
@@ -14,7 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["check_remesh", "init_pymeshlab", "isotropic_remesh", "safe_remesh"]
+__all__ = ["check_remesh", "decimate", "init_pymeshlab", "isotropic_remesh", "safe_remesh"]
 
 
 def init_pymeshlab() -> None:
@@ -55,6 +56,31 @@ def _absolute(x: float):
 
     cls = getattr(pymeshlab, "PureValue", None) or getattr(pymeshlab, "AbsoluteValue")
     return cls(x)
+
+
+def decimate(V, F, max_faces: int, aggressiveness: float = 7.0):
+    """At most about ``max_faces`` faces by quadric edge collapse (Garland & Heckbert 1997, through
+    ``fast_simplification``); meshes already small enough come back unchanged.
+
+    Marching cubes at sub-pixel voxels gives millions of faces, most on smooth surfaces that a
+    few hundred thousand describe as well; the collapse keeps the quadric error (distance to the
+    original planes) small, so thin sheets survive. ``fast_simplification`` collapses ~300k faces
+    a second on one core, ~7x pymeshlab's ``meshing_decimation_quadric_edge_collapse``
+    (measured on a 494k-face marching-cubes mesh). Winding is kept; vertices no face uses are
+    dropped. V [V, 3], F [F, 3] (numpy or torch; returned in the same type).
+    """
+    Vn, Fn = _to_numpy(V, F)
+    if max_faces <= 0 or len(Fn) <= max_faces:
+        return V, F
+    import fast_simplification
+
+    V2, F2 = fast_simplification.simplify(Vn, Fn.astype(np.int32), target_reduction=1.0 - max_faces / len(Fn),
+                                          agg=aggressiveness)
+    F2 = np.asarray(F2, dtype=np.int64).reshape(-1, 3)
+    used = np.zeros(len(V2), dtype=bool)
+    used[F2.reshape(-1)] = True
+    remap = np.cumsum(used) - 1
+    return _like(V, F, np.asarray(V2)[used], remap[F2])
 
 
 def isotropic_remesh(V, F, target_edge_length: float, iterations: int = 5, feature_angle: float = 60.0, check_surface_distance: bool = False):

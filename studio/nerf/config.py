@@ -162,6 +162,11 @@ class NerfMeshConfig:
     """Training views used to choose the level."""
     min_component_pixels: int = 4
     """Drop connected components that are the front surface of fewer training-mask pixels."""
+    max_faces: int = 500_000
+    """Decimate larger meshes to about this many faces (quadric edge collapse; 0: keep every
+    face). Half-pixel voxels give millions of faces (5.2M on dtu_scan65_400, 14.9M on scan 24):
+    hundreds of MB as a PLY, slow in the browser and in the scoring, while the mesh method ends
+    near 150k faces at the same images."""
 
 
 @dataclass

@@ -20,6 +20,9 @@
    view, and a connected component survives where it is the front surface of at least
    ``min_component_pixels`` mask pixels. Bubbles inside the body and specks hidden behind it
    or outside every mask go.
+5. **Decimation** to at most ``max_faces`` faces (quadric edge collapse,
+   :func:`studio.geometry.decimate`): the half-pixel lattice gives millions of faces, most on
+   smooth surfaces.
 """
 
 from __future__ import annotations
@@ -161,14 +164,14 @@ def extract_mesh(field: RadianceField, grid: OccupancyGrid, cameras: Cameras, ma
 
     Returns:
         V [V, 3] float32 (normalized space), F [F, 3] int32, and
-        {"threshold", "train_iou", "voxel", "components", "components_dropped"}.
+        {"threshold", "train_iou", "voxel", "components", "components_dropped", "faces_marching_cubes"}.
     """
     from skimage.measure import marching_cubes
 
     del step, seed
     voxel = cfg.voxel_pixels * pixel_footprint
     vol, lo = density_volume(field, grid, voxel)
-    info = {"voxel": voxel, "components": 0, "components_dropped": 0, "train_iou": float("nan")}
+    info = {"voxel": voxel, "components": 0, "components_dropped": 0, "train_iou": float("nan"), "faces_marching_cubes": 0}
     n = len(cameras)
     views = sorted({int(round(i)) for i in np.linspace(0, n - 1, min(n, max(1, cfg.threshold_views)))})
     if cfg.threshold > 0:
@@ -189,7 +192,7 @@ def extract_mesh(field: RadianceField, grid: OccupancyGrid, cameras: Cameras, ma
     F = torch.as_tensor(faces.astype(np.int64))
     if len(F) == 0:
         return empty
-    from studio.geometry import signed_volume
+    from studio.geometry import decimate, signed_volume
 
     if float(signed_volume(V.double(), F)) < 0:  # outward winding, as the visual hull's
         F = F[:, [0, 2, 1]]
@@ -202,4 +205,7 @@ def extract_mesh(field: RadianceField, grid: OccupancyGrid, cameras: Cameras, ma
     used = torch.zeros(len(V), dtype=torch.bool)
     used[F.reshape(-1)] = True
     remap = torch.cumsum(used.long(), 0) - 1
-    return V[used].numpy().astype(np.float32), remap[F].numpy().astype(np.int32), info
+    V, F = V[used].numpy(), remap[F].numpy()
+    info["faces_marching_cubes"] = len(F)
+    V, F = decimate(V, F, cfg.max_faces)
+    return V.astype(np.float32), F.astype(np.int32), info

@@ -230,7 +230,9 @@ class NerfSession:
                     V, F, info = extract_mesh(self.field, self.grid, self.cameras, self.masks, self.config.mesh,
                                               self.pixel_footprint, self.step_size, self.generator.initial_seed())
                 self.mesh_info = info
-                self.log(f"mesh: {len(F)} faces at density {info['threshold']:.4g} (training-mask IoU {info['train_iou']:.4f}); "
+                mc = info["faces_marching_cubes"]
+                dec = f" (decimated from {mc})" if mc > len(F) else ""
+                self.log(f"mesh: {len(F)} faces{dec} at density {info['threshold']:.4g} (training-mask IoU {info['train_iou']:.4f}); "
                          f"{info['components_dropped']} of {info['components']} components dropped")
                 self._mesh = (self.iteration, self.norm.to_world(torch.as_tensor(V)).numpy().astype(np.float32), F)
             return self._mesh[1].copy(), self._mesh[2].copy()
