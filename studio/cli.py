@@ -126,7 +126,7 @@ class Reconstruct:
         if self.method == "nerf":
             from studio.nerf import NerfSession
 
-            session = NerfSession.from_dataset(ds, cfg, device=self.device, log=log)
+            session = NerfSession.from_dataset(ds, cfg, device=self.device, log=log, profile=self.profile)
         else:
             session = ReconstructionSession.from_dataset(ds, cfg, device=self.device, log=log)
         session.profiler.totals["reading data"] = t_read

@@ -16,13 +16,13 @@
 3. **Marching cubes** (scikit-image) at ``tau``, outward winding, after filling the cavities:
    regions below ``tau`` enclosed by the level set, which no ray reaches (the inside of the
    body keeps whatever density training left there).
-4. **Components the masks never see are dropped**: the mesh is rasterized into every training
+4. **Decimation** to at most ``max_faces`` faces (quadric edge collapse,
+   :func:`studio.geometry.decimate`): the half-pixel lattice gives millions of faces, most on
+   smooth surfaces.
+5. **Components the masks never see are dropped**: the mesh is rasterized into every training
    view, and a connected component survives where it is the front surface of at least
    ``min_component_pixels`` mask pixels. Bubbles inside the body and specks hidden behind it
    or outside every mask go.
-5. **Decimation** to at most ``max_faces`` faces (quadric edge collapse,
-   :func:`studio.geometry.decimate`): the half-pixel lattice gives millions of faces, most on
-   smooth surfaces.
 """
 
 from __future__ import annotations
@@ -196,6 +196,11 @@ def extract_mesh(field: RadianceField, grid: OccupancyGrid, cameras: Cameras, ma
 
     if float(signed_volume(V.double(), F)) < 0:  # outward winding, as the visual hull's
         F = F[:, [0, 2, 1]]
+    info["faces_marching_cubes"] = len(F)
+    # Decimated before the components are rasterized into every training view: the edge
+    # collapse keeps components apart, and rasterizing the smaller mesh is most of the saving
+    # (Hubble, 1.8M faces, 50 views: 103 s for the full mesh).
+    V, F = decimate(V, F, cfg.max_faces)
     labels = torch.as_tensor(_components(F.numpy(), len(V)))
     n_lab = int(labels.max()) + 1
     counts = seen_pixels(V.to(grid.device), F.to(grid.device), labels.to(grid.device), n_lab, cameras, masks)
@@ -205,7 +210,4 @@ def extract_mesh(field: RadianceField, grid: OccupancyGrid, cameras: Cameras, ma
     used = torch.zeros(len(V), dtype=torch.bool)
     used[F.reshape(-1)] = True
     remap = torch.cumsum(used.long(), 0) - 1
-    V, F = V[used].numpy(), remap[F].numpy()
-    info["faces_marching_cubes"] = len(F)
-    V, F = decimate(V, F, cfg.max_faces)
-    return V.astype(np.float32), F.astype(np.int32), info
+    return V[used].numpy().astype(np.float32), remap[F].numpy().astype(np.int32), info
