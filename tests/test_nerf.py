@@ -278,6 +278,34 @@ def test_marching_cubes_mesh_matches_the_masks(tiny):
     assert min(ious2) > min(ious) - 0.02, (ious, ious2)
 
 
+def test_ray_maxima_match_dense_trilinear_sampling_along_each_ray():
+    from scipy.ndimage import map_coordinates
+
+    from studio.nerf.mesh import ray_maxima
+    from studio.nerf.occupancy import OccupancyGrid
+
+    voxel, n = 0.05, 41  # lattice points lo + voxel * i over [-1, 1]^3
+    lo = torch.full((3,), -1.0)
+    x = lo[0] + voxel * torch.arange(n)
+    X, Y, Z = torch.meshgrid(x, x, x, indexing="ij")
+    vol = 100 * torch.exp(-((X - 0.1) ** 2 + (Y + 0.2) ** 2 + (Z - 0.05) ** 2) / (2 * 0.25**2))
+    grid = OccupancyGrid.over_box(torch.tensor([[-1.0] * 3, [1.0] * 3]), 16)
+    cams = ring_cameras(2, 12, distance=3.0)
+    got = ray_maxima(vol, lo, voxel, grid, cams, [0, 1])
+    v, u = torch.meshgrid(torch.arange(12), torch.arange(12), indexing="ij")
+    uv = torch.stack([u, v], -1).reshape(-1, 2).float()
+    for a in range(2):  # the reference: scipy's trilinear interpolation every voxel / 20 along the ray
+        o, d, _ = pixel_rays(cams, torch.full((len(uv),), a), uv)
+        t0, t1 = ray_box(o, d, grid.lo, grid.hi)
+        t = t0[:, None] + (t1 - t0).clamp(min=0)[:, None] * torch.linspace(0, 1, 1000)[None]
+        p = (o[:, None] + d[:, None] * t[..., None] - lo) / voxel
+        ref = map_coordinates(vol.double().numpy(), p.reshape(-1, 3).T.double().numpy(), order=1, mode="constant")
+        ref = torch.as_tensor(ref).reshape(len(uv), -1).max(1).values.float()
+        ref[t1 <= t0] = 0
+        assert float(ref.max()) > 80 and bool((ref < 1).any())  # the blob's centre and rays past it
+        torch.testing.assert_close(got[a], ref, rtol=0.01, atol=0.05)
+
+
 def test_a_grid_copied_from_its_state_does_not_change_when_the_grid_updates(tiny):
     from studio.nerf.occupancy import OccupancyGrid
 

@@ -81,7 +81,7 @@ def ray_maxima(vol: Tensor, lo: Tensor, voxel: float, grid: OccupancyGrid, camer
         for s in range(0, H * W, chunk):
             n = min(chunk, H * W - s)
             o, d, _ = pixel_rays(cameras, torch.full((n,), i, dtype=torch.long, device=dev), uv[s : s + n])
-            smp = march(o, d, grid, voxel * 0.5)
+            smp = march(o, d, grid, voxel)  # half a voxel: 2.2x the time, the same IoU (Hubble: 0.97246 / 0.97245)
             if len(smp.t):
                 val = _trilinear(vol, lo, voxel, smp.x)
                 m = torch.zeros(n, device=dev).scatter_reduce(0, smp.ray, val, "amax", include_self=True)
