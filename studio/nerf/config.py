@@ -155,6 +155,11 @@ class NerfMeshConfig:
     voxel_pixels: float = 0.5
     """Voxel edge in pixel footprints at the box centre: the satellite's 4 cm solar arrays are
     ~1.2 px thick, so 0.5 px puts two voxels across them."""
+    max_lattice: int = 512
+    """At most this many lattice points along the box's longest side: coarser voxels than
+    ``voxel_pixels`` beyond it. Half a pixel of dtu_scan37_400 (400x300) is 1022 points a side,
+    a 4 GB volume and 9.1M marching-cubes faces taking 618 s to extract; the satellite and
+    Hubble at 256 px stay under 512 (445 points), keeping their half-pixel voxels."""
     threshold: float = 0.0
     """Density level of the surface; 0: chosen against the training masks (the level whose
     silhouettes best match them, see ``studio.nerf.mesh``)."""

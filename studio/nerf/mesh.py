@@ -1,8 +1,8 @@
 """A triangle mesh from the trained field: marching cubes of its density (``mesh.ply``).
 
-1. **Volume.** The density on a lattice of ``voxel_pixels`` pixel footprints over the
-   occupancy grid's box, evaluated where the grid is occupied (0 elsewhere: empty or outside
-   the visual hull). Half a pixel puts two lattice points across the satellite's ~1.2 px solar
+1. **Volume.** The density on a lattice of ``voxel_pixels`` pixel footprints (at most
+   ``max_lattice`` points a side) over the occupancy grid's box, evaluated where the grid is
+   occupied (0 elsewhere: empty or outside the visual hull). Half a pixel puts two lattice points across the satellite's ~1.2 px solar
    arrays, so that their slab survives as a closed sheet.
 2. **Level, against the training masks.** The level set ``{sigma > tau}`` covers a pixel exactly
    when the density along the pixel's ray rises above ``tau`` somewhere, so its silhouette in a
@@ -169,7 +169,7 @@ def extract_mesh(field: RadianceField, grid: OccupancyGrid, cameras: Cameras, ma
     from skimage.measure import marching_cubes
 
     del step, seed
-    voxel = cfg.voxel_pixels * pixel_footprint
+    voxel = max(cfg.voxel_pixels * pixel_footprint, float((grid.hi - grid.lo).max()) / max(1, cfg.max_lattice - 1))
     vol, lo = density_volume(field, grid, voxel)
     info = {"voxel": voxel, "components": 0, "components_dropped": 0, "train_iou": float("nan"), "faces_marching_cubes": 0}
     n = len(cameras)
