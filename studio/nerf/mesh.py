@@ -39,7 +39,13 @@ from studio.nerf.field import RadianceField
 from studio.nerf.occupancy import OccupancyGrid
 from studio.nerf.render import march, pixel_rays
 
-__all__ = ["choose_level", "density_volume", "extract_mesh", "ray_maxima"]
+__all__ = ["choose_level", "density_volume", "extract_mesh", "lattice_voxel", "ray_maxima"]
+
+
+def lattice_voxel(cfg: NerfMeshConfig, grid: OccupancyGrid, pixel_footprint: float) -> float:
+    """The lattice spacing: ``voxel_pixels`` pixel footprints, or coarser where that would put
+    more than ``max_lattice`` points along the box's longest side."""
+    return max(cfg.voxel_pixels * pixel_footprint, float((grid.hi - grid.lo).max()) / max(1, cfg.max_lattice - 1))
 
 
 @torch.no_grad()
@@ -169,7 +175,7 @@ def extract_mesh(field: RadianceField, grid: OccupancyGrid, cameras: Cameras, ma
     from skimage.measure import marching_cubes
 
     del step, seed
-    voxel = max(cfg.voxel_pixels * pixel_footprint, float((grid.hi - grid.lo).max()) / max(1, cfg.max_lattice - 1))
+    voxel = lattice_voxel(cfg, grid, pixel_footprint)
     vol, lo = density_volume(field, grid, voxel)
     info = {"voxel": voxel, "components": 0, "components_dropped": 0, "train_iou": float("nan"), "faces_marching_cubes": 0}
     n = len(cameras)
