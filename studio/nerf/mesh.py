@@ -2,8 +2,9 @@
 
 1. **Volume.** The density on a lattice of ``voxel_pixels`` pixel footprints (at most
    ``max_lattice`` points a side) over the occupancy grid's box, evaluated where the grid is
-   occupied (0 elsewhere: empty or outside the visual hull). Half a pixel puts two lattice points across the satellite's ~1.2 px solar
-   arrays, so that their slab survives as a closed sheet.
+   occupied (0 elsewhere: empty or outside the visual hull). Half a pixel puts two lattice
+   points across the satellite's ~1.2 px solar arrays, so that their slab survives as a closed
+   sheet.
 2. **Level, against the training masks.** The level set ``{sigma > tau}`` covers a pixel exactly
    when the density along the pixel's ray rises above ``tau`` somewhere, so its silhouette in a
    view is ``{max along the ray > tau}``. The per-ray maxima of the lattice's trilinear
