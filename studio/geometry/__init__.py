@@ -10,7 +10,7 @@ from studio.geometry.mesh import (
     topology_key,
     vertex_normals,
 )
-from studio.geometry.remesh import check_remesh, decimate, isotropic_remesh, safe_remesh
+from studio.geometry.remesh import check_remesh, decimate, drop_unused_vertices, isotropic_remesh, safe_remesh
 from studio.geometry.visual_hull import VisualHullError, load_init_mesh, sphere_mesh, visual_hull
 
 __all__ = [
@@ -18,6 +18,7 @@ __all__ = [
     "VisualHullError",
     "check_remesh",
     "decimate",
+    "drop_unused_vertices",
     "face_areas",
     "face_cross",
     "face_normals",

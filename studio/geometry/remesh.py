@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["check_remesh", "decimate", "init_pymeshlab", "isotropic_remesh", "safe_remesh"]
+__all__ = ["check_remesh", "decimate", "drop_unused_vertices", "init_pymeshlab", "isotropic_remesh", "safe_remesh"]
 
 
 def init_pymeshlab() -> None:
@@ -76,11 +76,15 @@ def decimate(V, F, max_faces: int, aggressiveness: float = 7.0):
 
     V2, F2 = fast_simplification.simplify(Vn, Fn.astype(np.int32), target_reduction=1.0 - max_faces / len(Fn),
                                           agg=aggressiveness)
-    F2 = np.asarray(F2, dtype=np.int64).reshape(-1, 3)
-    used = np.zeros(len(V2), dtype=bool)
-    used[F2.reshape(-1)] = True
-    remap = np.cumsum(used) - 1
-    return _like(V, F, np.asarray(V2)[used], remap[F2])
+    V2, F2 = drop_unused_vertices(np.asarray(V2), np.asarray(F2, dtype=np.int64).reshape(-1, 3))
+    return _like(V, F, V2, F2)
+
+
+def drop_unused_vertices(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(V [V', 3], F [F, 3]) without the vertices no face uses, faces renumbered, order kept."""
+    used = np.zeros(len(V), dtype=bool)
+    used[F.reshape(-1)] = True
+    return V[used], (np.cumsum(used) - 1)[F]
 
 
 def isotropic_remesh(V, F, target_edge_length: float, iterations: int = 5, feature_angle: float = 60.0, check_surface_distance: bool = False):

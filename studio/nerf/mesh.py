@@ -29,6 +29,7 @@
 from __future__ import annotations
 
 import math
+from typing import Callable
 
 import numpy as np
 import torch
@@ -38,7 +39,7 @@ from studio.cameras import Cameras
 from studio.nerf.config import NerfMeshConfig
 from studio.nerf.field import RadianceField
 from studio.nerf.occupancy import OccupancyGrid
-from studio.nerf.render import march, pixel_rays
+from studio.nerf.render import _null_profiler, march, pixel_rays
 
 __all__ = ["choose_level", "density_volume", "extract_mesh", "lattice_voxel", "ray_maxima"]
 
@@ -158,7 +159,8 @@ def seen_pixels(V: Tensor, F: Tensor, labels: Tensor, n_labels: int, cameras: Ca
 
 
 def extract_mesh(field: RadianceField, grid: OccupancyGrid, cameras: Cameras, masks: Tensor, cfg: NerfMeshConfig,
-                 pixel_footprint: float, step: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray, dict]:
+                 pixel_footprint: float, step: float, seed: int = 0,
+                 profiler: Callable | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
     """The field's surface as a mesh (module docstring).
 
     Args:
@@ -168,6 +170,7 @@ def extract_mesh(field: RadianceField, grid: OccupancyGrid, cameras: Cameras, ma
         pixel_footprint: normalized size of a pixel at the box centre.
         step: the field's sample spacing (unused by the lattice; kept for callers' symmetry).
         seed: unused (the extraction is deterministic).
+        profiler: ``profiler(name)`` context manager timing each stage (``studio.profiling.Profiler``).
 
     Returns:
         V [V, 3] float32 (normalized space), F [F, 3] int32, and
@@ -176,30 +179,34 @@ def extract_mesh(field: RadianceField, grid: OccupancyGrid, cameras: Cameras, ma
     from skimage.measure import marching_cubes
 
     del step, seed
+    prof = profiler if profiler is not None else _null_profiler
     voxel = lattice_voxel(cfg, grid, pixel_footprint)
-    vol, lo = density_volume(field, grid, voxel)
+    with prof("density lattice"):
+        vol, lo = density_volume(field, grid, voxel)
     info = {"voxel": voxel, "components": 0, "components_dropped": 0, "train_iou": float("nan"), "faces_marching_cubes": 0}
     n = len(cameras)
     views = sorted({int(round(i)) for i in np.linspace(0, n - 1, min(n, max(1, cfg.threshold_views)))})
     if cfg.threshold > 0:
         tau = float(cfg.threshold)
     else:
-        maxima = ray_maxima(vol, lo, voxel, grid, cameras, views)
-        tau, iou = choose_level(maxima, masks[views].reshape(len(views), -1))
+        with prof("level (ray maxima)"):
+            maxima = ray_maxima(vol, lo, voxel, grid, cameras, views)
+            tau, iou = choose_level(maxima, masks[views].reshape(len(views), -1))
         info["train_iou"] = iou
     info["threshold"] = tau
     empty = (np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), info)
     v = vol.cpu().numpy()
     if not np.isfinite(tau) or not (v > tau).any() or not (v < tau).any():
         return empty
-    padded = np.pad(v, 1)  # zeros all around: surfaces close at the box
-    padded[_cavities(padded, tau)] = 2 * tau
-    verts, faces, _, _ = marching_cubes(padded, level=tau, spacing=(voxel,) * 3)
+    with prof("cavities and marching cubes"):
+        padded = np.pad(v, 1)  # zeros all around: surfaces close at the box
+        padded[_cavities(padded, tau)] = 2 * tau
+        verts, faces, _, _ = marching_cubes(padded, level=tau, spacing=(voxel,) * 3)
     V = torch.as_tensor(verts - voxel, dtype=torch.float32) + lo.cpu()
     F = torch.as_tensor(faces.astype(np.int64))
     if len(F) == 0:
         return empty
-    from studio.geometry import decimate, signed_volume
+    from studio.geometry import decimate, drop_unused_vertices, signed_volume
 
     if float(signed_volume(V.double(), F)) < 0:  # outward winding, as the visual hull's
         F = F[:, [0, 2, 1]]
@@ -207,14 +214,13 @@ def extract_mesh(field: RadianceField, grid: OccupancyGrid, cameras: Cameras, ma
     # Decimated before the components are rasterized into every training view: the edge
     # collapse keeps components apart, and rasterizing the smaller mesh is most of the saving
     # (Hubble, 1.8M faces, 50 views: 103 s for the full mesh).
-    V, F = decimate(V, F, cfg.max_faces)
-    labels = torch.as_tensor(_components(F.numpy(), len(V)))
-    n_lab = int(labels.max()) + 1
-    counts = seen_pixels(V.to(grid.device), F.to(grid.device), labels.to(grid.device), n_lab, cameras, masks)
+    with prof("decimation"):
+        V, F = decimate(V, F, cfg.max_faces)
+    with prof("visible components"):
+        labels = torch.as_tensor(_components(F.numpy(), len(V)))
+        n_lab = int(labels.max()) + 1
+        counts = seen_pixels(V.to(grid.device), F.to(grid.device), labels.to(grid.device), n_lab, cameras, masks)
     keep_lab = counts >= cfg.min_component_pixels
     info["components"], info["components_dropped"] = n_lab, int((~keep_lab).sum())
-    F = F[keep_lab[labels]]
-    used = torch.zeros(len(V), dtype=torch.bool)
-    used[F.reshape(-1)] = True
-    remap = torch.cumsum(used.long(), 0) - 1
-    return V[used].numpy().astype(np.float32), remap[F].numpy().astype(np.int32), info
+    V, F = drop_unused_vertices(V.numpy(), F[keep_lab[labels]].numpy())
+    return V.astype(np.float32), F.astype(np.int32), info

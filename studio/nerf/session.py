@@ -228,7 +228,8 @@ class NerfSession:
             if self._mesh is None or self._mesh[0] != self.iteration:
                 with self.profiler("marching cubes"):
                     V, F, info = extract_mesh(self.field, self.grid, self.cameras, self.masks, self.config.mesh,
-                                              self.pixel_footprint, self.step_size, self.generator.initial_seed())
+                                              self.pixel_footprint, self.step_size, self.generator.initial_seed(),
+                                              profiler=self.profiler)
                 self.mesh_info = info
                 mc = info["faces_marching_cubes"]
                 dec = f" (decimated from {mc})" if mc > len(F) else ""
