@@ -64,6 +64,8 @@ class AppArgs:
     (runs/studio-<time> when omitted)."""
     eval_every: int = 100
     """Evaluate the held-out views every this many iterations."""
+    eval_duty: float = 0.1
+    """... and at most this share of the time (the evaluation shares the cores with training)."""
     mesh_every: int = 250
     """--method nerf: extract the field's mesh (marching cubes, seconds) for the 3-D view every
     this many iterations, besides at completion and on request (0: not by iteration)."""
@@ -212,7 +214,7 @@ def main(args: AppArgs) -> int:
         return 2
     info = RunInfo(str(Path(data).resolve()), args.holdout if ds.heldout is not None else 0, args.downscale,
                    args.pixel_offset, args.device, " ".join(sys.argv))
-    opts = StudioOptions(autostart=not args.paused, eval_every=args.eval_every, mesh_every=max(0, args.mesh_every))
+    opts = StudioOptions(autostart=not args.paused, eval_every=args.eval_every, eval_duty=args.eval_duty, mesh_every=max(0, args.mesh_every))
     studio = Studio(session, ds, host=args.host, port=args.port, options=opts, info=info, run_dir=args.run_dir,
                     autosave=True).start(server)
     when = "after each remesh" if args.method == "mesh" else "at the mesh extractions"

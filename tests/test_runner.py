@@ -221,3 +221,36 @@ def test_the_runner_checkpoints_the_run_while_it_trains(dataset, tmp_path):
         assert runner.errors == []
     finally:
         runner.stop()
+
+
+def test_held_out_evaluations_take_at_most_their_share_of_the_time(dataset, monkeypatch):
+    """``eval_duty``: after an evaluation of ``d`` seconds the next starts ``d / eval_duty`` after
+    it began at the earliest, however small ``eval_every``; the score at the last iteration
+    still comes."""
+    import studio.ui.runner as runner_module
+
+    spans: list[tuple[float, float]] = []
+    scores = runner_module.mean_scores
+
+    def timed_scores(snap, views):
+        t0 = time.monotonic()
+        time.sleep(0.05)  # a measurable duration whatever the machine
+        out = scores(snap, views)
+        spans.append((t0, time.monotonic()))
+        return out
+
+    monkeypatch.setattr(runner_module, "mean_scores", timed_scores)
+    session = make_session(dataset, iterations=80)
+    duty = 0.1
+    runner = Runner(session, dataset, RunnerOptions(autostart=True, eval_every=1, eval_duty=duty, eval_resolution=32)).start()
+    try:
+        assert wait_until(lambda: runner.state == "completed" and 80 in runner.eval_history["iteration"], timeout=120)
+        its = runner.eval_history["iteration"]
+        assert len(its) == len(spans) and its == sorted(its)
+        for (a0, a1), (b0, _), it in zip(spans, spans[1:], its[1:]):
+            if it < 80:  # the last iteration's score is owed whatever the duty
+                assert b0 - a0 >= (a1 - a0) / duty - 0.01, (a0, a1, b0, it)
+        assert len(its) < 40  # by eval_every alone there would be ~80
+        assert runner.errors == []
+    finally:
+        runner.stop()

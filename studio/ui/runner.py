@@ -69,6 +69,12 @@ class RunnerOptions:
     iterations, at completion and on request (0: not by iteration)."""
     eval_every: int = 100
     """Evaluate the held-out views every this many iterations (0: never)."""
+    eval_duty: float = 0.1
+    """... and give the evaluations at most this share of the wall time: after one that took
+    ``d`` seconds the next waits ``d / eval_duty`` from its start (1: by iteration only). The
+    evaluation runs on a core of its own beside the training threads, so on a fast machine
+    evaluating every ``eval_every`` iterations took a quarter of the training rate (README,
+    "Performance"). The score after the last iteration (and after the polish) always comes."""
     eval_resolution: int = 256
     """Long side in pixels of the held-out renders."""
     autostart: bool = True
@@ -143,6 +149,8 @@ class Runner:
         self._started = self.options.autostart
         self._resets = 0
         self._last_eval_iteration = -1
+        self.last_eval_seconds: float | None = None  # wall time of the latest held-out evaluation
+        self._next_eval_time = 0.0  # monotonic: eval_duty's earliest start of the next evaluation
         self._eval_history: dict[str, list[float]] = {"iteration": [], "iou": [], "psnr": [], "ssim": []}
         self._published: Published | None = None
         self._stop = threading.Event()
@@ -270,6 +278,7 @@ class Runner:
                 for v in self._eval_history.values():
                     v.clear()
                 self._last_eval_iteration = -1
+                self._next_eval_time = 0.0
                 if self._state == "completed":
                     self._state = "paused"
             self._publish(time.perf_counter())
@@ -403,7 +412,8 @@ class Runner:
         if self._snapshot_wanted:
             self._take_snapshot()
         every = self.options.eval_every
-        if every and self.dataset.heldout is not None and s.iteration // every != self._last_eval_iteration // every:
+        if every and self.dataset.heldout is not None and s.iteration // every != self._last_eval_iteration // every \
+                and self._eval_due(s.iteration):
             self._eval_wanted.set()
 
     def _autosave(self, now: bool) -> None:
@@ -551,9 +561,15 @@ class Runner:
                 break
             it = self.session.iteration
             every = self.options.eval_every
-            if not every or it == 0 or it // every == self._last_eval_iteration // every:
+            if not every or it == 0 or it // every == self._last_eval_iteration // every or not self._eval_due(it):
                 continue
             self.evaluate_heldout(views)
+
+    def _eval_due(self, iteration: int) -> bool:
+        """``eval_duty`` allows an evaluation now; the first one, the one after a reset or the
+        polish (``_last_eval_iteration`` -1) and the one at the last iteration always are."""
+        return (time.monotonic() >= self._next_eval_time or self._last_eval_iteration < 0
+                or iteration >= self.session.config.optim.iterations)
 
     def eval_views(self) -> Dataset:
         """The held-out views at ``eval_resolution`` (their own lights kept)."""
@@ -572,7 +588,11 @@ class Runner:
             resets = self._resets
         with self._cv:
             self._last_eval_iteration = it
+        t0 = time.monotonic()
         res = {"iteration": it, **mean_scores(snap, views)}
+        duty = self.options.eval_duty
+        self._next_eval_time = t0 + (time.monotonic() - t0) / duty if 0 < duty < 1 else 0.0
+        self.last_eval_seconds = time.monotonic() - t0
         with self._cv:
             if resets == self._resets:
                 for k, v in res.items():
