@@ -53,7 +53,7 @@ from studio.cameras import Cameras
 from studio.data import Dataset
 from studio.runio import RunInfo, load_session_state
 from studio.ui.methods import Method, method_for
-from studio.ui.runstats import StepRate, TimingWindow, eval_views, mean_scores
+from studio.ui.runstats import DutyCycle, StepRate, TimingWindow, eval_views, mean_scores
 
 State = Literal["training", "paused", "completed"]
 
@@ -70,11 +70,8 @@ class RunnerOptions:
     eval_every: int = 100
     """Evaluate the held-out views every this many iterations (0: never)."""
     eval_duty: float = 0.1
-    """... and give the evaluations at most this share of the wall time: after one that took
-    ``d`` seconds the next waits ``d / eval_duty`` from its start (1: by iteration only). The
-    evaluation runs on a core of its own beside the training threads, so on a fast machine
-    evaluating every ``eval_every`` iterations took a quarter of the training rate (README,
-    "Performance"). The score after the last iteration (and after the polish) always comes."""
+    """... and at most this share of the wall time (1: by iteration only); it shares the cores
+    with training (README, "Performance"). The last iteration's score always comes."""
     eval_resolution: int = 256
     """Long side in pixels of the held-out renders."""
     autostart: bool = True
@@ -149,8 +146,7 @@ class Runner:
         self._started = self.options.autostart
         self._resets = 0
         self._last_eval_iteration = -1
-        self.last_eval_seconds: float | None = None  # wall time of the latest held-out evaluation
-        self._next_eval_time = 0.0  # monotonic: eval_duty's earliest start of the next evaluation
+        self._eval_pace = DutyCycle()  # eval_duty
         self._eval_history: dict[str, list[float]] = {"iteration": [], "iou": [], "psnr": [], "ssim": []}
         self._published: Published | None = None
         self._stop = threading.Event()
@@ -278,7 +274,7 @@ class Runner:
                 for v in self._eval_history.values():
                     v.clear()
                 self._last_eval_iteration = -1
-                self._next_eval_time = 0.0
+                self._eval_pace.reset()
                 if self._state == "completed":
                     self._state = "paused"
             self._publish(time.perf_counter())
@@ -566,33 +562,27 @@ class Runner:
             self.evaluate_heldout(views)
 
     def _eval_due(self, iteration: int) -> bool:
-        """``eval_duty`` allows an evaluation now; the first one, the one after a reset or the
-        polish (``_last_eval_iteration`` -1) and the one at the last iteration always are."""
-        return (time.monotonic() >= self._next_eval_time or self._last_eval_iteration < 0
-                or iteration >= self.session.config.optim.iterations)
+        """``eval_duty`` allows one now (the first, after a reset or the polish, the last: always)."""
+        return self._last_eval_iteration < 0 or iteration >= self.session.config.optim.iterations or self._eval_pace.ready()
 
     def eval_views(self) -> Dataset:
         """The held-out views at ``eval_resolution`` (their own lights kept)."""
         return eval_views(self.dataset.heldout, self.options.eval_resolution)
 
     def evaluate_heldout(self, views: Dataset | None = None) -> dict | None:
-        """Mean mask IoU, PSNR and SSIM (inside the true mask) over the held-out views at
-        ``eval_resolution`` (``runstats.mean_scores``, as ``evaluate`` scores); appended to
-        ``eval_history`` unless a reset came in between."""
+        """Mean mask IoU, PSNR and SSIM (in the true mask) over the held-out views at ``eval_resolution``
+        (``runstats.mean_scores``, as ``evaluate`` scores); into ``eval_history`` unless a reset came between."""
         if self.dataset.heldout is None:
             return None
         views = views if views is not None else self.eval_views()
         with self.session.lock:
             snap = self.method.snapshot(copy.deepcopy(self.method.module()).eval())
-            it = self.session.iteration
-            resets = self._resets
+            it, resets = self.session.iteration, self._resets
         with self._cv:
             self._last_eval_iteration = it
         t0 = time.monotonic()
         res = {"iteration": it, **mean_scores(snap, views)}
-        duty = self.options.eval_duty
-        self._next_eval_time = t0 + (time.monotonic() - t0) / duty if 0 < duty < 1 else 0.0
-        self.last_eval_seconds = time.monotonic() - t0
+        self._eval_pace.record(t0, time.monotonic(), self.options.eval_duty)
         with self._cv:
             if resets == self._resets:
                 for k, v in res.items():

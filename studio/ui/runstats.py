@@ -77,3 +77,22 @@ class TimingWindow:
             mean = 1e3 * (r["total_s"] - t0) / dc if dc > 0 else r["mean_ms"]
             out.append(dict(r, window_ms=mean, window_count=dc))
         return out
+
+
+class DutyCycle:
+    """Paces background work to at most ``duty`` of the wall time: after a run of ``d`` seconds
+    begun at ``t0``, the next may begin at ``t0 + d / duty`` (``duty`` >= 1 or <= 0: at any time)."""
+
+    def __init__(self) -> None:
+        self.next_time = 0.0  # time.monotonic()
+        self.last_seconds: float | None = None
+
+    def ready(self) -> bool:
+        return time.monotonic() >= self.next_time
+
+    def record(self, t0: float, t1: float, duty: float) -> None:
+        self.last_seconds = t1 - t0
+        self.next_time = t0 + (t1 - t0) / duty if 0 < duty < 1 else 0.0
+
+    def reset(self) -> None:
+        self.next_time = 0.0
