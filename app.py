@@ -214,7 +214,8 @@ def main(args: AppArgs) -> int:
         return 2
     info = RunInfo(str(Path(data).resolve()), args.holdout if ds.heldout is not None else 0, args.downscale,
                    args.pixel_offset, args.device, " ".join(sys.argv))
-    opts = StudioOptions(autostart=not args.paused, eval_every=args.eval_every, eval_duty=args.eval_duty, mesh_every=max(0, args.mesh_every))
+    opts = StudioOptions(autostart=not args.paused, eval_every=args.eval_every, eval_duty=args.eval_duty,
+                         mesh_every=max(0, args.mesh_every))
     studio = Studio(session, ds, host=args.host, port=args.port, options=opts, info=info, run_dir=args.run_dir,
                     autosave=True).start(server)
     when = "after each remesh" if args.method == "mesh" else "at the mesh extractions"

@@ -407,9 +407,7 @@ class Runner:
             self._publish(now)
         if self._snapshot_wanted:
             self._take_snapshot()
-        every = self.options.eval_every
-        if every and self.dataset.heldout is not None and s.iteration // every != self._last_eval_iteration // every \
-                and self._eval_due(s.iteration):
+        if self._eval_owed(s.iteration):
             self._eval_wanted.set()
 
     def _autosave(self, now: bool) -> None:
@@ -555,15 +553,16 @@ class Runner:
             self._eval_wanted.clear()
             if self._stop.is_set():
                 break
-            it = self.session.iteration
-            every = self.options.eval_every
-            if not every or it == 0 or it // every == self._last_eval_iteration // every or not self._eval_due(it):
-                continue
-            self.evaluate_heldout(views)
+            if self._eval_owed(self.session.iteration):
+                self.evaluate_heldout(views)
 
-    def _eval_due(self, iteration: int) -> bool:
-        """``eval_duty`` allows one now (the first, after a reset or the polish, the last: always)."""
-        return self._last_eval_iteration < 0 or iteration >= self.session.config.optim.iterations or self._eval_pace.ready()
+    def _eval_owed(self, it: int) -> bool:
+        """Iteration ``it`` is in an ``eval_every`` block not scored yet and ``eval_duty`` allows a
+        score now (the first, the one after a reset or the polish, and the last's: always)."""
+        every, last = self.options.eval_every, self._last_eval_iteration
+        if not every or self.dataset.heldout is None or it == 0 or it // every == last // every:
+            return False
+        return last < 0 or it >= self.session.config.optim.iterations or self._eval_pace.ready()
 
     def eval_views(self) -> Dataset:
         """The held-out views at ``eval_resolution`` (their own lights kept)."""

@@ -85,13 +85,11 @@ class DutyCycle:
 
     def __init__(self) -> None:
         self.next_time = 0.0  # time.monotonic()
-        self.last_seconds: float | None = None
 
     def ready(self) -> bool:
         return time.monotonic() >= self.next_time
 
     def record(self, t0: float, t1: float, duty: float) -> None:
-        self.last_seconds = t1 - t0
         self.next_time = t0 + (t1 - t0) / duty if 0 < duty < 1 else 0.0
 
     def reset(self) -> None:
