@@ -66,6 +66,9 @@ class AppArgs:
     """Evaluate the held-out views every this many iterations."""
     eval_duty: float = 0.1
     """... and at most this share of the time (the evaluation shares the cores with training)."""
+    train_threads: int = 0
+    """Intra-op threads of the training thread (0: all but one, at least one; the free core
+    serves the view and a browser on this machine)."""
     mesh_every: int = 250
     """--method nerf: extract the field's mesh (marching cubes, seconds) for the 3-D view every
     this many iterations, besides at completion and on request (0: not by iteration)."""
@@ -215,7 +218,7 @@ def main(args: AppArgs) -> int:
     info = RunInfo(str(Path(data).resolve()), args.holdout if ds.heldout is not None else 0, args.downscale,
                    args.pixel_offset, args.device, " ".join(sys.argv))
     opts = StudioOptions(autostart=not args.paused, eval_every=args.eval_every, eval_duty=args.eval_duty,
-                         mesh_every=max(0, args.mesh_every))
+                         mesh_every=max(0, args.mesh_every), train_threads=max(0, args.train_threads))
     studio = Studio(session, ds, host=args.host, port=args.port, options=opts, info=info, run_dir=args.run_dir,
                     autosave=True).start(server)
     when = "after each remesh" if args.method == "mesh" else "at the mesh extractions"

@@ -254,3 +254,33 @@ def test_held_out_evaluations_take_at_most_their_share_of_the_time(dataset, monk
         assert runner.errors == []
     finally:
         runner.stop()
+
+
+def test_training_threads_leave_a_core_to_the_view():
+    from studio.ui.runner_options import training_threads
+
+    assert [training_threads(0, n) for n in (1, 2, 8)] == [1, 1, 7]
+    assert training_threads(3, 2) == 3  # a count the user asks for is taken as it is
+
+
+@pytest.mark.parametrize("requested", [0, 1, 2])
+def test_the_training_thread_steps_with_the_chosen_thread_count(dataset, requested):
+    s = make_session(dataset, iterations=4)
+    seen: list[int] = []
+    step = s.step
+
+    def counting_step():
+        seen.append(torch.get_num_threads())
+        return step()
+
+    s.step = counting_step
+    before = torch.get_num_threads()
+    runner = Runner(s, dataset, RunnerOptions(eval_every=0, train_threads=requested)).start()
+    try:
+        assert wait_until(lambda: runner.state == "completed", timeout=60)
+    finally:
+        runner.stop()
+    expected = requested if requested else max(1, before - 1)
+    assert seen and set(seen) == {expected}, seen
+    assert torch.get_num_threads() == before  # the caller's thread keeps its count
+    assert any(f"training with {expected} of {before} threads" in m for m in s.messages)

@@ -53,39 +53,10 @@ from studio.cameras import Cameras
 from studio.data import Dataset
 from studio.runio import RunInfo, load_session_state
 from studio.ui.methods import Method, method_for
+from studio.ui.runner_options import RunnerOptions, training_threads
 from studio.ui.runstats import DutyCycle, StepRate, TimingWindow, eval_views, mean_scores
 
 State = Literal["training", "paused", "completed"]
-
-
-@dataclasses.dataclass
-class RunnerOptions:
-    """How often the runner publishes and evaluates."""
-
-    mesh_hz: float = 4.0
-    """Mesh publications per second at most while training (the mesh method)."""
-    mesh_every: int = 250
-    """A radiance field's mesh (marching cubes) is extracted for the view every this many
-    iterations, at completion and on request (0: not by iteration)."""
-    eval_every: int = 100
-    """Evaluate the held-out views every this many iterations (0: never)."""
-    eval_duty: float = 0.1
-    """... and at most this share of the wall time (1: by iteration only); it shares the cores
-    with training (README, "Performance"). The last iteration's score always comes."""
-    eval_resolution: int = 256
-    """Long side in pixels of the held-out renders."""
-    autostart: bool = True
-    """Start training as soon as the runner starts (otherwise wait for :meth:`Runner.resume`)."""
-    max_snapshot_age: float = 0.5
-    """Renders reuse a model snapshot this many seconds old while training runs."""
-    priority_wait: float = 1.0
-    """A still view rendered right after the camera stops holds training back at most this long."""
-    timing_window_seconds: float = 5.0
-    """:meth:`Runner.timing_rows` averages stage times over this recent window."""
-    checkpoint_seconds: float = 60.0
-    """With an autosave folder: write the run folder (``studio.runio``, atomically) after each
-    remesh, when training completes, and whenever this many seconds of training passed since
-    the last write (0: not by time; a radiance field waits for its next mesh extraction)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -174,7 +145,11 @@ class Runner:
     def start(self) -> "Runner":
         """Start the training and eval threads (training runs at once with ``autostart``)."""
         self.method.start()
-        self._torch_threads = torch.get_num_threads()  # this thread's; render threads set their own
+        # from this thread's count (render threads set their own); RunnerOptions.train_threads
+        self._torch_threads = training_threads(self.options.train_threads, torch.get_num_threads())
+        if self.session.device.type == "cpu":
+            self.session.log(f"studio: training with {self._torch_threads} of {torch.get_num_threads()} threads "
+                             f"(train_threads={self.options.train_threads}; 0 leaves one core to the view)")
         for name, fn in (("train", self._train_loop), ("eval", self._eval_loop)):
             t = threading.Thread(target=self._guard(fn), name=f"studio-{name}", daemon=True)
             t.start()
@@ -336,7 +311,7 @@ class Runner:
     def _train_loop(self) -> None:
         s = self.session
         # torch's thread count is per thread and new threads inherit the last one set anywhere
-        # (a render thread sets 1): train with the count of the thread that started the runner.
+        # (a render thread sets 1): train with the count start() chose (train_threads).
         torch.set_num_threads(self._torch_threads)
         while not self._stop.is_set():
             with self._cv:

@@ -384,9 +384,11 @@ class Studio:
             if self._stop.is_set():
                 break
             try:
-                self._push_mesh(pub)
-                views = set(self.session.last_views) if self.session.iteration > 0 else set()
-                self.scene.highlight(views)
+                if self._push_mesh(pub):
+                    # with the mesh, not on every wake: each scene change makes viser's client draw
+                    # continuously for a quarter second (README, "Performance")
+                    views = set(self.session.last_views) if self.session.iteration > 0 else set()
+                    self.scene.highlight(views)
                 now = time.monotonic()
                 if now >= next_gui:
                     next_gui = now + 1.0 / self.options.gui_hz
@@ -407,13 +409,15 @@ class Studio:
             if fn is not None:
                 fn()
 
-    def _push_mesh(self, pub) -> None:
+    def _push_mesh(self, pub) -> bool:
+        """Send the published mesh unless the client has it; True when sent."""
         version, topology = self._pushed
         if pub.version == version:
-            return
+            return False
         full = pub.topology != topology
         self.scene.set_mesh(pub.vertices, pub.faces if full else None)
         self._pushed = (pub.version, pub.topology)
         now = time.perf_counter()
         self.mesh_pushes.append(dict(iteration=pub.iteration, time=now, lag=now - pub.oldest, full=full))
         del self.mesh_pushes[:-2000]
+        return True
