@@ -1,6 +1,6 @@
 """The studio's training rate against the CLI's, on the same mesh (issue 19: >= 80 %).
 
-    python benchmarks/studio_rate.py [--data DIR] [--iterations 300] [--seconds 20] [--client browser|none]
+    python benchmarks/studio_rate.py [--data DIR] [--method mesh|nerf] [--iterations 300] [--seconds 20] [--client browser|none]
                                      [--options mesh_hz=2 render.refresh_duty=0.05]
 
 Both sides run the default preset on the same dataset from the same state: ``--iterations``
@@ -31,24 +31,33 @@ ROOT = Path(__file__).resolve().parents[1]
 CHILD = r'''
 import json, sys, time
 sys.path.insert(0, {root!r})
-mode, data, iterations, seconds, client, options = {args!r}
+mode, data, iterations, seconds, client, options, method = {args!r}
 import studio
 if mode == "cli":
     studio.spin_if_idle()
 import os
 from studio.data import load_dataset
 from studio.precision import cpu_description
-from studio.config import preset, scale_iterations
-from studio.reconstruct import ReconstructionSession
 ds = load_dataset(data, holdout=8)
-cfg = scale_iterations(preset("default"), 2 * iterations)
-cfg.optim.iterations = 10**6  # never completes here
-s = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
-s.config.remesh.iterations = tuple(i for i in s.config.remesh.iterations if i <= iterations)
-while s.iteration < iterations:
-    s.step()
-s.config.remesh.iterations = ()
-out = {{"machine": cpu_description(), "faces": int(s.faces.shape[0]), "policy": os.environ.get("OMP_WAIT_POLICY")}}
+if method == "nerf":
+    from studio.nerf import NerfSession
+    from studio.nerf.config import nerf_preset
+    cfg = nerf_preset("default")
+    cfg.optim.iterations = 10**6
+    s = NerfSession.from_dataset(ds, cfg, log=lambda m: None)
+    while s.iteration < iterations:
+        s.step()
+else:
+    from studio.config import preset, scale_iterations
+    from studio.reconstruct import ReconstructionSession
+    cfg = scale_iterations(preset("default"), 2 * iterations)
+    cfg.optim.iterations = 10**6  # never completes here
+    s = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
+    s.config.remesh.iterations = tuple(i for i in s.config.remesh.iterations if i <= iterations)
+    while s.iteration < iterations:
+        s.step()
+    s.config.remesh.iterations = ()
+out = {{"machine": cpu_description(), "faces": int(s.faces.shape[0]) if method == "mesh" else 0, "policy": os.environ.get("OMP_WAIT_POLICY")}}
 if mode == "cli":
     for _ in range(5):
         s.step()
@@ -87,10 +96,10 @@ print("RESULT " + json.dumps(out))
 
 
 def child(mode: str, data: str, iterations: int, seconds: float, client: str, env: dict | None = None,
-          options: list[str] | None = None) -> dict:
+          options: list[str] | None = None, method: str = "mesh") -> dict:
     import os
 
-    code = CHILD.format(root=str(ROOT), args=(mode, data, iterations, seconds, client, list(options or ())))
+    code = CHILD.format(root=str(ROOT), args=(mode, data, iterations, seconds, client, list(options or ()), method))
     p = subprocess.run([sys.executable, "-c", code], cwd=ROOT / "tests", capture_output=True, text=True, env={**os.environ, **(env or {})})
     line = next((l for l in p.stdout.splitlines() if l.startswith("RESULT ")), None)
     if line is None:
@@ -101,7 +110,8 @@ def child(mode: str, data: str, iterations: int, seconds: float, client: str, en
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default=None, help="dataset (default: the embedded satellite)")
-    ap.add_argument("--iterations", type=int, default=300)
+    ap.add_argument("--method", choices=["mesh", "nerf"], default="mesh", help="the method both sides train")
+    ap.add_argument("--iterations", type=int, default=300, help="steps before the rates are measured")
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--client", choices=["browser", "browser-mesh", "none"], default="browser")
     ap.add_argument("--studio-env", nargs="*", default=[], metavar="KEY=VALUE",
@@ -110,11 +120,12 @@ def main() -> None:
                     help="StudioOptions fields of the studio process, e.g. mesh_hz=2 render.refresh_duty=0.05")
     args = ap.parse_args()
     data = args.data or str(default_scene_path())
-    cli = child("cli", data, args.iterations, args.seconds, args.client)
+    cli = child("cli", data, args.iterations, args.seconds, args.client, method=args.method)
     st = child("studio", data, args.iterations, args.seconds, args.client, dict(a.split("=", 1) for a in args.studio_env),
-               args.options)
+               args.options, method=args.method)
     print(f"machine: {cli['machine']}")
-    print(f"{data}: {cli['faces']} faces after {args.iterations} iterations")
+    what = f"{cli['faces']} faces" if args.method == "mesh" else "radiance field"
+    print(f"{data}: {args.method} method, {what} after {args.iterations} iterations")
     print(f"{'':>8} {'policy':>8} {'it/s':>7}")
     print(f"{'CLI':>8} {cli['policy']:>8} {cli['rate']:>7.2f}")
     print(f"{'studio':>8} {st['policy'] + (' ' + ' '.join(args.studio_env) if args.studio_env else ''):>8} {st['rate']:>7.2f}  (status line {st['status_rate']:.2f}; client {args.client}{'; ' + ' '.join(args.options) if args.options else ''})")
