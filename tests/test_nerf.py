@@ -194,6 +194,26 @@ def test_a_photo_background_outside_the_masks_is_taken_as_black(tiny):
     torch.testing.assert_close(t.images[~outside], img[~outside])  # inside (edges included) as given
 
 
+def test_the_density_normal_is_a_colour_input_exactly_when_the_sun_is(tiny):
+    from studio.nerf.session import NerfSession
+
+    _, cams, img, mask, _ = tiny
+    bbox = torch.tensor([[-0.85] * 3, [0.85] * 3])
+    suns = torch.nn.functional.normalize(torch.randn(len(cams), 3, generator=torch.Generator().manual_seed(1)), dim=-1)
+
+    def field_inputs(lights, lighting="auto", normal_input=None):
+        cfg = _tiny_config()
+        cfg.lighting, cfg.field.normal_input = lighting, normal_input
+        f = NerfSession(img, mask, cams, bbox, cfg, light_dirs=lights).field.config
+        return f.light_input, f.normal_input
+
+    assert field_inputs(suns) == (True, True)
+    assert field_inputs(None) == (False, False)
+    assert field_inputs(suns, lighting="object") == (False, False)
+    assert field_inputs(suns, normal_input=False) == (True, False)  # a choice of the user's stays
+    assert field_inputs(None, normal_input=True) == (False, True)
+
+
 def test_a_few_hundred_iterations_fit_a_tiny_scene(tiny):
     from studio.metrics import mask_iou, psnr
 
@@ -231,6 +251,30 @@ def test_front_to_back_marching_keeps_what_evaluating_every_sample_keeps(tiny):
     assert torch.equal(fast.ray, every.ray[keep])
     torch.testing.assert_close(fast.t, every.t[keep])
     torch.testing.assert_close(fast.sigma, s.field.density(every.x[keep])[0].detach())
+
+
+def test_density_normals_skip_only_the_samples_under_the_weight_floor(tiny):
+    from studio.nerf.render import density_normals, march_terminate
+
+    s, *_ = tiny
+    v, u = torch.meshgrid(torch.arange(24), torch.arange(24), indexing="ij")
+    uv = torch.stack([u, v], -1).reshape(-1, 2).float()
+    o, d, _ = pixel_rays(s.cameras, torch.full((len(uv),), 3), uv)
+    k = march_terminate(s.field, s.grid, o, d, s.step_size, None, early_stop=0.05)
+    full = density_normals(s.field, k.x, k.sigma, k.t, s.step_size, k.ray, len(uv))
+    torch.testing.assert_close(full, s.field.density_and_normal(k.x)[2])
+    # the weights by hand: alpha_i * prod_{j<i} (1 - alpha_j) along each ray
+    alpha = 1 - torch.exp(-k.sigma * s.step_size)
+    w = torch.empty_like(alpha)
+    for r in k.ray.unique():
+        i = (k.ray == r).nonzero()[:, 0]
+        w[i] = alpha[i] * torch.cumprod(torch.cat([alpha.new_ones(1), 1 - alpha[i][:-1]]), 0)
+    floor = float(w.median())
+    some = density_normals(s.field, k.x, k.sigma, k.t, s.step_size, k.ray, len(uv), min_weight=floor)
+    kept, dropped = w >= 1.01 * floor, w < 0.99 * floor  # clear of rounding at the floor
+    assert int(kept.sum()) > 10 and int(dropped.sum()) > 10
+    torch.testing.assert_close(some[kept], full[kept])
+    assert float(some[dropped].abs().max()) == 0.0
 
 
 def test_field_snapshot_renders_the_render_snapshot_contract(tiny):

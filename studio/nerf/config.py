@@ -51,9 +51,14 @@ class FieldConfig:
     light_input: bool = False
     """Condition the colour on each view's sun direction (SH-encoded like the view direction).
     Set by the session when ``lighting`` is "auto" and the dataset records lights."""
-    normal_input: bool = False
+    normal_input: bool | None = None
     """Also give the colour MLP the unit normal from the density gradient and its cosine with the
-    sun (detached: the colour loss does not move geometry through them)."""
+    sun (detached: the colour loss does not move geometry through them). None: set by the
+    session, on exactly when the sun is an input (the mesh method's shader sees the normal too).
+    LEO split (`benchmarks/leo.py --methods nerf`, AMX machine, 2026-12-19), off -> on: Hubble
+    SSIM in the mask 0.740 -> 0.751 (the mesh method's 0.750), PSNR 20.56 -> 20.98, Chamfer
+    1.02 -> 0.90 %, fit 359 -> 429-467 s; satellite 0.937 -> 0.941, 28.30 -> 28.59 dB, fit
+    296 -> 384 s."""
     density_bias: float | None = None
     """Added to the raw density before ``exp`` (nerfacc's NGP: -1). None: set by the session so
     that the young field absorbs ``march.initial_alpha`` per step, whatever the scene's scale."""
@@ -75,6 +80,11 @@ class MarchConfig:
     """Stop a ray once its transmittance falls below this (nerfacc's ``early_stop_eps``)."""
     alpha_min: float = 1e-4
     """Drop samples whose opacity is below this before the gradient pass."""
+    normal_min_weight: float = 0.0
+    """With ``field.normal_input``: samples whose compositing weight is below this get a zero
+    normal instead of the density normal (a pass through the hash grid's Jacobian each, ~26 %
+    of an iteration). 0.01 (about half the samples skipped) lost what the normal gained: Hubble
+    SSIM in the mask 0.746, satellite 0.935, for 30 s less to fit."""
     coarse_factor: int = 8
     """The coarse occupancy grid (first skipping pass) has cells this many times larger."""
 

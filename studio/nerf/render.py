@@ -325,6 +325,22 @@ FIELD_CHUNK = 8192
 more in the MLPs' matmuls and ReLUs than in the hash encoding."""
 
 
+def density_normals(field: RadianceField, x: Tensor, sigma: Tensor, t: Tensor, step: float, ray: Tensor,
+                    n_rays: int, min_weight: float = 0.0) -> Tensor:
+    """[S] samples -> [S, 3] outward unit density normals; samples whose compositing weight
+    (``composite``'s, from ``sigma`` alone) is below ``min_weight`` get zeros (they add at most
+    that share of their pixel, and each normal costs a pass through the hash grid's Jacobian)."""
+    if min_weight > 0:
+        w = composite(sigma, sigma.new_zeros(len(sigma), 3), t, step, ray, n_rays)["weights"]
+        idx = (w >= min_weight).nonzero()[:, 0]
+    else:
+        idx = None
+    xs = x if idx is None else x[idx]
+    nk = torch.cat([field.density_and_normal(xs[c : c + FIELD_CHUNK])[2] for c in range(0, len(xs), FIELD_CHUNK)]) \
+        if len(xs) else x.new_zeros(0, 3)
+    return nk if idx is None else x.new_zeros(len(x), 3).index_copy_(0, idx, nk)
+
+
 def _null_profiler(name: str):
     return contextlib.nullcontext()
 
@@ -333,7 +349,7 @@ def render_rays(field: RadianceField, grid: OccupancyGrid, o: Tensor, d: Tensor,
                 light: Tensor | None = None, jitter: Tensor | None = None, early_stop: float = 1e-4,
                 alpha_min: float = 1e-4, normals: bool = False,
                 loss_fn: Callable[[dict[str, Tensor]], dict[str, Tensor]] | None = None,
-                profiler: Callable | None = None) -> dict[str, Tensor]:
+                profiler: Callable | None = None, normal_min_weight: float = 0.0) -> dict[str, Tensor]:
     """Render rays (o, d) [R, 3] (normalized space) through ``field``; with ``loss_fn``, also
     put the gradient of its ``"total"`` into the field's parameters' ``.grad``.
 
@@ -347,6 +363,8 @@ def render_rays(field: RadianceField, grid: OccupancyGrid, o: Tensor, d: Tensor,
         light: [R, 3] unit sun directions for fields with ``light_input``.
         jitter: [R] sample-lattice offsets (training); None: 1/2.
         normals: also composite the density normals ("normal" [R, 3], unnormalized).
+        normal_min_weight: samples whose compositing weight (from the densities alone) is below
+            this get a zero normal instead of the density normal (``MarchConfig.normal_min_weight``).
         loss_fn: composite dict -> dict of scalar tensors with "total" (training).
         profiler: a ``studio.profiling.Profiler`` for the stages' times.
 
@@ -365,7 +383,7 @@ def render_rays(field: RadianceField, grid: OccupancyGrid, o: Tensor, d: Tensor,
     normal = None
     if (normals or field.config.normal_input) and len(x):
         with prof("normals"):
-            normal = torch.cat([field.density_and_normal(x[c : c + FIELD_CHUNK])[2] for c in range(0, len(x), FIELD_CHUNK)])
+            normal = density_normals(field, x, s.sigma, t, step, ray, R, normal_min_weight)
     n_in = normal if field.config.normal_input else None
     sigma, geo = s.sigma, s.geo
     with prof("colour"), torch.no_grad():
@@ -424,6 +442,8 @@ class FieldSnapshot:
     alpha_min: float = 1e-4
     chunk: int = 1 << 14
     """Rays per batch when rendering an image."""
+    normal_min_weight: float = 0.0
+    """``MarchConfig.normal_min_weight`` of the training (0 for fields saved before it)."""
 
     @torch.no_grad()
     def render(self, camera: Cameras, mode: str = "shaded", light_dir: Tensor | None = None, antialiased: bool = True,
@@ -468,7 +488,7 @@ class FieldSnapshot:
             o, d, zs = pixel_rays(cam, view[s : s + self.chunk], uv[s : s + self.chunk])
             lt = None if light is None else light.expand(len(o), 3)
             out = render_rays(self.field, self.grid, o, d, self.step, lt, None, self.early_stop, self.alpha_min,
-                              normals=mode == "normals")
+                              normals=mode == "normals", normal_min_weight=self.normal_min_weight)
             color[s : s + self.chunk] = out["color"]
             acc[s : s + self.chunk] = out["opacity"]
             depth[s : s + self.chunk] = out["depth"] * zs  # sum w t z/t: camera z, weighted

@@ -52,6 +52,7 @@ def field_extra(session: "NerfSession", dataset: str | None = None) -> dict:
         "step": float(session.step_size),
         "early_stop": float(m.early_stop),
         "alpha_min": float(m.alpha_min),
+        "normal_min_weight": float(m.normal_min_weight),
         "iteration": int(session.iteration),
         "dataset": dataset,
     }
@@ -120,7 +121,8 @@ def snapshot_from_checkpoint(data: dict, where: str = "field.pt", device: str | 
         raise ValueError(f"{where}: no usable normalization / occupancy grid / step ({type(e).__name__}: {e})") from None
     lc = extra.get("light_camera")
     return FieldSnapshot(field, grid, norm, step, None if lc is None else torch.tensor(lc, dtype=torch.float32),
-                         float(extra.get("early_stop", 1e-4)), float(extra.get("alpha_min", 1e-4)))
+                         float(extra.get("early_stop", 1e-4)), float(extra.get("alpha_min", 1e-4)),
+                         normal_min_weight=float(extra.get("normal_min_weight", 0.0)))
 
 
 def is_nerf_run(root: str | os.PathLike) -> bool:

@@ -161,11 +161,15 @@ class NerfSession:
             if cfg.field.light_input:
                 raise NerfError("field.light_input needs each view's sun direction, and "
                                 + ("lighting is 'object'" if light_dirs is not None else "this dataset records none"))
+            if cfg.field.normal_input is None:
+                cfg.field.normal_input = False
             return None
         L = torch.as_tensor(light_dirs, dtype=torch.float32, device=self.device)
         if L.shape != (self.n_views, 3) or not bool(torch.isfinite(L).all()):
             raise NerfError(f"light_dirs must be finite, [{self.n_views}, 3]; got {tuple(L.shape)}")
         cfg.field.light_input = True
+        if cfg.field.normal_input is None:  # shading under a moving sun needs the surface's normal
+            cfg.field.normal_input = True
         return torch.nn.functional.normalize(L, dim=-1)
 
     def _optimizer(self) -> torch.optim.Adam:
@@ -216,7 +220,7 @@ class NerfSession:
             grid = OccupancyGrid.from_state_dict(self.grid.state_dict(), self.device)
             m = self.config.march
             return FieldSnapshot(copy.deepcopy(self.field).eval(), grid, self.norm, self.step_size, self.light_camera,
-                                 m.early_stop, m.alpha_min)
+                                 m.early_stop, m.alpha_min, normal_min_weight=m.normal_min_weight)
 
     def render(self, camera: Cameras, mode: str = "shaded", light_dir: Tensor | None = None) -> dict[str, np.ndarray]:
         return self.snapshot().render(camera, mode, light_dir=light_dir)
@@ -296,7 +300,8 @@ class NerfSession:
                 self.optimizer.zero_grad(set_to_none=False)  # the table's gradient stays allocated (HashGrid.forward)
                 with prof("rendering and gradients"):
                     out = render_rays(self.field, self.grid, o, d, self.step_size, light, jitter, cfg.march.early_stop,
-                                      cfg.march.alpha_min, loss_fn=objective, profiler=prof)
+                                      cfg.march.alpha_min, loss_fn=objective, profiler=prof,
+                                      normal_min_weight=cfg.march.normal_min_weight)
                 terms = out["losses"]
                 with prof("descent step"):
                     lr = self.lr_at(self.iteration)

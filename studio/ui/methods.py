@@ -253,7 +253,7 @@ class NerfMethod(Method):
         s = self.session
         m = s.config.march  # OccupancyGrid.state_dict() copies: the live grid's in-place updates do not reach it
         return FieldSnapshot(module, OccupancyGrid.from_state_dict(s.grid.state_dict(), s.device), s.norm, s.step_size,
-                             s.light_camera, m.early_stop, m.alpha_min)
+                             s.light_camera, m.early_stop, m.alpha_min, normal_min_weight=m.normal_min_weight)
 
     def reset(self) -> None:
         with self.session.lock:
