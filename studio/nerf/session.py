@@ -214,13 +214,16 @@ class NerfSession:
         frac = min(1.0, iteration / max(1, o.iterations))
         return o.lr * warm * (o.lr_final / o.lr) ** frac
 
-    def snapshot(self) -> FieldSnapshot:
-        """A consistent copy of the field and its grid that renders without holding the lock."""
+    def snapshot(self, field: RadianceField | None = None) -> FieldSnapshot:
+        """A consistent copy of the field and its grid that renders without holding the lock.
+        ``field``: a copy of the field made by the caller (the studio's pooled one); default a
+        fresh deep copy. The grid is copied here (its state_dict copies)."""
         with self.lock:
             grid = OccupancyGrid.from_state_dict(self.grid.state_dict(), self.device)
             m = self.config.march
-            return FieldSnapshot(copy.deepcopy(self.field).eval(), grid, self.norm, self.step_size, self.light_camera,
-                                 m.early_stop, m.alpha_min, normal_min_weight=m.normal_min_weight)
+            f = field if field is not None else copy.deepcopy(self.field).eval()
+            return FieldSnapshot(f, grid, self.norm, self.step_size, self.light_camera, m.early_stop, m.alpha_min,
+                                 normal_min_weight=m.normal_min_weight)
 
     def render(self, camera: Cameras, mode: str = "shaded", light_dir: Tensor | None = None) -> dict[str, np.ndarray]:
         return self.snapshot().render(camera, mode, light_dir=light_dir)

@@ -247,13 +247,8 @@ class NerfMethod(Method):
         return self.session.field
 
     def snapshot(self, module: torch.nn.Module):
-        from studio.nerf.occupancy import OccupancyGrid
-        from studio.nerf.render import FieldSnapshot
-
-        s = self.session
-        m = s.config.march  # OccupancyGrid.state_dict() copies: the live grid's in-place updates do not reach it
-        return FieldSnapshot(module, OccupancyGrid.from_state_dict(s.grid.state_dict(), s.device), s.norm, s.step_size,
-                             s.light_camera, m.early_stop, m.alpha_min, normal_min_weight=m.normal_min_weight)
+        # the grid copied by the session (the live grid's in-place updates do not reach it)
+        return self.session.snapshot(module)
 
     def reset(self) -> None:
         with self.session.lock:
