@@ -112,7 +112,12 @@ def test_hash_encoding_gradients_match_finite_differences(layout: GridLayout):
     torch.testing.assert_close(gt, rt)
     # the forward-mode Jacobian used for normals
     enc, jac = hash_encode_jacobian(x.detach(), table, layout)
-    torch.testing.assert_close(torch.einsum("kpe,pe->pk", jac, v), torch.autograd.grad((hash_encode(x, table, layout) * v).sum(), x)[0])
+    torch.testing.assert_close(enc, hash_encode_reference(x.detach(), table, layout))
+    torch.testing.assert_close(torch.einsum("kpe,pe->pk", jac, v), rx)
+    # the float32 table (F = 2: the complex64 pair path), against the float64 results
+    enc32, jac32 = hash_encode_jacobian(x.detach().float(), table.float(), layout)
+    torch.testing.assert_close(enc32, enc.float(), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(jac32, jac.float(), rtol=1e-4, atol=1e-4 * float(max(layout.resolutions)))
 
 
 def test_field_normal_is_minus_the_density_gradient_direction():
@@ -124,8 +129,16 @@ def test_field_normal_is_minus_the_density_gradient_direction():
     x = (torch.rand(20, 3, dtype=torch.float64) * 1.6 - 0.8).requires_grad_()
     sigma, _ = f.density(x)
     grad = torch.autograd.grad(sigma.sum(), x)[0]
-    _, _, n = f.density_and_normal(x.detach())
+    s, geo, n = f.density_and_normal(x.detach())
     torch.testing.assert_close(n, -torch.nn.functional.normalize(grad, dim=-1))
+    torch.testing.assert_close((s, geo), f.density(x.detach()))
+    # float32 (the table's feature pairs as complex64), more points than one block
+    x32 = torch.rand(5000, 3) * 1.6 - 0.8
+    n32 = f.float().density_and_normal(x32)[2]
+    x64 = x32.double().requires_grad_()
+    f.double()  # the float32 weights, exactly, for the float64 autograd reference
+    ref = -torch.nn.functional.normalize(torch.autograd.grad(f.density(x64)[0].sum(), x64)[0], dim=-1)
+    assert ((n32.double() - ref).norm(dim=-1) < 1e-3).float().mean() > 0.999
 
 
 # ---------------------------------------------------------------------------------- rays

@@ -25,7 +25,7 @@ from torch import Tensor, nn
 
 from studio.checkpoint import atomic_torch_save, check_plain
 from studio.nerf.config import FieldConfig, HashGridConfig
-from studio.nerf.hashgrid import HashGrid, grid_layout, hash_encode_jacobian
+from studio.nerf.hashgrid import HashGrid, grid_layout, hash_encode_head_gradient
 
 __all__ = ["FIELD_FORMAT", "RadianceField", "load_field", "read_field_checkpoint", "save_field", "sh_encode"]
 
@@ -126,20 +126,29 @@ class RadianceField(nn.Module):
     @torch.no_grad()
     def density_and_normal(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """(sigma [P], geo [P, G], normal [P, 3]) without autograd: the outward unit normal
-        ``-grad sigma / |grad sigma|`` by forward-mode differentiation through the MLP of the
-        encoding's analytic Jacobian (:func:`studio.nerf.hashgrid.hash_encode_jacobian`)."""
-        enc, jac = hash_encode_jacobian(self._unit(x), self.encoding.table, self.encoding.layout)  # [P, E], [3, P, E]
-        jac = jac * 0.5  # d unit / d x
-        h = enc
-        for m in self.density_net:
-            if isinstance(m, nn.Linear):
-                h = m(h)
-                jac = jac @ m.weight.t()
-            else:  # ReLU
-                on = (h > 0).to(h.dtype)
-                h = h * on
-                jac = jac * on
-        grad = jac[:, :, 0].t()  # [P, 3] d raw / dx (sigma = exp(raw + bias): same direction)
+        ``-grad sigma / |grad sigma|``, the density MLP differentiated in reverse mode block by
+        block and the encoding by its analytic Jacobian
+        (:func:`studio.nerf.hashgrid.hash_encode_head_gradient`)."""
+        layers = list(self.density_net)
+
+        def head(enc: Tensor) -> tuple[Tensor, Tensor]:
+            h, masks = enc, []
+            for m in layers:
+                if isinstance(m, nn.Linear):
+                    h = m(h)
+                else:  # ReLU
+                    masks.append(h > 0)
+                    h = h.clamp_min(0)
+            v = None  # d raw / d (the input of each layer, from the last back), raw = h[:, 0]
+            for m in reversed(layers):
+                if isinstance(m, nn.Linear):
+                    v = m.weight[:1].expand(len(h), -1) if v is None else v @ m.weight
+                else:
+                    v = v * masks.pop()
+            return h, v
+
+        h, grad = hash_encode_head_gradient(self._unit(x), self.encoding.table, self.encoding.layout, head)
+        # grad: d raw / d unit; d unit / d x = 1/2 and sigma = exp(raw + bias) keep its direction
         normal = -torch.nn.functional.normalize(grad, dim=-1)
         return trunc_exp(h[:, 0] + self._bias), h[:, 1:], normal
 

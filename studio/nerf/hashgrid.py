@@ -25,12 +25,14 @@ int64 reference).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-__all__ = ["GridLayout", "HashGrid", "grid_layout", "hash_encode", "hash_encode_jacobian", "hash_encode_reference"]
+__all__ = ["GridLayout", "HashGrid", "grid_layout", "hash_encode", "hash_encode_head_gradient", "hash_encode_jacobian",
+           "hash_encode_reference"]
 
 PRIMES = (1, 2654435761, 805459861)
 """Instant-NGP's hash multipliers per axis (the first is 1 for cache coherence along x)."""
@@ -95,11 +97,13 @@ def grid_layout(levels: int, features: int, log2_table_size: int, base_resolutio
     return GridLayout(res, int(log2_table_size), int(features), dense)
 
 
-def _corners(x: Tensor, layout: GridLayout) -> tuple[Tensor, Tensor, Tensor]:
+def _corners(x: Tensor, layout: GridLayout, weights: bool = True) -> tuple[Tensor, Tensor | None, Tensor]:
     """Entry indices and trilinear weights of every point's 8 cell corners on every level.
 
     Args:
         x: [P, 3] points in the unit cube (clamped into it).
+        weights: False: ``w`` is None (the nested interpolations of :func:`_trilinear`
+            need only ``frac``).
 
     Returns:
         idx: [L, 8, P] int32 index into the flat ``L * T`` table (level offset included).
@@ -124,6 +128,8 @@ def _corners(x: Tensor, layout: GridLayout) -> tuple[Tensor, Tensor, Tensor]:
     hx = hh[:, 0] | level_offset  # [L, 2, P]; the offset's bits lie above every index bit
     hxy = hh[:, 1, :, None] ^ hx[:, None]  # [L, 2(y), 2(x), P]
     idx = (hh[:, 2, :, None, None] ^ hxy[:, None]).reshape(L, 8, P)
+    if not weights:
+        return idx, None, frac
     wt = torch.stack([1 - frac, frac], 2)  # [L, 3, 2, P]
     wxy = wt[:, 1, :, None] * wt[:, 0, None]  # [L, 2, 2, P]
     w = (wt[:, 2, :, None, None] * wxy[:, None]).reshape(L, 8, P)
@@ -146,16 +152,6 @@ def _gather(table: Tensor, flat: Tensor) -> Tensor:
     if table.shape[1] == 1:
         return table.reshape(-1).index_select(0, flat)[:, None]
     return table.index_select(0, flat)
-
-
-def _gather_sum(table: Tensor, idx: Tensor, w: Tensor) -> Tensor:
-    """[L*T, F] table, [L, 8, P] corners -> [L, P, F] interpolated features. Float32 pairs are
-    weighted as complex64 numbers: a real weight times a complex value scales both features,
-    5x faster than broadcasting the weights over a trailing dimension of 2."""
-    g = _gather(table, idx.reshape(-1)).view(*idx.shape, table.shape[1])
-    if _pairs(table) is not None:
-        return torch.view_as_real((torch.view_as_complex(g) * w).sum(1))
-    return (g * w[..., None]).sum(1)
 
 
 def _scatter_grad(grad_table: Tensor, idx: Tensor, w: Tensor, go: Tensor) -> None:
@@ -190,8 +186,7 @@ class _HashEncode(torch.autograd.Function):
         P, F, L = x.shape[0], layout.features, layout.levels
         out = x.new_empty(P, L * F, dtype=table.dtype)
         for s in range(0, P, CHUNK):
-            idx, w, _ = _corners(x[s : s + CHUNK], layout)
-            out[s : s + CHUNK] = _gather_sum(table, idx, w).transpose(0, 1).reshape(-1, L * F)  # level-major
+            out[s : s + CHUNK] = _block_encode(x[s : s + CHUNK], table, layout)[0]
         ctx.layout, ctx.sink = layout, sink
         ctx.save_for_backward(x, table)
         return out
@@ -212,36 +207,71 @@ class _HashEncode(torch.autograd.Function):
             grad_table = torch.zeros_like(table)
         if ctx.needs_input_grad[0]:
             grad_x = torch.empty_like(x)
+            res = torch.tensor(layout.resolutions, dtype=table.dtype, device=x.device)
         for s in range(0, P, CHUNK):
             idx, w, frac = _corners(x[s : s + CHUNK], layout)
             go = grad_out[s : s + CHUNK].reshape(-1, L, F).transpose(0, 1)  # [L, P, F]
             if grad_table is not None:
                 _scatter_grad(grad_table, idx, w, go)
             if grad_x is not None:
-                grad_x[s : s + CHUNK] = _position_grad(table, idx, frac, go, layout).to(x.dtype)
+                grad_x[s : s + CHUNK] = _position_grad(table, idx, frac, go, res).to(x.dtype)
         return grad_x, None if ctx.sink is not None else grad_table, None, None
 
 
-def _weight_derivatives(frac: Tensor, layout: GridLayout) -> Tensor:
-    """[3, L, 8, P] d w_c / d x_k of the trilinear weights (x in the unit cube): the weight of
-    axis k replaced by its derivative, times the level's resolution."""
-    L, P = layout.levels, frac.shape[-1]
-    res = torch.tensor(layout.resolutions, dtype=frac.dtype, device=frac.device)[:, None, None]
-    wt = torch.stack([1 - frac, frac], 2)  # [L, 3, 2, P]
-    dt = torch.stack([-torch.ones_like(frac), torch.ones_like(frac)], 2)
-    dwx = wt[:, 2, :, None, None] * wt[:, 1, None, :, None] * dt[:, 0, None, None, :]
-    dwy = wt[:, 2, :, None, None] * dt[:, 1, None, :, None] * wt[:, 0, None, None, :]
-    dwz = dt[:, 2, :, None, None] * wt[:, 1, None, :, None] * wt[:, 0, None, None, :]
-    return torch.stack([dwx, dwy, dwz]).reshape(3, L, 8, P) * res
+def _trilinear(g: Tensor, frac: Tensor, res: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+    """Trilinear interpolation (and its position derivative) as nested linear interpolations.
+
+    Args:
+        g: [L, 2(z), 2(y), 2(x), p, ...] corner values (corner bits as in :func:`_corners`).
+        frac: [L, 3, p] position inside the cell.
+        res: [L] cells per axis, for the derivative; None: no derivative.
+
+    Returns:
+        enc [L, p, ...] and jac [3, L, p, ...] (``d enc / d x_k``, unit-cube coordinates) or None.
+        Interpolating along x, then y, then z, the difference each step takes is the
+        derivative along its axis: 7 interpolations, 3 more for the derivatives, and no [L, 8, p]
+        corner weights (1.25x quicker than the weighted sum of 8 corners for the encoding,
+        and 2x for it with its Jacobian, than the products of weights and weight derivatives).
+    """
+    tail = (None,) * (g.dim() - 5)
+    fx, fy, fz = (frac[:, k][(slice(None), slice(None), *tail)] for k in range(3))  # [L, p, 1...]
+    dx = g[:, :, :, 1] - g[:, :, :, 0]  # [L, z, y, p, ...]
+    gx = g[:, :, :, 0] + fx[:, None, None] * dx
+    dy = gx[:, :, 1] - gx[:, :, 0]  # [L, z, p, ...]
+    gxy = gx[:, :, 0] + fy[:, None] * dy
+    dz = gxy[:, 1] - gxy[:, 0]  # [L, p, ...]
+    enc = gxy[:, 0] + fz * dz
+    if res is None:
+        return enc, None
+    dxy = dx[:, :, 0] + fy[:, None] * (dx[:, :, 1] - dx[:, :, 0])  # [L, z, p, ...]
+    jx = dxy[:, 0] + fz * (dxy[:, 1] - dxy[:, 0])
+    jy = dy[:, 0] + fz * (dy[:, 1] - dy[:, 0])
+    return enc, torch.stack([jx, jy, dz]) * res[(None, slice(None), None, *tail)]
 
 
-def _position_grad(table: Tensor, idx: Tensor, frac: Tensor, go: Tensor, layout: GridLayout) -> Tensor:
+def _block_encode(x: Tensor, table: Tensor, layout: GridLayout, res: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+    """One block of points: enc [p, L * F] (level-major) and, with ``res``, jac [3, L, p, F]
+    (``d enc / d x_k``). Float32 feature pairs are interpolated as complex64 numbers: a real
+    weight times a complex value scales both features, 5x faster than broadcasting over a
+    trailing dimension of 2."""
+    L, F = layout.levels, layout.features
+    idx, _, frac = _corners(x, layout, weights=False)
+    p = idx.shape[-1]
+    g = _gather(table, idx.reshape(-1)).view(L, 2, 2, 2, p, F)
+    pairs = _pairs(table) is not None
+    enc, jac = _trilinear(torch.view_as_complex(g) if pairs else g, frac, res)
+    if pairs:
+        enc = torch.view_as_real(enc)  # [L, p, 2]
+        jac = None if jac is None else torch.view_as_real(jac)  # [3, L, p, 2]
+    return enc.transpose(0, 1).reshape(p, L * F), jac
+
+
+def _position_grad(table: Tensor, idx: Tensor, frac: Tensor, go: Tensor, res: Tensor) -> Tensor:
     """[P, 3] d(sum go * encoding)/dx: the derivative of trilinear interpolation inside each cell
     (the encoding is continuous and piecewise polynomial; on cell faces one side's derivative)."""
-    L, P = layout.levels, frac.shape[-1]
-    dw = _weight_derivatives(frac, layout)  # [3, L, 8, P]
+    L, P = frac.shape[0], frac.shape[-1]
     g = (_gather(table, idx.reshape(-1)).view(L, 8, P, -1) * go[:, None]).sum(-1)  # [L, 8, P]
-    return (g[None] * dw).sum((1, 2)).t()
+    return _trilinear(g.view(L, 2, 2, 2, P), frac, res)[1].sum(1).t()
 
 
 @torch.no_grad()
@@ -256,16 +286,42 @@ def hash_encode_jacobian(x: Tensor, table: Tensor, layout: GridLayout) -> tuple[
         jac: [3, P, L * F], ``jac[k] = d enc / d x_k`` (inside cells).
     """
     P, E = x.shape[0], layout.out_features
+    res = torch.tensor(layout.resolutions, dtype=table.dtype, device=x.device)
     enc_t = x.new_empty(P, E, dtype=table.dtype)
     jac_t = x.new_empty(3, P, E, dtype=table.dtype)
     for s in range(0, P, CHUNK):
-        idx, w, frac = _corners(x[s : s + CHUNK], layout)
-        dw = _weight_derivatives(frac, layout)  # [3, L, 8, p]
-        g = _gather(table, idx.reshape(-1)).view(*idx.shape, -1)  # [L, 8, p, F]
-        enc_t[s : s + CHUNK] = (g * w[..., None]).sum(1).transpose(0, 1).reshape(-1, E)
-        jac = (g[None] * dw[..., None]).sum(2)  # [3, L, p, F]
+        enc, jac = _block_encode(x[s : s + CHUNK], table, layout, res)
+        enc_t[s : s + CHUNK] = enc
         jac_t[:, s : s + CHUNK] = jac.transpose(1, 2).reshape(3, -1, E)
     return enc_t, jac_t
+
+
+@torch.no_grad()
+def hash_encode_head_gradient(x: Tensor, table: Tensor, layout: GridLayout,
+                              head: Callable[[Tensor], tuple[Tensor, Tensor]]) -> tuple[Tensor, Tensor]:
+    """A function of the encoding and the position gradient of one of its outputs, block by
+    block (every temporary stays in the cache; no [3, P, L * F] Jacobian in memory).
+
+    Args:
+        x: [P, 3] points in the unit cube; table, layout: as :func:`hash_encode`.
+        head: enc [p, L * F] -> (out [p, ...], v [p, L * F]), ``v`` the gradient of the output
+            to differentiate with respect to the encoding (one reverse-mode pass of a small MLP).
+
+    Returns:
+        out [P, ...] (the head's outputs) and grad [P, 3] = ``v . d enc / d x`` (inside cells).
+    """
+    P, L, F = x.shape[0], layout.levels, layout.features
+    res = torch.tensor(layout.resolutions, dtype=table.dtype, device=x.device)
+    outs, grads = [], []
+    for s in range(0, P, CHUNK):
+        enc, jac = _block_encode(x[s : s + CHUNK], table, layout, res)
+        out, v = head(enc)
+        vl = v.reshape(-1, L, F).transpose(0, 1)  # [L, p, F]
+        grads.append((jac * vl).sum((1, 3)).t())  # [p, 3]
+        outs.append(out)
+    if not outs:
+        return table.new_zeros(0), x.new_zeros(0, 3)
+    return torch.cat(outs), torch.cat(grads)
 
 
 def hash_encode(x: Tensor, table: Tensor, layout: GridLayout) -> Tensor:
