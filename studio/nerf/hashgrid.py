@@ -24,6 +24,7 @@ int64 reference).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -97,6 +98,17 @@ def grid_layout(levels: int, features: int, log2_table_size: int, base_resolutio
     return GridLayout(res, int(log2_table_size), int(features), dense)
 
 
+@functools.lru_cache(maxsize=64)
+def _constants(layout: GridLayout, device: torch.device, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
+    """The layout's per-level tensors, made once per device and dtype: resolutions [L] (``dtype``),
+    int32 hash multipliers [L, 3, 1] and level offsets [L, 1, 1]. Building them on every call
+    was a third of the encoding's time in the marching's small batches (~200 us a call)."""
+    res = torch.tensor(layout.resolutions, dtype=dtype, device=device)
+    mult = torch.tensor(layout.multipliers(), dtype=torch.int32, device=device)[:, :, None]
+    offset = (torch.arange(layout.levels, dtype=torch.int32, device=device) * layout.table_size)[:, None, None]
+    return res, mult, offset
+
+
 def _corners(x: Tensor, layout: GridLayout, weights: bool = True) -> tuple[Tensor, Tensor | None, Tensor]:
     """Entry indices and trilinear weights of every point's 8 cell corners on every level.
 
@@ -114,17 +126,14 @@ def _corners(x: Tensor, layout: GridLayout, weights: bool = True) -> tuple[Tenso
     P = x.shape[0]
     L = layout.levels
     T = layout.table_size
-    dev = x.device
-    res = torch.tensor(layout.resolutions, dtype=x.dtype, device=dev)
-    mult = torch.tensor(layout.multipliers(), dtype=torch.int32, device=dev)  # [L, 3]
+    res, mult, level_offset = _constants(layout, x.device, x.dtype)
     xt = x.detach().clamp(0.0, 1.0 - 1e-6).t()  # [3, P]
     pos = xt[None] * res[:, None, None]  # [L, 3, P]
     cell = pos.floor()
     frac = pos - cell
-    h0 = cell.to(torch.int32) * mult[:, :, None]  # int32 wrap-around = low bits of the int64 product
-    h1 = h0 + mult[:, :, None]
+    h0 = cell.to(torch.int32) * mult  # int32 wrap-around = low bits of the int64 product
+    h1 = h0 + mult
     hh = torch.stack([h0, h1], 2) & (T - 1)  # [L, 3, 2, P]
-    level_offset = (torch.arange(L, dtype=torch.int32, device=dev) * T)[:, None, None]
     hx = hh[:, 0] | level_offset  # [L, 2, P]; the offset's bits lie above every index bit
     hxy = hh[:, 1, :, None] ^ hx[:, None]  # [L, 2(y), 2(x), P]
     idx = (hh[:, 2, :, None, None] ^ hxy[:, None]).reshape(L, 8, P)
@@ -174,6 +183,16 @@ stays in the cache (4096 points: 2 MB at 16 levels). Whole batches of 150k sampl
 elementwise op stream 70 MB through memory, 3-4x slower per point."""
 
 
+def _encode_blocks(x: Tensor, table: Tensor, layout: GridLayout) -> Tensor:
+    """[P, 3] -> [P, L * F] without autograd, in blocks of :data:`CHUNK` points."""
+    if x.shape[0] <= CHUNK:
+        return _block_encode(x, table, layout)[0]
+    out = x.new_empty(x.shape[0], layout.out_features, dtype=table.dtype)
+    for s in range(0, x.shape[0], CHUNK):
+        out[s : s + CHUNK] = _block_encode(x[s : s + CHUNK], table, layout)[0]
+    return out
+
+
 class _HashEncode(torch.autograd.Function):
     """The encoding, in blocks of :data:`CHUNK` points; the backward recomputes each block's
     corners (cheaper than reading saved [L, 8, P] indices and weights back from memory). With
@@ -183,10 +202,7 @@ class _HashEncode(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x: Tensor, table: Tensor, layout: GridLayout, sink) -> Tensor:
-        P, F, L = x.shape[0], layout.features, layout.levels
-        out = x.new_empty(P, L * F, dtype=table.dtype)
-        for s in range(0, P, CHUNK):
-            out[s : s + CHUNK] = _block_encode(x[s : s + CHUNK], table, layout)[0]
+        out = _encode_blocks(x, table, layout)
         ctx.layout, ctx.sink = layout, sink
         ctx.save_for_backward(x, table)
         return out
@@ -207,7 +223,7 @@ class _HashEncode(torch.autograd.Function):
             grad_table = torch.zeros_like(table)
         if ctx.needs_input_grad[0]:
             grad_x = torch.empty_like(x)
-            res = torch.tensor(layout.resolutions, dtype=table.dtype, device=x.device)
+            res = _constants(layout, x.device, table.dtype)[0]
         for s in range(0, P, CHUNK):
             idx, w, frac = _corners(x[s : s + CHUNK], layout)
             go = grad_out[s : s + CHUNK].reshape(-1, L, F).transpose(0, 1)  # [L, P, F]
@@ -286,7 +302,7 @@ def hash_encode_jacobian(x: Tensor, table: Tensor, layout: GridLayout) -> tuple[
         jac: [3, P, L * F], ``jac[k] = d enc / d x_k`` (inside cells).
     """
     P, E = x.shape[0], layout.out_features
-    res = torch.tensor(layout.resolutions, dtype=table.dtype, device=x.device)
+    res = _constants(layout, x.device, table.dtype)[0]
     enc_t = x.new_empty(P, E, dtype=table.dtype)
     jac_t = x.new_empty(3, P, E, dtype=table.dtype)
     for s in range(0, P, CHUNK):
@@ -311,7 +327,7 @@ def hash_encode_head_gradient(x: Tensor, table: Tensor, layout: GridLayout,
         out [P, ...] (the head's outputs) and grad [P, 3] = ``v . d enc / d x`` (inside cells).
     """
     P, L, F = x.shape[0], layout.levels, layout.features
-    res = torch.tensor(layout.resolutions, dtype=table.dtype, device=x.device)
+    res = _constants(layout, x.device, table.dtype)[0]
     outs, grads = [], []
     for s in range(0, P, CHUNK):
         enc, jac = _block_encode(x[s : s + CHUNK], table, layout, res)
@@ -340,6 +356,8 @@ def hash_encode(x: Tensor, table: Tensor, layout: GridLayout) -> Tensor:
     assert table.shape == (layout.levels * layout.table_size, layout.features), (table.shape, layout)
     if x.shape[0] == 0:
         return table.new_zeros(0, layout.out_features)
+    if not (torch.is_grad_enabled() and (x.requires_grad or table.requires_grad)):
+        return _encode_blocks(x, table, layout)  # the marching's many small no-grad batches
     return _HashEncode.apply(x, table, layout, None)
 
 
