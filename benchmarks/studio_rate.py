@@ -1,6 +1,6 @@
 """The studio's training rate against the CLI's, on the same mesh (issue 19: >= 80 %).
 
-    python benchmarks/studio_rate.py [--data DIR] [--method mesh|nerf] [--iterations 300] [--seconds 20] [--client browser|none]
+    python benchmarks/studio_rate.py [--data DIR] [--method mesh|nerf] [--iterations 300] [--seconds 20] [--client browser|browser-mesh|browser-nocameras|none]
                                      [--options mesh_hz=2 render.refresh_duty=0.05]
 
 Both sides run the default preset on the same dataset from the same state: ``--iterations``
@@ -10,7 +10,8 @@ steps first (the remesh schedule scaled to twice that, so the mesh is mid-run), 
   ``spin_if_idle`` picks), steps the session for ``--seconds``;
 - *studio*: a fresh process, started like ``app.py`` (the studio's wait policy), serves the
   session with one headless Chromium connected in "neural shading" mode and the camera still
-  (``--client none``: no browser; ``browser-mesh``: the browser in "mesh only" mode), and reads the studio's own rate (its status line's it/s)
+  (``--client none``: no browser; ``browser-mesh``: the browser in "mesh only" mode;
+  ``browser-nocameras``: neural shading with the View panel's "Cameras" off), and reads the studio's own rate (its status line's it/s)
   over ``--seconds``.
 
 Prints both rates and their ratio, and what each process ran on.
@@ -72,12 +73,14 @@ else:
     opts = apply_overrides(StudioOptions(autostart=True, eval_every=100), options)  # mesh_hz=2 render.refresh_duty=0.05
     st = Studio(s, ds, port=free_port(), options=opts).start()
     try:
-        if client in ("browser", "browser-mesh"):
+        if client.startswith("browser"):
             from studio.ui.browser import chromium, open_studio
             with chromium(1000, 700) as (_, page):
                 open_studio(page, st.url)
                 page.get_by_label("Render mode").click()
-                page.get_by_role("option", name="neural shading" if client == "browser" else "mesh only").click()
+                page.get_by_role("option", name="mesh only" if client == "browser-mesh" else "neural shading").click()
+                if client == "browser-nocameras":
+                    page.get_by_label("Cameras").click()  # the View panel's checkbox: frusta hidden
                 time.sleep(8.0)  # the first full-resolution view, then a still camera
                 t0, n0 = time.perf_counter(), st.runner.steps_done
                 time.sleep(seconds)
@@ -113,7 +116,7 @@ def main() -> None:
     ap.add_argument("--method", choices=["mesh", "nerf"], default="mesh", help="the method both sides train")
     ap.add_argument("--iterations", type=int, default=300, help="steps before the rates are measured")
     ap.add_argument("--seconds", type=float, default=20.0)
-    ap.add_argument("--client", choices=["browser", "browser-mesh", "none"], default="browser")
+    ap.add_argument("--client", choices=["browser", "browser-mesh", "browser-nocameras", "none"], default="browser")
     ap.add_argument("--studio-env", nargs="*", default=[], metavar="KEY=VALUE",
                     help="environment of the studio process only, e.g. OMP_WAIT_POLICY=ACTIVE or GOMP_SPINCOUNT=20000")
     ap.add_argument("--options", nargs="*", default=[], metavar="KEY=VALUE",

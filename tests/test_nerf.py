@@ -139,6 +139,8 @@ def test_field_normal_is_minus_the_density_gradient_direction():
     f.double()  # the float32 weights, exactly, for the float64 autograd reference
     ref = -torch.nn.functional.normalize(torch.autograd.grad(f.density(x64)[0].sum(), x64)[0], dim=-1)
     assert ((n32.double() - ref).norm(dim=-1) < 1e-3).float().mean() > 0.999
+    s0, g0, n0 = f.density_and_normal(x64[:0].detach())  # no points: empty results of the right shapes
+    assert s0.shape == (0,) and g0.shape == (0, cfg.field.geo_features) and n0.shape == (0, 3)
 
 
 # ---------------------------------------------------------------------------------- rays

@@ -335,8 +335,8 @@ def hash_encode_head_gradient(x: Tensor, table: Tensor, layout: GridLayout,
         vl = v.reshape(-1, L, F).transpose(0, 1)  # [L, p, F]
         grads.append((jac * vl).sum((1, 3)).t())  # [p, 3]
         outs.append(out)
-    if not outs:
-        return table.new_zeros(0), x.new_zeros(0, 3)
+    if not outs:  # no points: the head's outputs of an empty encoding
+        return head(table.new_zeros(0, layout.out_features))[0], x.new_zeros(0, 3)
     return torch.cat(outs), torch.cat(grads)
 
 
