@@ -268,6 +268,40 @@ def test_front_to_back_marching_keeps_what_evaluating_every_sample_keeps(tiny):
     torch.testing.assert_close(fast.sigma, s.field.density(every.x[keep])[0].detach())
 
 
+def test_the_training_pass_gradients_equal_one_autograd_graph(tiny):
+    """render_rays with a loss: the no-grad marching (its kept samples' encodings reused), the
+    loss differentiated through the compositing only, then the field again in blocks, against
+    one plain autograd graph over the same kept samples."""
+    from studio.nerf.render import FIELD_CHUNK, composite, march_terminate, render_rays
+
+    s, cams, img, *_ = tiny
+    f = s.field
+    v, u = torch.meshgrid(torch.arange(24), torch.arange(24), indexing="ij")
+    uv = torch.stack([u, v], -1).reshape(-1, 2).float()
+    o, d, _ = pixel_rays(s.cameras, torch.full((len(uv),), 4), uv)
+    target = img[4].reshape(-1, 3)
+    jitter = torch.rand(len(uv), generator=torch.Generator().manual_seed(7))
+
+    def loss_fn(out):
+        return {"total": ((out["color"] - target) ** 2).mean() + out["opacity"].mean()}
+
+    params = [f.encoding.table, *f.mlp_parameters()]
+    for p in params:
+        p.grad = None
+    out = render_rays(f, s.grid, o, d, s.step_size, jitter=jitter, early_stop=0.05, loss_fn=loss_fn)
+    fast = [p.grad.clone() for p in params]
+    k = march_terminate(f, s.grid, o, d, s.step_size, jitter, early_stop=0.05)
+    assert int(out["samples"]) == len(k.t) > FIELD_CHUNK // 8
+    for p in params:
+        p.grad = None
+    sigma, geo = f.density(k.x)
+    rgb = f.color(geo, d[k.ray])
+    loss_fn(composite(sigma, rgb, k.t, s.step_size, k.ray, len(uv)))["total"].backward()
+    for a, b in zip(fast, (p.grad for p in params)):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-7)
+    assert float(fast[0].abs().sum()) > 0  # the table's gradient reached it
+
+
 def test_density_normals_skip_only_the_samples_under_the_weight_floor(tiny):
     from studio.nerf.render import density_normals, march_terminate
 

@@ -118,10 +118,16 @@ class RadianceField(nn.Module):
     def _unit(self, x: Tensor) -> Tensor:
         return (x + 1) * 0.5  # [-1, 1]^3 -> the encoding's unit cube
 
-    def density(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """x [P, 3] normalized -> (sigma [P] >= 0 per normalized length, geo [P, geo_features])."""
-        h = self.density_net(self.encoding(self._unit(x)))
+    def density(self, x: Tensor, enc: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """x [P, 3] normalized -> (sigma [P] >= 0 per normalized length, geo [P, geo_features]).
+        ``enc``: :meth:`encode` of ``x`` from before (not recomputed; the table's gradient still flows)."""
+        h = self.density_net(self.encoding(self._unit(x), enc))
         return trunc_exp(h[:, 0] + self._bias), h[:, 1:]
+
+    @torch.no_grad()
+    def encode(self, x: Tensor) -> Tensor:
+        """[P, 3] normalized -> [P, L * F] the hash encoding, without autograd."""
+        return self.encoding(self._unit(x))
 
     @torch.no_grad()
     def density_and_normal(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:

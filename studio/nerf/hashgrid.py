@@ -201,8 +201,8 @@ class _HashEncode(torch.autograd.Function):
     default table) cost 20 ms of page faults alone."""
 
     @staticmethod
-    def forward(ctx, x: Tensor, table: Tensor, layout: GridLayout, sink) -> Tensor:
-        out = _encode_blocks(x, table, layout)
+    def forward(ctx, x: Tensor, table: Tensor, layout: GridLayout, sink, given: Tensor | None = None) -> Tensor:
+        out = _encode_blocks(x, table, layout) if given is None else given.clone()
         ctx.layout, ctx.sink = layout, sink
         ctx.save_for_backward(x, table)
         return out
@@ -231,7 +231,7 @@ class _HashEncode(torch.autograd.Function):
                 _scatter_grad(grad_table, idx, w, go)
             if grad_x is not None:
                 grad_x[s : s + CHUNK] = _position_grad(table, idx, frac, go, res).to(x.dtype)
-        return grad_x, None if ctx.sink is not None else grad_table, None, None
+        return grad_x, None if ctx.sink is not None else grad_table, None, None, None
 
 
 def _trilinear(g: Tensor, frac: Tensor, res: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
@@ -406,16 +406,20 @@ class HashGrid(torch.nn.Module):
     def out_features(self) -> int:
         return self.layout.out_features
 
-    def forward(self, x: Tensor) -> Tensor:  # [P, 3] in [0, 1]^3 -> [P, L * F]
+    def forward(self, x: Tensor, given: Tensor | None = None) -> Tensor:  # [P, 3] in [0, 1]^3 -> [P, L * F]
         """:func:`hash_encode` of ``x`` with the module's table. Under autograd the table's
         gradient is accumulated in place into ``table.grad`` (kept allocated: clear it with
         ``optimizer.zero_grad(set_to_none=False)``); it reaches ``table.grad`` only, not
-        ``torch.autograd.grad`` (use :func:`hash_encode` for that)."""
+        ``torch.autograd.grad`` (use :func:`hash_encode` for that).
+
+        ``given``: this table's encoding of ``x``, computed earlier without autograd (the
+        marching's): returned as the result (a copy under autograd, whose backward is the
+        encoding's), not recomputed."""
         assert x.dim() == 2 and x.shape[1] == 3, x.shape
         if x.shape[0] == 0:
             return self.table.new_zeros(0, self.layout.out_features)
         if torch.is_grad_enabled() and self.table.requires_grad:
             # a detached alias that requires grad makes autograd call the backward, which adds
             # the gradient into self.table.grad and returns none for the alias
-            return _HashEncode.apply(x, self.table.detach().requires_grad_(), self.layout, self)
-        return hash_encode(x, self.table, self.layout)
+            return _HashEncode.apply(x, self.table.detach().requires_grad_(), self.layout, self, given)
+        return hash_encode(x, self.table, self.layout) if given is None else given

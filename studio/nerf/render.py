@@ -183,20 +183,29 @@ class KeptSamples:
     geo: Tensor  # [S, G]
     candidates: int  # samples in occupied cells the marcher generated
     evaluated: int  # of those, whose density was computed
+    enc: Tensor | None = None  # [S, L * F] their hash encodings (``keep_encoding``), else None
 
 
-def _density(field: RadianceField, x: Tensor) -> tuple[Tensor, Tensor]:
-    """Density and features in cache-sized blocks (no autograd)."""
+def _density(field: RadianceField, x: Tensor, keep_encoding: bool = False) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Density, features and (with ``keep_encoding``) the encoding, in cache-sized blocks (no autograd)."""
+    def block(xb: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+        enc = field.encode(xb) if keep_encoding else None
+        return (*field.density(xb, enc), enc)
+
     if len(x) <= FIELD_CHUNK:
-        return field.density(x)
-    parts = [field.density(x[c : c + FIELD_CHUNK]) for c in range(0, len(x), FIELD_CHUNK)]
-    return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+        return block(x)
+    parts = [block(x[c : c + FIELD_CHUNK]) for c in range(0, len(x), FIELD_CHUNK)]
+    return (torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts]),
+            torch.cat([p[2] for p in parts]) if keep_encoding else None)
 
 
 @torch.no_grad()
 def march_terminate(field: RadianceField, grid: OccupancyGrid, o: Tensor, d: Tensor, step: float,
-                    jitter: Tensor | None = None, early_stop: float = 1e-4, alpha_min: float = 1e-4) -> KeptSamples:
+                    jitter: Tensor | None = None, early_stop: float = 1e-4, alpha_min: float = 1e-4,
+                    keep_encoding: bool = False) -> KeptSamples:
     """:func:`march` and early termination in one front-to-back pass, without autograd.
+    With ``keep_encoding`` the kept samples' hash encodings come along (``KeptSamples.enc``),
+    so that the training's gradient pass need not compute them again.
 
     The coarse grid gives every ray its occupied intervals in order; then in rounds (each
     ray's first occupied interval, the next one, then 2, 4, ... more of the rays still
@@ -259,14 +268,15 @@ def march_terminate(field: RadianceField, grid: OccupancyGrid, o: Tensor, d: Ten
         ray, m, t, x = ray.index_select(0, occd), m.index_select(0, occd), t.index_select(0, occd), x.index_select(0, occd)
         counts_ce[0] += len(t)
         if len(t):
-            kept += _front_to_back(field, ray, m, t, x, depth, step, stop, tau_min, counts_ce)
+            kept += _front_to_back(field, ray, m, t, x, depth, step, stop, tau_min, counts_ce, keep_encoding=keep_encoding)
     candidates, evaluated = counts_ce
     if not kept:
         return dataclasses.replace(none, candidates=candidates, evaluated=evaluated)
     key = torch.cat([kp[0] * (K * n_f) + kp[1] for kp in kept])
     idx = torch.argsort(key)
-    cat = [torch.cat([kp[i] for kp in kept]).index_select(0, idx) for i in range(2, 6)]
-    return KeptSamples(key.index_select(0, idx) // (K * n_f), cat[0], cat[1], cat[2], cat[3], candidates, evaluated)
+    cat = [torch.cat([kp[i] for kp in kept]).index_select(0, idx) for i in range(2, 7 if keep_encoding else 6)]
+    return KeptSamples(key.index_select(0, idx) // (K * n_f), cat[0], cat[1], cat[2], cat[3], candidates, evaluated,
+                       cat[4] if keep_encoding else None)
 
 
 def _nz(mask: Tensor) -> Tensor:
@@ -275,10 +285,11 @@ def _nz(mask: Tensor) -> Tensor:
 
 
 def _front_to_back(field: RadianceField, ray: Tensor, m: Tensor, t: Tensor, x: Tensor, depth: Tensor, step: float,
-                   stop: float, tau_min: float, counts: list[int], first: int = 2) -> list[tuple[Tensor, ...]]:
+                   stop: float, tau_min: float, counts: list[int], first: int = 2,
+                   keep_encoding: bool = False) -> list[tuple[Tensor, ...]]:
     """Evaluate candidates (sorted by ray, then distance) in rounds of each live ray's next
     ``first``, 2 ``first``, 4 ``first``... samples, adding their optical depth into ``depth`` [R]
-    (float64) in place; returns the kept samples' (ray, m, t, x, sigma, geo) per round."""
+    (float64) in place; returns the kept samples' (ray, m, t, x, sigma, geo[, enc]) per round."""
     n = len(t)
     c = torch.bincount(ray)
     rank = torch.arange(n, device=t.device) - (torch.cumsum(c, 0) - c).index_select(0, ray)
@@ -295,7 +306,7 @@ def _front_to_back(field: RadianceField, ray: Tensor, m: Tensor, t: Tensor, x: T
         if len(idx) == 0:
             break
         r = ray.index_select(0, idx)
-        sigma, geo = _density(field, x.index_select(0, idx))
+        sigma, geo, enc = _density(field, x.index_select(0, idx), keep_encoding)
         counts[1] += len(idx)
         tau = sigma * step
         T = transmittance(tau, r, len(depth)) * torch.exp(-depth.index_select(0, r)).to(tau.dtype)
@@ -303,7 +314,8 @@ def _front_to_back(field: RadianceField, ray: Tensor, m: Tensor, t: Tensor, x: T
         depth.index_add_(0, r, tau.double())
         ik = idx.index_select(0, keep)
         out.append((r.index_select(0, keep), m.index_select(0, ik), t.index_select(0, ik), x.index_select(0, ik),
-                    sigma.index_select(0, keep), geo.index_select(0, keep)))
+                    sigma.index_select(0, keep), geo.index_select(0, keep))
+                   + ((enc.index_select(0, keep),) if keep_encoding else ()))
     return out
 
 
@@ -376,7 +388,7 @@ def render_rays(field: RadianceField, grid: OccupancyGrid, o: Tensor, d: Tensor,
     prof = profiler if profiler is not None else _null_profiler
     R = o.shape[0]
     with prof("marching and early termination"):
-        s = march_terminate(field, grid, o, d, step, jitter, early_stop, alpha_min)
+        s = march_terminate(field, grid, o, d, step, jitter, early_stop, alpha_min, keep_encoding=loss_fn is not None)
     ray, t, x = s.ray, s.t, s.x
     dirs = d[ray]
     lt = None if light is None else light[ray]
@@ -408,7 +420,7 @@ def render_rays(field: RadianceField, grid: OccupancyGrid, o: Tensor, d: Tensor,
             with prof("field backward"), torch.enable_grad():
                 for c in range(0, len(x), FIELD_CHUNK):
                     sl = slice(c, c + FIELD_CHUNK)
-                    sg, gf = field.density(x[sl])
+                    sg, gf = field.density(x[sl], None if s.enc is None else s.enc[sl])
                     col = field.color(gf, dirs[sl], None if lt is None else lt[sl], None if n_in is None else n_in[sl])
                     torch.autograd.backward([sg, col], [sigma_l.grad[sl], rgb_l.grad[sl]])
     if normals:
