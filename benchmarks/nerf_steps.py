@@ -4,9 +4,9 @@
 
 ``RUN`` is a finished NeRF run folder (``reconstruct DATA --out RUN --method nerf``): its
 trained field and occupancy grid are loaded into a fresh ``NerfSession`` on the run's dataset
-(its split), put at iteration ``optim.iterations - steps - 24``, stepped 8 times to warm up (the late phase: few samples per
-ray, the occupancy updates due every 16 iterations) and stepped ``--steps`` times under the
-session's profiler. With ``--baseline`` (a checkout of another commit, e.g. ``git worktree add
+(its split), put at iteration ``optim.iterations - steps - 24`` (the late phase: few samples per
+ray, the occupancy updates due every 16 iterations), stepped 8 times to warm up and then
+``--steps`` times under the session's profiler. With ``--baseline`` (a checkout of another commit, e.g. ``git worktree add
 /tmp/base HEAD~3``) the same is done with that code in its own process, the two alternating
 ``--repeats`` times so that a drifting machine moves both alike. Prints the medians of each stage's
 mean per iteration, their ratio, and what it ran on. A fresh Adam state in both: the step's
