@@ -163,6 +163,7 @@ def test_training_completes_at_the_iteration_count(studio):
 
 def test_step_once_and_reset_restore_the_initial_mesh(studio):
     s = studio.session
+    studio.panels.view.mode.value = "mesh only"  # the mesh node in view: its vertices follow each step
     V0, F0 = s.mesh_world()
     for _ in range(3):
         studio.runner.step_once()
@@ -176,6 +177,21 @@ def test_step_once_and_reset_restore_the_initial_mesh(studio):
     np.testing.assert_allclose(V2, V0, atol=1e-6)
     np.testing.assert_array_equal(F2, F0)
     assert wait_until(lambda: np.allclose(studio.scene.mesh.vertices * studio.scene.scale, V0, atol=1e-6))
+
+
+def test_a_hidden_mesh_gets_no_vertex_pushes_and_the_newest_mesh_when_shown(studio):
+    view, scene = studio.panels.view, studio.scene
+    assert view.mode.value == "neural shading" and not scene.mesh_visible  # the rendered image shows the surface
+    V0, n0 = scene.mesh.vertices.copy(), len(studio.mesh_pushes)
+    for _ in range(3):
+        studio.runner.step_once()
+    assert wait_until(lambda: studio._seen == studio.runner.published.version)  # the ui thread has handled the steps
+    assert len(studio.mesh_pushes) == n0 and np.array_equal(scene.mesh.vertices, V0)  # nothing sent for a hidden node
+    V1, _ = studio.session.mesh_world()
+    assert np.abs(V1 - V0 * scene.scale).max() > 1e-4
+    view.wireframe.value = True  # drawn over the image: shown, with the newest vertices first
+    assert scene.mesh_visible and len(studio.mesh_pushes) == n0 + 1
+    np.testing.assert_allclose(scene.mesh.vertices * scene.scale, V1, atol=1e-5)
 
 
 def test_remesh_replaces_the_browser_mesh(studio):

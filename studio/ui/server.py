@@ -4,8 +4,10 @@ The runner trains (its module doc holds the threading contract); this view only 
 steers it:
 
 - the *ui* thread waits for the runner's next :class:`~studio.ui.runner.Published` mesh and
-  pushes it to the browsers (only the vertices between remeshes, the whole mesh after one),
-  highlights the sampled view's frustum, and refreshes the panels;
+  pushes it to the browsers (only the vertices between remeshes, the whole mesh after one;
+  vertices not while the mesh node is hidden, as in the neural modes: every scene change
+  keeps viser's client drawing for a quarter second, for nothing there), highlights the
+  sampled view's frustum, and refreshes the panels;
 - one :class:`~studio.ui.render_thread.ClientRenderer` per browser renders its camera from
   the runner's snapshots;
 - GUI callbacks (viser's thread pool) call the runner's methods, never the session directly.
@@ -77,6 +79,14 @@ class StudioOptions(RunnerOptions):
     initial_mode: str = "neural shading"
     """Render mode shown first (a key of ``RENDER_MODES``)."""
     title: str = "NDS studio"
+    highlight_hz: float = 1.0
+    """Frustum highlights (the views the last step sampled) per second at most when no mesh
+    push carries them (the neural modes, where the mesh node is hidden); with the mesh in view
+    each push carries one."""
+    shadows: bool = False
+    """Let viser's default lights cast shadows in the browser. Off by default: three cascaded
+    1024^2 shadow maps re-drawn every frame made a browser without a GPU (software WebGL)
+    spend most of a core on the scene while the studio trains on the same machine."""
     render: RenderOptions = dataclasses.field(default_factory=RenderOptions)
 
 
@@ -169,6 +179,8 @@ class Studio:
         self._stop = threading.Event()
         self._ui_thread: threading.Thread | None = None
         self._pushed: tuple[int, int] = (0, -1)  # (publication version, topology) in the browsers
+        self._seen = 0  # the newest publication version the ui thread has handled
+        self._push_lock = threading.Lock()
 
     # ================================================================== life cycle
     @property
@@ -195,10 +207,12 @@ class Studio:
         self.server = server if server is not None else viser.ViserServer(host=self.host, port=self.port, verbose=False)
         self.port = self.server.get_port()
         self.server.gui.configure_theme(control_width="large", dark_mode=True, show_share_button=False)
+        self.server.scene.configure_default_lights(enabled=True, cast_shadow=self.options.shadows)
         pub = self.runner.published
         self.scene = SceneNodes(self.server, self.dataset, pub.vertices, pub.faces, self.options.thumbnail,
                                 self._frustum_click_handler, self.session.log)
         self._pushed = (pub.version, pub.topology)
+        self._seen = pub.version
         p = self.panels
         p.run = RunPanel(self)
         p.view = ViewPanel(self)
@@ -378,18 +392,21 @@ class Studio:
 
     # ================================================================== ui thread
     def _ui_loop(self) -> None:
-        next_gui = next_plot = 0.0
+        next_gui = next_plot = next_highlight = 0.0
         while not self._stop.is_set():
-            pub = self.runner.wait_published(self._pushed[0], timeout=1.0 / self.options.gui_hz)
+            pub = self.runner.wait_published(self._seen, timeout=1.0 / self.options.gui_hz)
             if self._stop.is_set():
                 break
             try:
-                if self._push_mesh(pub):
-                    # with the mesh, not on every wake: each scene change makes viser's client draw
-                    # continuously for a quarter second (README, "Performance")
+                pushed = self._push_mesh(pub)
+                self._seen = pub.version
+                now = time.monotonic()
+                if pushed or now >= next_highlight:
+                    # with the mesh, or at highlight_hz, not on every wake: each scene change makes
+                    # viser's client draw continuously for a quarter second (README, "Performance")
+                    next_highlight = now + 1.0 / self.options.highlight_hz
                     views = set(self.session.last_views) if self.session.iteration > 0 else set()
                     self.scene.highlight(views)
-                now = time.monotonic()
                 if now >= next_gui:
                     next_gui = now + 1.0 / self.options.gui_hz
                     self._refresh("refresh")
@@ -409,14 +426,26 @@ class Studio:
             if fn is not None:
                 fn()
 
-    def _push_mesh(self, pub) -> bool:
-        """Send the published mesh unless the client has it; True when sent."""
-        version, topology = self._pushed
-        if pub.version == version:
-            return False
-        full = pub.topology != topology
-        self.scene.set_mesh(pub.vertices, pub.faces if full else None)
-        self._pushed = (pub.version, pub.topology)
+    def style_mesh(self, visible: bool, wireframe: bool) -> None:
+        """Show or hide the mesh node; shown, it gets the newest mesh first (vertices wait
+        while it is hidden, see ``_push_mesh``)."""
+        if visible:
+            self._push_mesh(self.runner.published, hidden_too=True)
+        self.scene.style_mesh(visible, wireframe)
+
+    def _push_mesh(self, pub, hidden_too: bool = False) -> bool:
+        """Send the published mesh unless the browsers have it; True when sent. New vertices
+        on the same faces wait while the mesh node is hidden (``hidden_too`` sends them anyway);
+        a new topology (a remesh, a radiance field's new mesh) is always sent."""
+        with self._push_lock:
+            version, topology = self._pushed
+            if pub.version == version:
+                return False
+            full = pub.topology != topology
+            if not (full or hidden_too or self.scene.mesh_visible):
+                return False
+            self.scene.set_mesh(pub.vertices, pub.faces if full else None)
+            self._pushed = (pub.version, pub.topology)
         now = time.perf_counter()
         self.mesh_pushes.append(dict(iteration=pub.iteration, time=now, lag=now - pub.oldest, full=full))
         del self.mesh_pushes[:-2000]

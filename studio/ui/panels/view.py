@@ -84,7 +84,7 @@ class ViewPanel:
         return self.mode.value == "mesh only" or bool(self.wireframe.value)
 
     def style_mesh(self) -> None:
-        self.view.scene.style_mesh(self.mesh_visible(), bool(self.wireframe.value))
+        self.view.style_mesh(self.mesh_visible(), bool(self.wireframe.value))
 
     def sun_camera(self) -> np.ndarray | None:
         """[3] the sliders' sun in camera axes, or None without sliders."""
