@@ -15,7 +15,8 @@ Phases, on the embedded satellite scene (or DATA) with the "fast" preset:
    camera must stay still); then the same with training paused, for reference.
 
 The mesh lag is measured server-side for every push to the browser: from the end of the
-oldest step not yet shown to the push. Prints a table with the targets.
+oldest step not yet shown to the push (pushes happen while the mesh node is shown: in the
+``sim`` baselines' "mesh only" mode, not under the neural view). Prints a table with the targets.
 """
 
 from __future__ import annotations
@@ -257,7 +258,8 @@ def run(args) -> int:
             ("  after the camera stops",
              f"{1e3 * np.median(latencies):.0f} ms median"
              f" (incl. {1e3 * studio.options.render.still_delay:.0f} ms still delay)", ""),
-            ("mesh lag behind the session", f"{lag_max:.2f} s max, {lag_p95:.2f} s p95 ({n_push} pushes)", "<= 1 s"),
+            ("mesh lag behind the session", f"{lag_max:.2f} s max, {lag_p95:.2f} s p95 ({n_push} pushes)" if n_push else
+             "- (no pushes: the mesh node is hidden in neural shading, its vertices wait until it is shown)", "<= 1 s"),
         ]
     finally:
         studio.stop()
