@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import threading
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -28,6 +27,7 @@ from studio.cameras import Cameras
 from studio.config import ReconConfig, config_to_dict
 from studio.geometry import MeshTopology, face_cross, mean_edge_length, safe_remesh, vertex_normals
 from studio.geometry.visual_hull import load_init_mesh, sphere_mesh, visual_hull
+from studio.locks import WaitAwareRLock
 from studio.losses import (
     LossWeights,
     edge_length_loss,
@@ -103,7 +103,7 @@ class ReconstructionSession:
         # the session's own copy: GUI edits and the light switch never reach the caller's config
         self.config = copy.deepcopy(config) if config is not None else ReconConfig()
         self.device = torch.device(device)
-        self.lock = threading.RLock()
+        self.lock = WaitAwareRLock()  # re-entrant; knows whether a GUI thread waits (studio.locks)
         self.messages: list[str] = []
         self._log_fn = log
         self.profiler = Profiler(enabled=profile, sync=self.device.type == "cuda")

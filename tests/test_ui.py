@@ -101,6 +101,21 @@ def test_gui_weights_and_learning_rates_reach_the_session(studio):
     assert h["total"][-1] == pytest.approx(total, rel=1e-4)
 
 
+def test_a_gui_edit_gets_the_session_lock_while_training_runs(studio):
+    s = studio.session
+    studio.runner.resume()
+    assert wait_until(lambda: s.iteration >= 2)  # the training thread steps, taking the lock each step
+    n = s.iteration
+    assert s.lock.acquire(timeout=10)  # handed over between two steps: the trainer yields to a waiter
+    try:
+        at = s.iteration
+        assert studio.runner.state == "training" and at >= n
+    finally:
+        s.lock.release()
+    assert wait_until(lambda: s.iteration > at)  # and it goes on after
+    studio.runner.pause()
+
+
 def test_gui_remesh_controls_and_iterations(studio):
     s = studio.session
     studio.panels.remesh.schedule.value = "30, 10 20"

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import copy
 import math
-import threading
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -36,6 +35,7 @@ from studio.nerf.config import NerfConfig, nerf_config_to_dict
 from studio.nerf.field import RadianceField
 from studio.nerf.mesh import extract_mesh
 from studio.nerf.occupancy import OccupancyGrid, footprint
+from studio.locks import WaitAwareRLock
 from studio.nerf.render import FieldSnapshot, distortion, pixel_rays, render_rays
 from studio.precision import PrecisionChoice, resolve_precision
 from studio.profiling import Profiler
@@ -93,7 +93,7 @@ class NerfSession:
         self.config = copy.deepcopy(config) if config is not None else NerfConfig()
         cfg = self.config
         self.device = torch.device(device)
-        self.lock = threading.RLock()
+        self.lock = WaitAwareRLock()  # re-entrant; knows whether a GUI thread waits (studio.locks)
         self.messages: list[str] = []
         self._log_fn = log
         self.profiler = Profiler(enabled=profile, sync=self.device.type == "cuda")

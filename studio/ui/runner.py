@@ -346,9 +346,11 @@ class Runner:
                     continue
                 self._after_step()
                 self._autosave(r.remeshed)
-            # Let GUI callbacks, snapshots and the eval thread take the lock between steps:
-            # a lock released and re-acquired at once by the same thread is rarely handed over.
-            time.sleep(0.002)
+            # Let GUI callbacks, snapshots and the eval thread take the lock between steps: a lock
+            # released and re-acquired at once by the same thread is rarely handed over. Only when
+            # one waits (a sleep after every step was ~5 % of the training time; studio.locks).
+            if s.lock.waiting:
+                time.sleep(0.002)
 
     def _finish_turn(self) -> None:
         """After the last iteration (lock held): the shader polish a few steps a turn, then done."""
