@@ -1,6 +1,6 @@
 """The studio's training rate against the CLI's, on the same mesh (issue 19: >= 80 %).
 
-    python benchmarks/studio_rate.py [--data DIR] [--method mesh|nerf] [--iterations 300] [--seconds 20] [--client browser|browser-mesh|browser-nocameras|none]
+    python benchmarks/studio_rate.py [--data DIR] [--method mesh|nerf] [--iterations 300] [--seconds 20] [--repeats 1] [--client browser|browser-mesh|browser-nocameras|none]
                                      [--options mesh_hz=2 render.refresh_duty=0.05]
 
 Both sides run the default preset on the same dataset from the same state: ``--iterations``
@@ -14,6 +14,9 @@ steps first (the remesh schedule scaled to twice that, so the mesh is mid-run), 
   ``browser-nocameras``: neural shading with the View panel's "Cameras" off), and reads the studio's own rate (its status line's it/s)
   over ``--seconds``.
 
+With ``--repeats N`` the two alternate N times (CLI, studio, CLI, ...), so that a machine whose
+speed drifts moves both sides alike; the table gives each pair and the medians.
+
 Prints both rates and their ratio, and what each process ran on.
 """
 
@@ -21,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -110,6 +114,24 @@ def child(mode: str, data: str, iterations: int, seconds: float, client: str, en
     return json.loads(line[7:])
 
 
+def wait_for_idle(timeout: float = 60.0) -> None:
+    """Wait until under a quarter of a core is busy (a browser of the last studio run may still
+    be closing): ``spin_if_idle`` would otherwise leave the CLI side's threads sleeping."""
+    import os
+    import time
+
+    sys.path.insert(0, str(ROOT))
+    user_policy = os.environ.get("OMP_WAIT_POLICY")
+    from studio import _busy_cores
+
+    if user_policy is None:  # importing studio set PASSIVE here: the children must not inherit it
+        os.environ.pop("OMP_WAIT_POLICY", None)
+
+    end = time.monotonic() + timeout
+    while _busy_cores() >= 0.25 and time.monotonic() < end:
+        time.sleep(0.5)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default=None, help="dataset (default: the embedded satellite)")
@@ -121,18 +143,33 @@ def main() -> None:
                     help="environment of the studio process only, e.g. OMP_WAIT_POLICY=ACTIVE or GOMP_SPINCOUNT=20000")
     ap.add_argument("--options", nargs="*", default=[], metavar="KEY=VALUE",
                     help="StudioOptions fields of the studio process, e.g. mesh_hz=2 render.refresh_duty=0.05")
+    ap.add_argument("--repeats", type=int, default=1, help="CLI / studio pairs, alternated (medians reported)")
     args = ap.parse_args()
     data = args.data or str(default_scene_path())
-    cli = child("cli", data, args.iterations, args.seconds, args.client, method=args.method)
-    st = child("studio", data, args.iterations, args.seconds, args.client, dict(a.split("=", 1) for a in args.studio_env),
-               args.options, method=args.method)
+    env = dict(a.split("=", 1) for a in args.studio_env)
+    pairs = []
+    for _ in range(max(1, args.repeats)):
+        wait_for_idle()  # the CLI side chooses its wait policy as reconstruct does: on an idle machine
+        cli = child("cli", data, args.iterations, args.seconds, args.client, method=args.method)
+        st = child("studio", data, args.iterations, args.seconds, args.client, env, args.options, method=args.method)
+        pairs.append((cli, st))
+    cli, st = pairs[0]
     print(f"machine: {cli['machine']}")
     what = f"{cli['faces']} faces" if args.method == "mesh" else "radiance field"
     print(f"{data}: {args.method} method, {what} after {args.iterations} iterations")
-    print(f"{'':>8} {'policy':>8} {'it/s':>7}")
-    print(f"{'CLI':>8} {cli['policy']:>8} {cli['rate']:>7.2f}")
-    print(f"{'studio':>8} {st['policy'] + (' ' + ' '.join(args.studio_env) if args.studio_env else ''):>8} {st['rate']:>7.2f}  (status line {st['status_rate']:.2f}; client {args.client}{'; ' + ' '.join(args.options) if args.options else ''})")
-    print(f"studio / CLI = {100 * st['rate'] / cli['rate']:.0f}%  (goal >= 80%)")
+    extra = f"client {args.client}" + ("; " + " ".join(args.options) if args.options else "") \
+        + ("; " + " ".join(args.studio_env) if args.studio_env else "")
+    print(f"studio: {st['policy']} threads ({extra})")
+    print(f"{'pair':>5} {'CLI it/s':>9} {'CLI policy':>11} {'studio it/s':>12} {'status line':>12} {'studio/CLI':>11}")
+    ratios = []
+    for k, (c, t) in enumerate(pairs):
+        ratios.append(t["rate"] / c["rate"])
+        print(f"{k:>5} {c['rate']:>9.2f} {c['policy']:>11} {t['rate']:>12.2f} {t['status_rate']:>12.2f} {100 * ratios[-1]:>10.0f}%")
+    if len(pairs) > 1:
+        med = lambda v: float(statistics.median(v))  # noqa: E731
+        print(f"{'med.':>5} {med([c['rate'] for c, _ in pairs]):>9.2f} {'':>11} {med([t['rate'] for _, t in pairs]):>12.2f} "
+              f"{med([t['status_rate'] for _, t in pairs]):>12.2f} {100 * med(ratios):>10.0f}%")
+    print(f"studio / CLI = {100 * statistics.median(ratios):.0f}%  (goal >= 80%)")
 
 
 if __name__ == "__main__":

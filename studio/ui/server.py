@@ -83,10 +83,6 @@ class StudioOptions(RunnerOptions):
     """Frustum highlights (the views the last step sampled) per second at most when no mesh
     push carries them (the neural modes, where the mesh node is hidden); with the mesh in view
     each push carries one."""
-    shadows: bool = False
-    """Let viser's default lights cast shadows in the browser. Off by default: three cascaded
-    1024^2 shadow maps re-drawn every frame made a browser without a GPU (software WebGL)
-    spend most of a core on the scene while the studio trains on the same machine."""
     render: RenderOptions = dataclasses.field(default_factory=RenderOptions)
 
 
@@ -207,7 +203,6 @@ class Studio:
         self.server = server if server is not None else viser.ViserServer(host=self.host, port=self.port, verbose=False)
         self.port = self.server.get_port()
         self.server.gui.configure_theme(control_width="large", dark_mode=True, show_share_button=False)
-        self.server.scene.configure_default_lights(enabled=True, cast_shadow=self.options.shadows)
         pub = self.runner.published
         self.scene = SceneNodes(self.server, self.dataset, pub.vertices, pub.faces, self.options.thumbnail,
                                 self._frustum_click_handler, self.session.log)
