@@ -1,6 +1,6 @@
 """The studio's training rate against the CLI's, on the same mesh (issue 19: >= 80 %).
 
-    python benchmarks/studio_rate.py [--data DIR] [--method mesh|nerf] [--iterations 300] [--seconds 20] [--repeats 1] [--client browser|browser-mesh|browser-nocameras|none]
+    python benchmarks/studio_rate.py [--data DIR] [--method mesh|nerf] [--iterations 300] [--seconds 20] [--repeats 3] [--client browser|browser-mesh|browser-nocameras|none]
                                      [--options mesh_hz=2 render.refresh_duty=0.05]
 
 Both sides run the default preset on the same dataset from the same state: ``--iterations``
@@ -143,7 +143,7 @@ def main() -> None:
                     help="environment of the studio process only, e.g. OMP_WAIT_POLICY=ACTIVE or GOMP_SPINCOUNT=20000")
     ap.add_argument("--options", nargs="*", default=[], metavar="KEY=VALUE",
                     help="StudioOptions fields of the studio process, e.g. mesh_hz=2 render.refresh_duty=0.05")
-    ap.add_argument("--repeats", type=int, default=1, help="CLI / studio pairs, alternated (medians reported)")
+    ap.add_argument("--repeats", type=int, default=3, help="CLI / studio pairs, alternated (medians reported)")
     args = ap.parse_args()
     data = args.data or str(default_scene_path())
     env = dict(a.split("=", 1) for a in args.studio_env)
