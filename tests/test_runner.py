@@ -256,6 +256,41 @@ def test_held_out_evaluations_take_at_most_their_share_of_the_time(dataset, monk
         runner.stop()
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice values are Linux's")
+def test_held_out_evaluations_run_at_a_lower_priority_than_training(dataset, monkeypatch):
+    import studio.ui.runner as runner_module
+
+    def priority() -> int:
+        return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    base = priority()
+    seen: dict[str, list[int]] = {"eval": [], "train": []}
+    scores = runner_module.mean_scores
+
+    def scoring(snap, views):
+        seen["eval"].append(priority())
+        return scores(snap, views)
+
+    monkeypatch.setattr(runner_module, "mean_scores", scoring)
+    s = make_session(dataset, iterations=6)
+    step = s.step
+
+    def stepping():
+        seen["train"].append(priority())
+        return step()
+
+    s.step = stepping
+    opts = RunnerOptions(eval_every=2, eval_duty=1.0, eval_resolution=32, eval_nice=7)
+    runner = Runner(s, dataset, opts).start()
+    try:
+        assert wait_until(lambda: runner.state == "completed" and 6 in runner.eval_history["iteration"], timeout=60)
+    finally:
+        runner.stop()
+    assert set(seen["train"]) == {base}  # training keeps the process's priority
+    assert seen["eval"] and set(seen["eval"]) == {min(19, base + 7)}
+    assert priority() == base
+
+
 def test_training_threads_leave_a_core_to_the_view():
     from studio.ui.runner_options import training_threads
 

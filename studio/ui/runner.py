@@ -53,7 +53,7 @@ from studio.cameras import Cameras
 from studio.data import Dataset
 from studio.runio import RunInfo, load_session_state
 from studio.ui.methods import Method, method_for
-from studio.ui.runner_options import RunnerOptions, training_threads
+from studio.ui.runner_options import RunnerOptions, lower_priority, training_threads
 from studio.ui.runstats import DutyCycle, StepRate, TimingWindow, eval_views, mean_scores
 
 State = Literal["training", "paused", "completed"]
@@ -524,6 +524,7 @@ class Runner:
         if held is None:
             return
         torch.set_num_threads(1)  # background work: leave the cores to training and the views
+        lower_priority(self.options.eval_nice)
         views = self.eval_views()
         while not self._stop.is_set():
             self._eval_wanted.wait(timeout=1.0)

@@ -20,6 +20,9 @@ class RunnerOptions:
     eval_duty: float = 0.1
     """... and at most this share of the wall time (1: by iteration only); it shares the cores
     with training (README, "Performance"). The last iteration's score always comes."""
+    eval_nice: int = 10
+    """Nice value of the evaluation thread on Linux (0: the same as training's): the held-out
+    scores wait for idle time rather than take it from training or a local browser."""
     eval_resolution: int = 256
     """Long side in pixels of the held-out renders."""
     autostart: bool = True
@@ -46,3 +49,20 @@ def training_threads(requested: int, available: int) -> int:
     if requested > 0:
         return int(requested)
     return max(1, int(available) - 1)
+
+
+def lower_priority(nice: int) -> bool:
+    """Raise the calling thread's nice value by ``nice`` (Linux: a thread has its own; elsewhere,
+    or when refused, nothing changes). True when it was set."""
+    import os
+    import sys
+    import threading
+
+    if nice <= 0 or not sys.platform.startswith("linux"):
+        return False
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + int(nice)))
+    except (OSError, AttributeError):
+        return False
+    return True
