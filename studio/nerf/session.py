@@ -31,11 +31,11 @@ import torch
 from torch import Tensor
 
 from studio.cameras import Cameras
+from studio.locks import WaitAwareRLock
 from studio.nerf.config import NerfConfig, nerf_config_to_dict
 from studio.nerf.field import RadianceField
 from studio.nerf.mesh import extract_mesh
 from studio.nerf.occupancy import OccupancyGrid, footprint
-from studio.locks import WaitAwareRLock
 from studio.nerf.render import FieldSnapshot, distortion, pixel_rays, render_rays
 from studio.precision import PrecisionChoice, resolve_precision
 from studio.profiling import Profiler

@@ -4,6 +4,9 @@ trains (:class:`RunnerOptions`; the studio's own options extend it)."""
 from __future__ import annotations
 
 import dataclasses
+import os
+import sys
+import threading
 
 
 @dataclasses.dataclass
@@ -54,10 +57,6 @@ def training_threads(requested: int, available: int) -> int:
 def lower_priority(nice: int) -> bool:
     """Raise the calling thread's nice value by ``nice`` (Linux: a thread has its own; elsewhere,
     or when refused, nothing changes). True when it was set."""
-    import os
-    import sys
-    import threading
-
     if nice <= 0 or not sys.platform.startswith("linux"):
         return False
     try:
