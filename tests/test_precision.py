@@ -6,6 +6,7 @@ checks the real decision against a measurement made here, independently of the c
 
 from __future__ import annotations
 
+import os
 import time
 
 import pytest
@@ -15,10 +16,16 @@ from studio import precision as P
 from studio.precision import PrecisionChoice, resolve_precision
 
 
+_ISA_VARS = ("ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA", "ATEN_CPU_CAPABILITY")
+# The limits this process started with: oneDNN and ATen read them once, at load, so they
+# decide what bfloat16 really costs here, whatever a test sets later.
+_STARTED_WITH = {v: os.environ[v] for v in _ISA_VARS if v in os.environ}
+
+
 @pytest.fixture(autouse=True)
 def fresh_cache(monkeypatch):
     monkeypatch.setattr(P, "_CACHE", {})
-    for var in ("ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA", "ATEN_CPU_CAPABILITY", "STUDIO_PRECISION"):
+    for var in (*_ISA_VARS, "STUDIO_PRECISION"):
         monkeypatch.delenv(var, raising=False)
 
 
@@ -104,9 +111,13 @@ def test_cuda_bf16_by_compute_capability(monkeypatch, capability, expected):
     assert c.precision == expected and "Test GPU" in c.reason
 
 
-def test_real_decision_agrees_with_a_measurement_made_here():
+def test_real_decision_agrees_with_a_measurement_made_here(monkeypatch):
     """Independent of the chooser: time a 512-row, 256-wide matmul chain in both precisions;
-    where bfloat16 is more than 3x slower (emulated), "auto" must not choose it."""
+    where bfloat16 is more than 3x slower (emulated), "auto" must not choose it. The chooser
+    sees the ISA limits the process started with (on an AMX machine run with
+    ``ONEDNN_MAX_CPU_ISA=AVX2``, CPUID still says AMX while bfloat16 is emulated)."""
+    for var, value in _STARTED_WITH.items():
+        monkeypatch.setenv(var, value)
     a = torch.randn(512, 256)
     w = torch.randn(256, 256)
 
