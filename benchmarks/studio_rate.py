@@ -24,9 +24,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from rate import default_scene_path  # benchmarks/rate.py, this script's folder
@@ -117,18 +119,14 @@ def child(mode: str, data: str, iterations: int, seconds: float, client: str, en
 def wait_for_idle(timeout: float = 60.0) -> None:
     """Wait until under a quarter of a core is busy (a browser of the last studio run may still
     be closing): ``spin_if_idle`` would otherwise leave the CLI side's threads sleeping."""
-    import os
-    import time
+    if str(ROOT) not in sys.path:
+        sys.path.insert(0, str(ROOT))
+    import studio  # no torch; but it sets OMP_WAIT_POLICY=PASSIVE here, which the children must not inherit
 
-    sys.path.insert(0, str(ROOT))
-    user_policy = os.environ.get("OMP_WAIT_POLICY")
-    from studio import _busy_cores
-
-    if user_policy is None:  # importing studio set PASSIVE here: the children must not inherit it
+    if studio.USER_WAIT_POLICY is None:
         os.environ.pop("OMP_WAIT_POLICY", None)
-
     end = time.monotonic() + timeout
-    while _busy_cores() >= 0.25 and time.monotonic() < end:
+    while studio._busy_cores() >= 0.25 and time.monotonic() < end:
         time.sleep(0.5)
 
 
