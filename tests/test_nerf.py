@@ -10,6 +10,7 @@ import math
 import subprocess
 import sys
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import pytest
@@ -410,6 +411,61 @@ def test_a_grid_copied_from_its_state_does_not_change_when_the_grid_updates(tiny
         live.update(lambda x: s.field.density(x)[0], 1.0, 0.5, 0, torch.Generator().manual_seed(3))
     assert not torch.equal(live.density, before)  # the live grid moved (decay 0.5, in place)
     assert torch.equal(copy.density, before)  # the copy did not
+
+
+def _per_cell_grid(density: Callable[[int], torch.Tensor], hull: torch.Tensor):
+    """A 24^3 grid with the given hull [24^3] and a density function that is constant inside
+    each cell, ``density(update)`` [24^3] giving each cell's value at that update."""
+    from studio.nerf.occupancy import OccupancyGrid
+
+    g = OccupancyGrid.over_box(torch.tensor([[-1.0, -1, -1], [1, 1, 1]]), 24, coarse_factor=4)
+    g.hull = hull.reshape(g.shape).clone()
+    g.occupied = g.hull.clone()
+    return g, lambda k: (lambda x: density(k).index_select(0, g._cell_index(x)))
+
+
+def _run_updates(g, fn, updates: int, horizon: int, fraction: float = 1.0) -> tuple[list[torch.Tensor], int]:
+    occupied, evaluated = [], 0
+    gen = torch.Generator().manual_seed(0)
+    for k in range(updates):
+        evaluated += g.update(fn(k), 1.0, 0.95, 0, gen, fraction, horizon=horizon)
+        occupied.append(g.occupied.clone())
+    return occupied, evaluated
+
+
+def test_the_occupancy_horizon_skips_dense_cells_and_keeps_every_decision():
+    """Cells far above the threshold are not sampled; for a field constant inside each cell the
+    occupied sets equal Instant-NGP's rule (every cell sampled) at every update, and when part of
+    the field empties or fills, the horizon's grid drops and adds those cells no later. (The
+    dense core is most of the hull, so that the hull's mean density, the young field's
+    threshold, stays above the threshold under both rules.)"""
+    torch.manual_seed(0)
+    c = torch.arange(24**3)
+    i, j, k = c // 576, (c // 24) % 24, c % 24
+    r = ((torch.stack([i, j, k], -1).float() - 11.5) / 12).norm(dim=-1)
+    hull = r < 1.0
+    static = torch.where(r < 0.85, 1e4, torch.where(r < 0.92, torch.rand(24**3) * 2, 0.0)) * hull  # core, a band near 1
+    (ref, n_ref), (hor, n_hor) = (_run_updates(*_per_cell_grid(lambda u: static, hull), 60, h) for h in (0, 16))
+    assert all(torch.equal(a, b) for a, b in zip(ref, hor))
+    dense = int((static > 1.0 / 0.95**16).sum())  # above the band from the first update on
+    assert 0 < int(ref[-1].sum()) < int(hull.sum()) and n_hor < n_ref - 0.9 * dense * 59, (n_hor, n_ref, dense)
+
+    # half the candidates drawn per update: a dense cell sinks through the band unsampled only
+    # with chance 0.5^32 (the core crosses it once, after ~147 updates of decay from 1e4); the
+    # first 40 updates sample every cell at least once (but with chance 0.5^40)
+    core = (r < 0.85).reshape(24, 24, 24)
+    hor, _ = _run_updates(*_per_cell_grid(lambda u: static, hull), 200, 32, fraction=0.5)
+    assert all(bool(b[core].all()) for b in hor[40:])
+
+    slab, shell = (i < 4) & hull, (j > 18) & (r >= 0.92) & hull & (i >= 4)
+    moving = lambda u: torch.where(slab & (u >= 10), 0.0, static) + torch.where(shell & (u >= 30), 50.0, 0.0)  # noqa: E731
+    (ref, _), (hor, _) = (_run_updates(*_per_cell_grid(moving, hull), 200, h) for h in (0, 16))
+    slab, shell = slab.reshape(24, 24, 24), shell.reshape(24, 24, 24)
+    assert all(bool((b & ~a & slab).sum() == 0) for a, b in zip(ref, hor))  # dropped no later
+    assert all(bool(a[shell].all() and b[shell].all()) for a, b in zip(ref[30:], hor[30:]))  # filled at once
+    gone = next(u for u, a in enumerate(ref) if not a[slab].any())  # the reference forgets by the decay alone
+    assert gone == 10 + math.ceil(math.log(1.0 / 1e4) / math.log(0.95)) - 1, gone
+    assert not hor[gone][slab].any() and bool(ref[gone - 1][slab].any())
 
 
 def test_session_state_round_trip_is_exact(tiny):

@@ -106,7 +106,15 @@ class OccupancyConfig:
     decay: float = 0.95
     """Cached density decays by this factor per update (Instant-NGP: 0.95)."""
     update_fraction: float = 0.5
-    """Share of the hull's cells whose density is sampled at each update (the rest only decay)."""
+    """Share of the candidate cells whose density is sampled at each update (the rest only decay)."""
+    horizon: int = 64
+    """Cells whose cached density stays above the threshold through this many more updates of
+    decay alone (above ``threshold / decay**horizon``, 27x the threshold at the defaults) are
+    not sampled: they cannot change state in that time, and the maximum could only raise them
+    (0: every hull cell is a candidate, Instant-NGP's rule). The cost: a cell sinks into the band
+    below that level unsampled and must be hit there before it falls under the threshold; a
+    thin part that a random point inside its cell meets with chance ``p`` is lost with chance
+    ``(1 - update_fraction * p)**horizon`` (p = 0.2: 0.1 % at 64, 18 % at 16)."""
     alpha_threshold: float = 0.01
     """A cell is occupied while one step through it would absorb at least this much light."""
     dilation: int = 0

@@ -210,16 +210,27 @@ class OccupancyGrid:
 
     @torch.no_grad()
     def update(self, density_fn: Callable[[Tensor], Tensor], threshold: float, decay: float, dilation: int,
-               generator: torch.Generator | None = None, fraction: float = 1.0, chunk: int = 8192) -> None:
+               generator: torch.Generator | None = None, fraction: float = 1.0, chunk: int = 8192,
+               horizon: int = 0) -> int:
         """Instant-NGP's update: every hull cell's cached density decays by ``decay``, and a random
         ``fraction`` of them takes the maximum with the density at a random point inside; cells
         are occupied where above ``min(threshold, mean over the hull)`` (the mean keeps a young
-        field from emptying the grid), grown by ``dilation`` cells."""
+        field from emptying the grid), grown by ``dilation`` cells.
+
+        ``horizon`` > 0: only cells whose cached density (after the decay) is below
+        ``threshold / decay**horizon`` are candidates for sampling. The maximum never lowers a
+        cached density, so a cell above that level stays occupied through the next ``horizon``
+        updates whether it is sampled or not: sampling it could only raise a value that already
+        decides nothing. A cell sinks into the band below that level at the decay's pace and is
+        sampled there again (a truly dense cell is lost only if none of ``horizon`` draws in a
+        row picks it: ``(1 - fraction)**horizon``). Returns the number of density evaluations."""
         cells = self.hull.reshape(-1).nonzero()[:, 0]
         if len(cells) == 0:
-            return
+            return 0
         flat = self.density.reshape(-1)
         flat[cells] *= decay
+        if horizon > 0:
+            cells = cells.index_select(0, (flat.index_select(0, cells) < threshold / decay**horizon).nonzero()[:, 0])
         if fraction < 1:
             n = max(1, int(round(fraction * len(cells))))
             # back in raster order: neighbouring points share grid corners, so the hash-table
@@ -235,6 +246,7 @@ class OccupancyGrid:
         occ = (self.density > thr) & self.hull
         self.occupied = _dilate3d(occ, dilation) & self.hull
         self.refresh_coarse()
+        return len(cells)
 
     def state_dict(self) -> dict:
         """Copies (never the live tensors: ``update`` changes ``density`` in place, and a snapshot or a

@@ -365,11 +365,13 @@ def render_rays(field: RadianceField, grid: OccupancyGrid, o: Tensor, d: Tensor,
     """Render rays (o, d) [R, 3] (normalized space) through ``field``; with ``loss_fn``, also
     put the gradient of its ``"total"`` into the field's parameters' ``.grad``.
 
-    Training in two passes, so that every tensor stays small: the samples are rendered without
-    autograd, the loss is differentiated with respect to the kept samples' densities and
-    colours only (the compositing), and then the field is evaluated again with autograd in
-    blocks of :data:`FIELD_CHUNK` samples, each block backpropagating its share of those
-    gradients. The parameters' gradients are exactly those of one big graph.
+    Training in two passes, so that every tensor stays small: the samples are marched without
+    autograd (their hash encodings kept), the colours are computed with autograd in blocks of
+    :data:`FIELD_CHUNK` samples (the MLPs from the kept encodings: one forward for the colours
+    and the gradient, each block's graph kept), the loss is differentiated with respect to the
+    kept samples' densities and colours only (the compositing), and then each block
+    backpropagates its share of those gradients. The parameters' gradients are exactly those
+    of one big graph.
 
     Args:
         light: [R, 3] unit sun directions for fields with ``light_input``.
@@ -398,11 +400,18 @@ def render_rays(field: RadianceField, grid: OccupancyGrid, o: Tensor, d: Tensor,
             normal = density_normals(field, x, s.sigma, t, step, ray, R, normal_min_weight)
     n_in = normal if field.config.normal_input else None
     sigma, geo = s.sigma, s.geo
-    with prof("colour"), torch.no_grad():
+    graphs: list[tuple[Tensor, Tensor]] = []  # training: each block's (sigma, rgb) with its autograd graph
+    with prof("colour"), torch.set_grad_enabled(loss_fn is not None):
         rgb = x.new_zeros(len(x), 3)
         for c in range(0, len(x), FIELD_CHUNK):
             sl = slice(c, c + FIELD_CHUNK)
-            rgb[sl] = field.color(geo[sl], dirs[sl], None if lt is None else lt[sl], None if n_in is None else n_in[sl])
+            g = geo[sl]
+            if loss_fn is not None:  # the MLPs' forward of the gradient pass, done once (not again after the loss)
+                sg, g = field.density(x[sl], None if s.enc is None else s.enc[sl])
+            col = field.color(g, dirs[sl], None if lt is None else lt[sl], None if n_in is None else n_in[sl])
+            if loss_fn is not None:
+                graphs.append((sg, col))
+            rgb[sl] = col.detach()
     out: dict[str, Tensor]
     if loss_fn is None:
         with torch.no_grad():
@@ -417,12 +426,11 @@ def render_rays(field: RadianceField, grid: OccupancyGrid, o: Tensor, d: Tensor,
         out = {k: v.detach() for k, v in out.items()}
         out["losses"] = {k: v.detach() for k, v in losses.items()}
         if sigma_l.grad is not None:
-            with prof("field backward"), torch.enable_grad():
-                for c in range(0, len(x), FIELD_CHUNK):
+            with prof("field backward"):
+                for (sg, col), c in zip(graphs, range(0, len(x), FIELD_CHUNK)):
                     sl = slice(c, c + FIELD_CHUNK)
-                    sg, gf = field.density(x[sl], None if s.enc is None else s.enc[sl])
-                    col = field.color(gf, dirs[sl], None if lt is None else lt[sl], None if n_in is None else n_in[sl])
                     torch.autograd.backward([sg, col], [sigma_l.grad[sl], rgb_l.grad[sl]])
+        graphs.clear()
     if normals:
         nrm = o.new_zeros(R, 3)
         if normal is not None:

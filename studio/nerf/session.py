@@ -282,7 +282,7 @@ class NerfSession:
                     with prof("occupancy update"):
                         thr = -math.log1p(-oc.alpha_threshold) / self.step_size
                         self.grid.update(lambda x: self.field.density(x)[0], thr, oc.decay, oc.dilation, self.generator,
-                                         oc.update_fraction)
+                                         oc.update_fraction, horizon=oc.horizon)
                     updated = True
                 with prof("sampling rays"):
                     view, o, d, jitter, rgb, mask, light = self._batch()
