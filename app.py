@@ -20,7 +20,7 @@ from typing import Literal
 
 import tyro
 
-from studio.config import PRESETS
+from studio.nds.config import PRESETS
 
 PresetName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
 
@@ -42,7 +42,7 @@ class AppArgs:
     """mesh: Neural Deferred Shading; nerf: the volumetric baseline (a hash-grid radiance field,
     studio/nerf), its marching-cubes mesh shown every --mesh-every iterations."""
     preset: PresetName = "default"
-    """Reconstruction preset (see studio.config.PRESETS; with --method nerf: default or fast)."""
+    """Reconstruction preset (see studio.nds.config.PRESETS; with --method nerf: default or fast)."""
     iterations: int | None = None
     """Total iterations (default: the preset's)."""
     holdout: int = 8
@@ -106,7 +106,7 @@ def serve(studio) -> int:
 def inspect(args: AppArgs) -> int:
     """Serve a finished run folder: mesh, frusta, comparisons and novel views; no training."""
     from studio.data import DatasetError
-    from studio.runio import RunError
+    from studio.runfolder import RunError
     from studio.ui import Studio, StudioOptions
     from studio.ui.compare import open_comparison
     from studio.ui.inspect import inspect_method, open_run, run_method
@@ -143,13 +143,14 @@ def make_session(args: AppArgs, ds):
     the session's own error (an empty visual hull, ...) with a message for the user."""
     log = lambda m: print(m, flush=True)  # noqa: E731
     if args.method == "nerf":
-        from studio.fit import build_nerf_config
+        from studio.trainer import build_nerf_config
         from studio.nerf import NerfSession
 
         cfg = build_nerf_config(args.preset, args.iterations, args.set)
         return NerfSession.from_dataset(ds, cfg, device=args.device, log=log)
-    from studio.config import apply_overrides, preset, scale_iterations
-    from studio.reconstruct import ReconstructionSession
+    from studio.nds.config import preset, scale_iterations
+    from studio.overrides import apply_overrides
+    from studio.nds.session import ReconstructionSession
 
     cfg = preset(args.preset)
     cfg.optim.precision = args.precision
@@ -164,8 +165,8 @@ def make_session(args: AppArgs, ds):
 
 def main(args: AppArgs) -> int:
     from studio.data import DatasetError, load_dataset
-    from studio.reconstruct import ReconstructionError
-    from studio.runio import RunInfo
+    from studio.nds.session import ReconstructionError
+    from studio.runfolder import RunInfo
     from studio.ui import Studio, StudioOptions
     from studio.ui.inspect import is_run_folder
 

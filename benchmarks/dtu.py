@@ -8,7 +8,7 @@
 ``lego`` is ``../shared/data/nerf_synthetic_lego_400`` (100 views, 400x400, its alpha the
 mask; no pixel offset). Every 8th view held out; 400x300 images (DTU); prints held-out mask
 IoU, PSNR and SSIM inside the true mask, the wall time of the whole run (loading, training, polish, scoring), iterations per
-second of it and the final face count per scan and preset. Each run is ``studio.fit.fit_run``,
+second of it and the final face count per scan and preset. Each run is ``studio.trainer.fit_run``,
 what a ``studio batch`` task runs. ``--methods mesh nerf`` adds the volumetric baseline
 (``studio.nerf``) on the same split with the same scoring code (rows ``nerf``, ``nerf-fast``).
 Goals: IoU >= 0.97 and PSNR >= 25 dB (default preset); 2000 iterations <= 10 min on 2 cores;
@@ -46,9 +46,9 @@ PIXEL_OFFSET = 0.5 - 0.5 * 400 / 1600
 
 def run(scan: str, preset_name: str, iterations: int | None, holdout: int, out: Path | None,
         assignments: list[str] | None = None, pixel_offset: float = PIXEL_OFFSET, method: str = "mesh") -> dict:
-    """One scan with ``studio.fit.fit_run``, the function a batch task runs (reconstruct into a
+    """One scan with ``studio.trainer.fit_run``, the function a batch task runs (reconstruct into a
     run folder, then ``evaluate``): the same code path and scoring as ``studio batch``."""
-    from studio.fit import RunSpec, build_config, build_nerf_config, fit_run
+    from studio.trainer import RunSpec, build_config, build_nerf_config, fit_run
 
     try:
         (build_nerf_config if method == "nerf" else build_config)(preset_name, iterations, assignments or [])

@@ -61,10 +61,10 @@ def scene_dir(name: str) -> Path | None:
 
 def run(root: Path, preset_name: str, iterations: int | None, holdout: int, save: Path | None, lighting: str = "auto",
         assignments: list[str] | None = None, method: str = "mesh") -> dict:
-    """One scene with ``studio.fit.fit_run``, the function a ``studio batch`` task runs:
+    """One scene with ``studio.trainer.fit_run``, the function a ``studio batch`` task runs:
     reconstruct into a run folder, then ``evaluate`` (held-out views, and the surface metrics
     against the scene's gt_mesh.ply)."""
-    from studio.fit import RunSpec, build_config, build_nerf_config, fit_run
+    from studio.trainer import RunSpec, build_config, build_nerf_config, fit_run
 
     sets = [f"lighting={lighting}", *(assignments or [])]
     try:

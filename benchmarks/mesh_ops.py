@@ -32,7 +32,7 @@ import torch
 import trimesh
 
 from studio.geometry import MeshTopology, face_cross, vertex_normals
-from studio.losses import laplacian_loss, normal_consistency_loss
+from studio.nds.losses import laplacian_loss, normal_consistency_loss
 from studio.precision import cpu_description
 
 

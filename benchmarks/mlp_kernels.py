@@ -6,7 +6,7 @@ One training step of the NDS shader (forward, backward to weights and inputs, th
 fused Adam), bf16 on CPU, in three ways, each against a 2048^2 bf16 matmul measured in the
 same run (GFLOP/s counted as 6 x parameters x points, as ``benchmarks/pipeline.py`` does):
 
-- ``session``: what the session runs (``studio.shader.shade``, autocast, chunks of 16k).
+- ``session``: what the session runs (``studio.nds.shader.shade``, autocast, chunks of 16k).
 - ``onednn-fused``: a hand-written autograd Function per MLP whose forward is oneDNN's fused
   linear+bias+ReLU (``torch.ops.mkldnn._linear_pointwise``, one pass instead of three) and whose
   backward is threshold_backward, the two GEMMs and the bias sum, nothing else.
@@ -57,8 +57,8 @@ import torch  # noqa: E402
 import torch.nn as nn  # noqa: E402
 
 from pipeline import median_time  # noqa: E402  (benchmarks/pipeline.py, this script's folder)
-from studio.reconstruct import _adam  # noqa: E402
-from studio.shader import NeuralShader, bf16_supported, shade  # noqa: E402
+from studio.nds.session import _adam  # noqa: E402
+from studio.nds.shader import NeuralShader, bf16_supported, shade  # noqa: E402
 
 BF16 = torch.bfloat16
 

@@ -10,7 +10,7 @@ For each scene it fits ``studio.nerf`` (its default preset unless ``--iterations
 and reports, over the held-out views, the scores of ``studio.evaluation.scored_views`` (the
 mesh method's own: ``iou`` of the opacity > 1/2 mask, ``psnr`` and ``ssim`` inside the true
 mask, LEO's whole-frame ``ssim_full``), the IoU of the marching-cubes mesh rasterized with
-``studio.snapshot.RenderSnapshot`` (mode "mask", the same ray-cast silhouette for both
+``studio.nds.snapshot.RenderSnapshot`` (mode "mask", the same ray-cast silhouette for both
 methods), and the wall time: data loading, fit, marching cubes and the run folder (as the
 command ``reconstruct DATA --out DIR --holdout 6 --method nerf`` does). ``--cli`` times that
 command itself in a child process instead (it needs the CLI's ``--method nerf``).
@@ -76,10 +76,10 @@ def score(snap, V, F, norm, ds) -> dict:
 def run_nerf(root: Path, holdout: int, iterations: int | None, sets: list[str], out: Path) -> dict:
     """Load, fit, mesh and save as the command does; time it; score the held-out views."""
     t0 = time.perf_counter()
-    from studio.config import apply_overrides
+    from studio.overrides import apply_overrides
     from studio.data import load_dataset
     from studio.nerf import NerfSession, nerf_preset, save_nerf_run
-    from studio.runio import RunInfo
+    from studio.runfolder import RunInfo
 
     ds = load_dataset(root, holdout=holdout)
     cfg = nerf_preset("default")
@@ -129,7 +129,7 @@ def run_cli(root: Path, holdout: int, iterations: int | None, sets: list[str], o
 
 
 def run_mesh(root: Path, holdout: int) -> dict:
-    from studio.config import preset
+    from studio.nds.config import preset
     from studio.data import load_dataset
     from studio.evaluation import fit_and_score, mesh_iou
 

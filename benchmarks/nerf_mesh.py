@@ -36,14 +36,14 @@ def main() -> None:
     ap.add_argument("--no-evaluate", action="store_true")
     args = ap.parse_args()
 
-    from studio.config import apply_overrides
+    from studio.overrides import apply_overrides
     from studio.data import load_dataset
     from studio.evaluation import evaluate_run
     from studio.nerf import NerfSession
     from studio.nerf.config import nerf_config_from_dict
     from studio.nerf.run import save_nerf_run
     from studio.precision import cpu_description
-    from studio.runio import RunInfo, load_session_state
+    from studio.runfolder import RunInfo, load_session_state
 
     print(f"machine: {cpu_description()}")
     d = json.loads((args.run / "config.json").read_text())

@@ -30,11 +30,12 @@ from pathlib import Path
 
 import torch
 
-from studio.config import apply_overrides, preset, scale_iterations
+from studio.nds.config import preset, scale_iterations
+from studio.overrides import apply_overrides
 
-from studio.reconstruct import ReconstructionSession, _adam
+from studio.nds.session import ReconstructionSession, _adam
 from studio.precision import cpu_description
-from studio.shader import NeuralShader, ShaderConfig, shade
+from studio.nds.shader import NeuralShader, ShaderConfig, shade
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 

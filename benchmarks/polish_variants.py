@@ -33,11 +33,12 @@ from pathlib import Path  # noqa: E402
 
 def polish_variant(run: Path, sets: list[str], out: Path) -> dict:
     """Polish ``run``'s saved session with ``sets`` applied to its config; write and score ``out``."""
-    from studio.config import apply_overrides, config_from_dict
+    from studio.nds.config import config_from_dict
+    from studio.overrides import apply_overrides
     from studio.data import load_dataset
     from studio.evaluation import evaluate_run
-    from studio.reconstruct import ReconstructionSession
-    from studio.runio import RunInfo, load_session_state, save_run
+    from studio.nds.session import ReconstructionSession
+    from studio.runfolder import RunInfo, load_session_state, save_run
 
     meta = json.loads((run / "config.json").read_text())
     info = RunInfo(**{k: v for k, v in meta["run"].items() if k in RunInfo.__dataclass_fields__})

@@ -107,8 +107,8 @@ def reconstruct(data: Path, gt_path: Path, args, sim: dict | None) -> tuple[floa
     """Chamfer (relative to the gt diagonal) of an NDS run on ``data``, in the truth's frame."""
     from studio.data import load_dataset
     from studio.metrics import surface_metrics
-    from studio.config import preset, scale_iterations
-    from studio.reconstruct import ReconstructionSession
+    from studio.nds.config import preset, scale_iterations
+    from studio.nds.session import ReconstructionSession
 
     ds = load_dataset(data)
     cfg = preset(args.recon_preset)

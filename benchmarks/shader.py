@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import torch
 import tyro
 
-from studio.shader import NeuralShader, ShaderConfig, bf16_supported, shade
+from studio.nds.shader import NeuralShader, ShaderConfig, bf16_supported, shade
 
 
 @dataclass

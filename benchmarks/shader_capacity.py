@@ -62,10 +62,10 @@ from torch import Tensor  # noqa: E402
 from studio.data import load_dataset  # noqa: E402
 from studio.evaluation import scored_views  # noqa: E402
 from studio.metrics import psnr  # noqa: E402
-from studio.polish import cosine_lr, gbuffer_samples  # noqa: E402
-from studio.config import config_from_dict  # noqa: E402
-from studio.reconstruct import ReconstructionSession
-from studio.shader import NeuralShader, shade  # noqa: E402
+from studio.nds.polish import cosine_lr, gbuffer_samples  # noqa: E402
+from studio.nds.config import config_from_dict  # noqa: E402
+from studio.nds.session import ReconstructionSession
+from studio.nds.shader import NeuralShader, shade  # noqa: E402
 
 
 class HashGrid(nn.Module):

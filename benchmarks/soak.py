@@ -155,8 +155,8 @@ def server_main(args) -> int:
     import torch
 
     from studio.data import load_dataset
-    from studio.config import preset
-    from studio.reconstruct import ReconstructionSession
+    from studio.nds.config import preset
+    from studio.nds.session import ReconstructionSession
     from studio.ui import Studio, StudioOptions
 
     thread_errors: list[str] = []

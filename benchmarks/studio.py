@@ -100,8 +100,8 @@ def run(args) -> int:
     import torch
 
     from studio.data import load_dataset
-    from studio.config import preset
-    from studio.reconstruct import ReconstructionSession
+    from studio.nds.config import preset
+    from studio.nds.session import ReconstructionSession
     from studio.ui import ClientRenderer, Studio, StudioOptions
 
     data = args.data

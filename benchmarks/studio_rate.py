@@ -55,8 +55,8 @@ if method == "nerf":
     while s.iteration < iterations:
         s.step()
 else:
-    from studio.config import preset, scale_iterations
-    from studio.reconstruct import ReconstructionSession
+    from studio.nds.config import preset, scale_iterations
+    from studio.nds.session import ReconstructionSession
     cfg = scale_iterations(preset("default"), 2 * iterations)
     cfg.optim.iterations = 10**6  # never completes here
     s = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
@@ -75,7 +75,7 @@ if mode == "cli":
 else:
     from net_utils import free_port
     from studio.ui import Studio, StudioOptions
-    from studio.config import apply_overrides
+    from studio.overrides import apply_overrides
     opts = apply_overrides(StudioOptions(autostart=True, eval_every=100), options)  # mesh_hz=2 render.refresh_duty=0.05
     st = Studio(s, ds, port=free_port(), options=opts).start()
     try:

@@ -1,7 +1,7 @@
 """Checkpoint plumbing shared by every file a run folder holds: atomic writes (a temporary
 file in the same folder, fsync, rename, so a crash never leaves a half-written file under the
 real name) and the check that a payload holds only what ``torch.load(weights_only=True)``
-reads back. No training code, no model: the shader, the NeRF field and ``studio.runio`` use it.
+reads back. No training code, no model: the shader, the NeRF field and ``studio.runfolder`` use it.
 """
 
 from __future__ import annotations

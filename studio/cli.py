@@ -92,7 +92,7 @@ class Reconstruct:
     shader.encoding=gaussian weights.laplacian=20 optim.lr_shader=2e-3 (see config.json)."""
 
     def config(self):
-        from studio.fit import build_config, build_nerf_config
+        from studio.trainer import build_config, build_nerf_config
 
         if self.method == "nerf":
             return build_nerf_config(self.preset, self.iterations, self.set, self.seed)
@@ -105,9 +105,9 @@ class Reconstruct:
         from tqdm import tqdm
 
         from studio.data import load_dataset
-        from studio.fit import TrainingInterrupted, train_to_folder
-        from studio.reconstruct import ReconstructionSession
-        from studio.runio import RunInfo, load_session_state
+        from studio.trainer import TrainingInterrupted, train_to_folder
+        from studio.nds.session import ReconstructionSession
+        from studio.runfolder import RunInfo, load_session_state
 
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise ValueError("--device cuda: no CUDA device is available")
@@ -278,8 +278,8 @@ def run_command(args) -> int:
     """Run a parsed command; bad input becomes one ``error: ...`` line on stderr and exit code 2."""
     from studio.data import DatasetError
     from studio.geometry import VisualHullError
-    from studio.reconstruct import ReconstructionError
-    from studio.runio import RunError
+    from studio.nds.session import ReconstructionError
+    from studio.runfolder import RunError
 
     try:
         return int(args.run() or 0)

@@ -13,8 +13,9 @@ import torch
 
 from studio.cameras import Cameras
 from studio.metrics import mask_iou, psnr, ssim, surface_metrics
-from studio.snapshot import Normalization, RenderSnapshot
-from studio.runio import Run, RunError, atomic_write_bytes, load_run
+from studio.nds.snapshot import RenderSnapshot
+from studio.normalization import Normalization
+from studio.runfolder import Run, RunError, atomic_write_bytes, load_run
 
 
 def snapshot_of(run: Run, device: str = "cpu", precision: str | None = None) -> RenderSnapshot:
@@ -65,7 +66,7 @@ def fit_and_score(ds, cfg, log_every: int = 250):
     """
     import time
 
-    from studio.reconstruct import ReconstructionSession
+    from studio.nds.session import ReconstructionSession
 
     t0 = time.perf_counter()
     session = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)

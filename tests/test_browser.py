@@ -41,8 +41,8 @@ def canvas_pixels(page) -> np.ndarray:
 
 
 def test_studio_in_headless_chromium(tmp_path):
-    from studio.config import preset
-    from studio.reconstruct import ReconstructionSession
+    from studio.nds.config import preset
+    from studio.nds.session import ReconstructionSession
     from studio.ui import Studio, StudioOptions
     from studio.ui.browser import chromium, dismiss_notifications, drag_camera, open_studio
     from studio.ui.demo import sphere_dataset
@@ -139,9 +139,9 @@ def test_first_view_frames_the_object_on_dtu(tmp_path):
     """On DTU (cameras close around a loose box) the first view shows the whole skull, large,
     with no camera thumbnail in front of it: in "mask" mode the rendered object is pure white,
     photos and frusta are not."""
-    from studio.config import preset
+    from studio.nds.config import preset
     from studio.data import load_dataset
-    from studio.reconstruct import ReconstructionSession
+    from studio.nds.session import ReconstructionSession
     from studio.ui import Studio, StudioOptions
     from studio.ui.browser import chromium, dismiss_notifications, open_studio
 

@@ -18,8 +18,8 @@ ITERATIONS = 40  # before the first remesh of the scaled schedule below
 
 
 def _run(ds, device: str):
-    from studio.config import preset
-    from studio.reconstruct import ReconstructionSession
+    from studio.nds.config import preset
+    from studio.nds.session import ReconstructionSession
 
     cfg = preset("default")
     cfg.optim.iterations = 1000

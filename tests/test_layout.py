@@ -41,11 +41,11 @@ def test_no_module_over_600_lines():
 
 def test_the_runner_and_run_folders_load_without_viser():
     code = (
-        "import sys; import studio.ui.runner, studio.runio, studio.evaluation, studio.ui.inspect; "
-        "print('viser' in sys.modules, 'studio.reconstruct' in sys.modules)"
+        "import sys; import studio.ui.runner, studio.runfolder, studio.evaluation, studio.ui.inspect; "
+        "print('viser' in sys.modules, 'studio.nds.session' in sys.modules)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
     assert out.stdout.split()[0] == "False"
-    code = "import sys; import studio.runio, studio.evaluation; print('studio.reconstruct' in sys.modules)"
+    code = "import sys; import studio.runfolder, studio.evaluation; print('studio.nds.session' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
     assert out.stdout.strip() == "False"  # scoring and run folders do not load the training loop

@@ -12,9 +12,9 @@ import torch
 
 from scene_utils import dented_sphere, render_truth, ring_cameras, write_nds
 from studio.data import DatasetError, load_dataset
-from studio.config import preset
-from studio.reconstruct import ReconstructionError, ReconstructionSession
-from studio.shader import NeuralShader, ShaderConfig, light_features, load_shader, save_shader, shade
+from studio.nds.config import preset
+from studio.nds.session import ReconstructionError, ReconstructionSession
+from studio.nds.shader import NeuralShader, ShaderConfig, light_features, load_shader, save_shader, shade
 
 
 def test_light_features_are_lambert_and_phong_cosines():

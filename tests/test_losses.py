@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from studio.geometry.mesh import MeshTopology
-from studio.losses import (
+from studio.nds.losses import (
     LossWeights,
     laplacian_loss,
     mask_loss,
@@ -245,7 +245,7 @@ def test_loss_weights_defaults():
 
 
 def test_edge_length_loss_by_hand():
-    from studio.losses import edge_length_loss
+    from studio.nds.losses import edge_length_loss
 
     V = torch.tensor([[0.0, 0, 0], [3.0, 0, 0], [0, 4.0, 0]], dtype=torch.float64, requires_grad=True)
     E = torch.tensor([[0, 1], [1, 2], [0, 2]])

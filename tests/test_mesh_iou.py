@@ -10,7 +10,7 @@ import trimesh
 from scene_utils import dented_sphere, ring_cameras
 from studio.evaluation import mesh_iou
 from studio.metrics import mask_iou
-from studio.snapshot import Normalization
+from studio.normalization import Normalization
 
 
 class _Views:

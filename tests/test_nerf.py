@@ -346,7 +346,7 @@ def test_field_snapshot_renders_the_render_snapshot_contract(tiny):
 
 
 def test_marching_cubes_mesh_matches_the_masks(tiny):
-    from studio.snapshot import RenderSnapshot
+    from studio.nds.snapshot import RenderSnapshot
     from studio.metrics import mask_iou
 
     s, cams, _, mask, _ = tiny
@@ -483,7 +483,7 @@ def test_session_state_round_trip_is_exact(tiny):
 
 def test_run_folder_and_checkpoint_round_trip_in_a_fresh_process(tiny, tmp_path):
     from studio.nerf.run import is_nerf_run, load_nerf_run, save_nerf_run
-    from studio.runio import RunError, RunInfo
+    from studio.runfolder import RunError, RunInfo
 
     s, cams, *_ = tiny
     # a checkpoint during training skips the marching cubes: no mesh.ply, and the record says so
@@ -514,7 +514,7 @@ def test_run_folder_and_checkpoint_round_trip_in_a_fresh_process(tiny, tmp_path)
         f"f = load_field({str(out / 'field.pt')!r}); x = torch.load({str(tmp_path / 'x.pt')!r}); "
         f"torch.save(f.density(x)[0].detach(), {str(tmp_path / 'y.pt')!r}); "
         "n = read_field_checkpoint(" + repr(str(out / "field.pt")) + ")['normalization']; "
-        "print('studio.nerf.session' in sys.modules, 'studio.reconstruct' in sys.modules, n['scale'])"
+        "print('studio.nerf.session' in sys.modules, 'studio.nds.session' in sys.modules, n['scale'])"
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert res.returncode == 0, res.stderr

@@ -1,4 +1,4 @@
-"""The shader polish after the last iteration (studio/polish.py): its samples against trimesh ray
+"""The shader polish after the last iteration (studio/nds/polish.py): its samples against trimesh ray
 casting, its schedule, and that it predicts held-out views better without touching the mesh."""
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ import trimesh
 from scene_utils import dented_sphere, make_scene, ring_cameras
 from studio.data import load_dataset
 from studio.metrics import psnr
-from studio.polish import cosine_lr, gbuffer_samples
-from studio.config import preset, scale_iterations
-from studio.reconstruct import ReconstructionSession
+from studio.nds.polish import cosine_lr, gbuffer_samples
+from studio.nds.config import preset, scale_iterations
+from studio.nds.session import ReconstructionSession
 
 
 def test_samples_are_the_first_surface_hits_of_the_pixel_rays():
@@ -117,7 +117,7 @@ def test_polish_steps_scale_with_the_iterations_and_zero_turns_it_off():
 
 
 def test_polish_length_in_epochs_follows_the_number_of_samples():
-    from studio.polish import PolishConfig, polish_step_count
+    from studio.nds.polish import PolishConfig, polish_step_count
 
     assert polish_step_count(PolishConfig(steps=700), 10**6) == 700  # epochs 0: steps
     c = PolishConfig(steps=1000, batch=16384, epochs=20.0)

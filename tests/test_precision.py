@@ -140,9 +140,9 @@ def test_session_and_run_folder_record_the_request_the_choice_and_the_reason(tmp
     import json
 
     from studio.data import load_dataset
-    from studio.config import preset, scale_iterations
-    from studio.reconstruct import ReconstructionSession
-    from studio.runio import RunInfo, load_run, save_run
+    from studio.nds.config import preset, scale_iterations
+    from studio.nds.session import ReconstructionSession
+    from studio.runfolder import RunInfo, load_run, save_run
     from scene_utils import make_scene
 
     _cpu(monkeypatch, False, False, probe=(0.002, 0.035))

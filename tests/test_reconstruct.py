@@ -14,8 +14,9 @@ import torch
 from scene_utils import make_scene
 from studio.data import load_dataset
 from studio.metrics import surface_metrics
-from studio.config import PRESETS, apply_overrides, config_from_dict, config_to_dict, preset
-from studio.reconstruct import ReconstructionSession
+from studio.nds.config import PRESETS, config_from_dict, preset
+from studio.overrides import apply_overrides, config_to_dict
+from studio.nds.session import ReconstructionSession
 
 
 def _session(tmp_path, iterations=300, **kw):
@@ -199,8 +200,8 @@ def test_kill_9_mid_run_then_resume_matches_an_uninterrupted_run(tmp_path):
 
 
 def test_nds_preset_is_nds_as_published_and_default_differs_only_by_the_measured_levers():
-    from studio.losses import LossWeights
-    from studio.shader import ShaderConfig
+    from studio.nds.losses import LossWeights
+    from studio.nds.shader import ShaderConfig
 
     nds = preset("nds")
     assert nds.preset == "nds" and nds.polish.steps == 0
@@ -217,7 +218,7 @@ def test_nds_preset_is_nds_as_published_and_default_differs_only_by_the_measured
 
 
 def test_a_256_wide_shader_checkpoint_of_an_older_default_still_loads(tmp_path):
-    from studio.shader import NeuralShader, ShaderConfig, load_shader, save_shader
+    from studio.nds.shader import NeuralShader, ShaderConfig, load_shader, save_shader
 
     old = NeuralShader(ShaderConfig(hidden_features=256))
     save_shader(old, tmp_path / "shader.pt")

@@ -223,8 +223,9 @@ def test_antialias_coverage_is_area_like():
 def test_rendered_views_are_antialiased_like_pixel_area_coverage():
     """RenderSnapshot.render blends edge pixels by the covered part of the pixel (a box filter),
     in every mode, while its "mask" (used for IoU) stays the binary pixel-centre coverage."""
-    from studio.snapshot import Normalization, RenderSnapshot
-    from studio.shader import NeuralShader, ShaderConfig
+    from studio.nds.snapshot import RenderSnapshot
+    from studio.normalization import Normalization
+    from studio.nds.shader import NeuralShader, ShaderConfig
 
     H = W = 16
     K = torch.tensor([[16.0, 0, 7.5], [0, 16.0, 7.5], [0, 0, 1]])

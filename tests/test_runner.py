@@ -18,9 +18,9 @@ import pytest
 import torch
 
 from net_utils import free_port, wait_until
-from studio.config import preset
-from studio.reconstruct import ReconstructionSession
-from studio.runio import RunInfo
+from studio.nds.config import preset
+from studio.nds.session import ReconstructionSession
+from studio.runfolder import RunInfo
 from studio.ui.demo import sphere_dataset
 from studio.ui.runner import Runner, RunnerOptions
 
@@ -199,7 +199,7 @@ def test_app_inspects_run_folders_written_by_the_cli_and_by_the_studio(tmp_path)
 
 def test_the_runner_checkpoints_the_run_while_it_trains(dataset, tmp_path):
     """After each remesh, by wall time, and at completion, atomically, as ``reconstruct`` does."""
-    from studio.runio import load_run, load_session_state
+    from studio.runfolder import load_run, load_session_state
 
     session = make_session(dataset, iterations=30)
     session.config.remesh.iterations = (15,)

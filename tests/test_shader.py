@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from studio import shader as shader_mod
-from studio.shader import (
+from studio.nds.shader import (
     GaussianFourierFeatures,
     NeuralShader,
     PositionalEncoding,
@@ -351,7 +351,7 @@ def test_missing_checkpoint_is_file_not_found(tmp_path):
 def test_bf16_shading_sees_few_shapes_and_matches_per_point_results():
     """Any point count goes through at most 9 distinct row counts (oneDNN caches kernels per
     shape: unbounded shapes meant unbounded memory), and chunking/padding changes no row."""
-    from studio.shader import _BUCKET, _CHUNK, bf16_supported
+    from studio.nds.shader import _BUCKET, _CHUNK, bf16_supported
 
     if not bf16_supported("cpu"):
         pytest.skip("no bfloat16 autocast on this CPU")

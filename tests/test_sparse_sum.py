@@ -7,7 +7,7 @@ import trimesh
 
 from studio.geometry import MeshTopology, face_cross, vertex_normals
 from studio.geometry.sparse import SparseSum
-from studio.losses import normal_consistency_loss
+from studio.nds.losses import normal_consistency_loss
 
 
 def _random_op(n_out=37, n_in=23, k=150, seed=0):

@@ -22,8 +22,8 @@ import torch
 from net_utils import free_port, wait_until
 from scene_utils import make_scene
 from studio.data import load_dataset
-from studio.fit import build_nerf_config
-from studio.runio import RunError, RunInfo
+from studio.trainer import build_nerf_config
+from studio.runfolder import RunError, RunInfo
 from studio.ui.runner import Runner, RunnerOptions
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -153,7 +153,7 @@ def test_the_studio_shows_a_nerf_session_with_its_own_panels(scene, tmp_path):
 # ------------------------------------------------------------------------------ run folders, compare
 def test_a_nerf_run_folder_opens_for_inspection(runs):
     from studio.nerf import NerfSession
-    from studio.runio import load_run
+    from studio.runfolder import load_run
     from studio.ui.inspect import inspect_method, open_run
 
     nerf_dir, _ = runs

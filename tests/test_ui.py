@@ -15,11 +15,11 @@ import torch
 
 pytest.importorskip("viser")
 
-from studio.config import config_from_dict, preset  # noqa: E402
+from studio.nds.config import config_from_dict, preset  # noqa: E402
 
-from studio.reconstruct import ReconstructionSession
-from studio.shader import load_shader, read_shader_checkpoint  # noqa: E402
-from studio.runio import RunInfo, mesh_bytes, save_run  # noqa: E402
+from studio.nds.session import ReconstructionSession
+from studio.nds.shader import load_shader, read_shader_checkpoint  # noqa: E402
+from studio.runfolder import RunInfo, mesh_bytes, save_run  # noqa: E402
 from studio.ui import RenderOptions, Studio, StudioOptions, camera_from_viser  # noqa: E402
 from studio.ui.panels.remesh import parse_schedule  # noqa: E402
 from studio.ui.demo import sphere_dataset  # noqa: E402

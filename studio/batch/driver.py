@@ -1,4 +1,4 @@
-"""The batch driver: every run of a catalogue as one Ray task (``studio.fit.fit_run``:
+"""The batch driver: every run of a catalogue as one Ray task (``studio.trainer.fit_run``:
 reconstruct + evaluate into ``OUT/<run>/``), the rows collected into ``OUT/results.csv``.
 
 Ray is imported only when there is something to run (``pip install -e ".[batch]"``). Without
@@ -23,7 +23,7 @@ import tyro
 
 from studio.batch.catalogue import BatchRun, read_catalogue, runs_of
 from studio.batch.results import read_finished, write_results
-from studio.runio import atomic_write_bytes
+from studio.runfolder import atomic_write_bytes
 
 
 def _one_line(e: BaseException) -> str:
@@ -39,7 +39,7 @@ def run_task(spec: dict) -> dict:
     """
     import socket
 
-    from studio.fit import RunSpec, fit_run
+    from studio.trainer import RunSpec, fit_run
 
     out = Path(spec["out"])
     out.mkdir(parents=True, exist_ok=True)
@@ -116,7 +116,7 @@ class Batch:
         return runs, specs
 
     def _config(self, preset: str, iterations: int | None, sets):
-        from studio.fit import build_config, build_nerf_config
+        from studio.trainer import build_config, build_nerf_config
 
         return (build_nerf_config if self.method == "nerf" else build_config)(preset, iterations, sets)
 

@@ -10,7 +10,7 @@ import json
 import math
 from pathlib import Path
 
-from studio.runio import atomic_write_bytes
+from studio.runfolder import atomic_write_bytes
 
 RESULT_COLUMNS = ("name", "data", "status", "error", "seconds", "iterations", "faces")
 """The fixed leading columns; the scalar keys of ``metrics.json`` follow."""

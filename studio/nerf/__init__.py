@@ -14,11 +14,11 @@ Use::
 
     from studio.data import load_dataset
     from studio.nerf import NerfSession, nerf_preset, save_nerf_run, load_nerf_run
-    from studio.runio import RunInfo
+    from studio.runfolder import RunInfo
 
     ds = load_dataset(path, holdout=6)               # train views; ds.heldout for scoring
     cfg = nerf_preset("default")                     # a NerfConfig; --set style edits:
-    #   studio.config.apply_overrides(cfg, ["optim.iterations=500"]) works on it too
+    #   studio.nds.config.apply_overrides(cfg, ["optim.iterations=500"]) works on it too
     session = NerfSession.from_dataset(ds, cfg, device="cpu", log=print)
     session.run(callback=lambda r: ...)              # or: r = session.step() (r.iteration, r.losses)
     snap = session.snapshot()                        # FieldSnapshot, renders without the lock

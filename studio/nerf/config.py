@@ -1,7 +1,7 @@
 """Settings of the volumetric (NeRF) baseline: dataclasses with docstrings (parsed by tyro),
 the named presets and the ``config.json`` round trip.
 
-Lengths are in the normalized space of :class:`studio.snapshot.Normalization` (the dataset's
+Lengths are in the normalized space of :class:`studio.nds.snapshot.Normalization` (the dataset's
 bounding box centred at 0, its longest half side 1), as everywhere in the training code.
 Nothing here imports the training loop.
 """

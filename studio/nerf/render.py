@@ -1,5 +1,5 @@
 """Rays, marching through the occupancy grid, volume-rendering compositing, and the
-:class:`FieldSnapshot` that renders a trained field like :class:`studio.snapshot.RenderSnapshot`.
+:class:`FieldSnapshot` that renders a trained field like :class:`studio.nds.snapshot.RenderSnapshot`.
 
 Rays: the ray of pixel (u, v) leaves the camera centre along ``R^T K^-1 [u, v, 1]``, pixel
 (0, 0) being the centre of the top-left pixel (OpenCV, :mod:`studio.cameras`); the rasterizer
@@ -40,7 +40,7 @@ from torch import Tensor
 from studio.cameras import Cameras
 from studio.nerf.field import RadianceField
 from studio.nerf.occupancy import OccupancyGrid
-from studio.snapshot import HEADLIGHT, Normalization
+from studio.normalization import HEADLIGHT, Normalization
 
 __all__ = ["FieldSnapshot", "composite", "distortion", "march", "march_terminate", "terminate_reference", "pixel_rays", "ray_box", "render_rays", "transmittance"]
 
@@ -446,7 +446,7 @@ def render_rays(field: RadianceField, grid: OccupancyGrid, o: Tensor, d: Tensor,
 class FieldSnapshot:
     """A frozen field with its occupancy grid, rendering any world-unit camera from any thread.
 
-    ``render`` returns what :meth:`studio.snapshot.RenderSnapshot.render` returns, so that
+    ``render`` returns what :meth:`studio.nds.snapshot.RenderSnapshot.render` returns, so that
     ``studio.evaluation.scored_views`` and the studio render both methods alike.
     """
 

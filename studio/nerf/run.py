@@ -1,4 +1,4 @@
-"""NeRF run folders: written and read like the mesh method's (``studio.runio``), with
+"""NeRF run folders: written and read like the mesh method's (``studio.runfolder``), with
 ``field.pt`` in place of ``shader.pt``.
 
 Layout of ``DIR``::
@@ -12,7 +12,7 @@ Layout of ``DIR``::
     losses.csv    iteration and the terms of ``NERF_LOSS_TERMS``
     session.pt    full session state for ``--resume`` (atomic)
 
-Every file goes through ``studio.runio.atomic_write_bytes`` (or ``save_field``, atomic too).
+Every file goes through ``studio.runfolder.atomic_write_bytes`` (or ``save_field``, atomic too).
 """
 
 from __future__ import annotations
@@ -29,8 +29,8 @@ from studio.nerf.config import nerf_config_to_dict
 from studio.nerf.field import field_from_checkpoint, read_field_checkpoint, save_field
 from studio.nerf.occupancy import OccupancyGrid
 from studio.nerf.render import FieldSnapshot
-from studio.runio import RunError, RunInfo, atomic_write_bytes, losses_csv_bytes, save_mesh
-from studio.snapshot import Normalization
+from studio.runfolder import RunError, RunInfo, atomic_write_bytes, losses_csv_bytes, save_mesh
+from studio.normalization import Normalization
 
 if TYPE_CHECKING:
     from studio.nerf.session import NerfSession

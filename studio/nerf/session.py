@@ -1,5 +1,5 @@
 """The NeRF fit as one stateful session, advanced with ``step()`` (the shape of
-:class:`studio.reconstruct.ReconstructionSession`, so that the CLI and the studio drive both).
+:class:`studio.nds.session.ReconstructionSession`, so that the CLI and the studio drive both).
 
 Each iteration draws ``optim.rays`` training pixels among those whose rays meet the visual
 hull (every other ray renders nothing), renders them through the occupancy grid and takes one
@@ -14,7 +14,7 @@ those from empty space, the mask can. The masks also carve the occupancy grid's 
 a silhouette loss beside the image loss too; a Huber loss on both there, here squared errors,
 which PSNR scores).
 
-Coordinates: the normalized space of :class:`studio.snapshot.Normalization` (bounding box
+Coordinates: the normalized space of :class:`studio.nds.snapshot.Normalization` (bounding box
 centred at 0, longest half side 1); meshes and depths are exported in world units.
 """
 
@@ -39,7 +39,7 @@ from studio.nerf.occupancy import OccupancyGrid, footprint
 from studio.nerf.render import FieldSnapshot, distortion, pixel_rays, render_rays
 from studio.precision import PrecisionChoice, resolve_precision
 from studio.profiling import Profiler
-from studio.snapshot import HEADLIGHT, Normalization
+from studio.normalization import HEADLIGHT, Normalization
 
 NERF_LOSS_TERMS = ("total", "color", "opacity", "psnr", "samples", "evaluated")
 """Recorded per iteration in ``NerfSession.history`` (besides "iteration"): the objective, its

@@ -92,8 +92,8 @@ def drag_camera(page, dx: float = 120, dy: float = 40, steps: int = 12, start: t
 def screenshot_studio(out: Path, data: str | None, iterations: int, preset: str, width: int, height: int) -> Path:
     """Train the studio on a dataset for ``iterations`` steps, open it and save a screenshot."""
     from studio.data import load_dataset
-    from studio.reconstruct import ReconstructionSession
-    from studio.config import preset as make_preset
+    from studio.nds.session import ReconstructionSession
+    from studio.nds.config import preset as make_preset
     from studio.ui.server import Studio, StudioOptions
 
     if data is None:

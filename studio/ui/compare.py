@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from studio.cameras import Cameras
-from studio.runio import Run, RunError, RunInfo
+from studio.runfolder import Run, RunError, RunInfo
 
 LABEL_BACKGROUND = (20, 20, 24)
 

@@ -9,10 +9,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable
 
-from studio.config import config_from_dict
+from studio.nds.config import config_from_dict
 from studio.data import Dataset, load_dataset
-from studio.reconstruct import ReconstructionSession
-from studio.runio import RunError, RunInfo, load_run, load_session_state
+from studio.nds.session import ReconstructionSession
+from studio.runfolder import RunError, RunInfo, load_run, load_session_state
 
 
 def is_run_folder(path: str | Path) -> bool:

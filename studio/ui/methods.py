@@ -3,7 +3,7 @@
 The runner (``studio/ui/runner.py``) drives any session that has ``step()``, a re-entrant
 ``lock``, ``iteration``, ``config.optim.iterations``, ``history``, ``polish_pending``,
 ``snapshot()``, ``state_dict()`` / ``load_state_dict()``, ``last_views``, ``messages``, ``log``
-and ``profiler``: :class:`~studio.reconstruct.ReconstructionSession` (the mesh method) and
+and ``profiler``: :class:`~studio.nds.session.ReconstructionSession` (the mesh method) and
 :class:`~studio.nerf.session.NerfSession` (the volumetric baseline) both do. What differs lives
 in a :class:`Method`:
 
@@ -17,7 +17,7 @@ in a :class:`Method`:
   (``module``: the shader, or the field) and the snapshot built around such a copy;
 - **reset, steering and run folders:** reset (the mesh session's own; a field goes back to
   its state when the runner took it), the loss weights and learning rates a panel steers, and
-  the run-folder writer (``studio.fit.saver_of``, the one ``reconstruct`` uses).
+  the run-folder writer (``studio.trainer.saver_of``, the one ``reconstruct`` uses).
 
 Every method here that touches the model takes ``session.lock`` (re-entrant) itself or is
 called by the runner with it held; none takes the runner's own locks.
@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from studio.runio import RunInfo
+from studio.runfolder import RunInfo
 
 
 class Method:
@@ -107,8 +107,8 @@ class Method:
         raise ValueError(f"remeshing does not apply to the {self.name} method")
 
     def save(self, out: str | Path, info: RunInfo) -> Path:
-        """Write the run folder (``studio.fit.saver_of``: the writer ``reconstruct`` uses)."""
-        from studio.fit import saver_of
+        """Write the run folder (``studio.trainer.saver_of``: the writer ``reconstruct`` uses)."""
+        from studio.trainer import saver_of
 
         return saver_of(self.session)(self.session, out, info)
 
@@ -122,7 +122,7 @@ class Method:
 
 
 class MeshMethod(Method):
-    """Neural Deferred Shading (:class:`~studio.reconstruct.ReconstructionSession`)."""
+    """Neural Deferred Shading (:class:`~studio.nds.session.ReconstructionSession`)."""
 
     name = "mesh"
     loss_title = "losses (terms unweighted, total weighted)"
@@ -130,7 +130,7 @@ class MeshMethod(Method):
     run_files = "mesh.ply, shader.pt, config.json, losses.csv, session.pt"
 
     def __init__(self, session, options=None) -> None:
-        from studio.snapshot import LOSS_TERMS
+        from studio.nds.snapshot import LOSS_TERMS
 
         super().__init__(session, options)
         self.loss_terms = LOSS_TERMS
@@ -152,7 +152,7 @@ class MeshMethod(Method):
         return self.session.shader
 
     def snapshot(self, module: torch.nn.Module):
-        from studio.snapshot import RenderSnapshot
+        from studio.nds.snapshot import RenderSnapshot
 
         s = self.session  # session.vertices is a new tensor every call and faces are replaced, never edited
         return RenderSnapshot(s.vertices, s.faces, module, s.norm, s.precision, s.light_camera, s.neighbors)

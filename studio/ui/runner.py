@@ -2,7 +2,7 @@
 no GUI) anywhere in it. The browser view (``studio/ui/server.py``) and the tests drive it
 through its methods.
 
-The session is either method's -- a :class:`~studio.reconstruct.ReconstructionSession` or a
+The session is either method's -- a :class:`~studio.nds.session.ReconstructionSession` or a
 :class:`~studio.nerf.session.NerfSession` -- and the runner treats both alike; what differs
 (how the view's mesh is made and how often, what a render snapshot copies, reset, steering,
 the run-folder writer) is the session's :class:`~studio.ui.methods.Method`, ``runner.method``.
@@ -51,7 +51,7 @@ import torch
 
 from studio.cameras import Cameras
 from studio.data import Dataset
-from studio.runio import RunInfo, load_session_state
+from studio.runfolder import RunInfo, load_session_state
 from studio.ui.methods import Method, method_for
 from studio.ui.runner_options import RunnerOptions, lower_priority, training_threads
 from studio.ui.runstats import DutyCycle, StepRate, TimingWindow, eval_views, mean_scores

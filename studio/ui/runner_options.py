@@ -41,7 +41,7 @@ class RunnerOptions:
     would use, at least one). The core left over serves the view: on 2 cores with one browser
     connected one training thread trained faster than two (README, "Performance")."""
     checkpoint_seconds: float = 60.0
-    """With an autosave folder: write the run folder (``studio.runio``, atomically) after each
+    """With an autosave folder: write the run folder (``studio.runfolder``, atomically) after each
     remesh, when training completes, and whenever this many seconds of training passed since
     the last write (0: not by time; a radiance field waits for its next mesh extraction)."""
 

@@ -42,7 +42,7 @@ from studio.cameras import Cameras
 from studio.data import Dataset
 from studio.data.images import shrink_views
 from studio.metrics import mask_iou, psnr
-from studio.runio import RunInfo
+from studio.runfolder import RunInfo
 from studio.ui.methods import Method
 from studio.ui.panels.compare import ComparePanel
 from studio.ui.panels.data import DataPanel

@@ -5,7 +5,7 @@ field's mesh download is the mesh the view shows (its last extraction); its run 
 
 from __future__ import annotations
 
-from studio.runio import RunError, mesh_bytes, shader_bytes
+from studio.runfolder import RunError, mesh_bytes, shader_bytes
 from studio.ui.upload import UploadError, resolve_inside
 
 
