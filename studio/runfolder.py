@@ -32,12 +32,13 @@ import torch
 import trimesh
 
 from studio.checkpoint import atomic_write_bytes
-from studio.config import config_to_dict
-from studio.shader import NeuralShader, load_shader, read_shader_checkpoint, save_shader
-from studio.snapshot import LOSS_TERMS, Normalization
+from studio.overrides import config_to_dict
+from studio.nds.shader import NeuralShader, load_shader, read_shader_checkpoint, save_shader
+from studio.nds.snapshot import LOSS_TERMS
+from studio.normalization import Normalization
 
 if TYPE_CHECKING:
-    from studio.reconstruct import ReconstructionSession
+    from studio.nds.session import ReconstructionSession
 
 MeshFormat = Literal["ply", "obj", "glb"]
 

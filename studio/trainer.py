@@ -2,7 +2,7 @@
 (``studio batch``) and the benchmarks share.
 
 :func:`train_to_folder` steps a session to its iteration count and polishes the shader,
-checkpointing the run folder (``studio.runio``) after each remesh, every ``snapshot_every``
+checkpointing the run folder (``studio.runfolder``) after each remesh, every ``snapshot_every``
 iterations and every ``checkpoint_seconds`` of wall time; :func:`fit_run` does a whole
 :class:`RunSpec` -- load, configure, train, score (``metrics.json``) -- and returns its row.
 """
@@ -16,8 +16,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from studio.config import ReconConfig, apply_overrides, preset, scale_iterations
-from studio.runio import RunInfo, load_session_state, save_mesh, save_run
+from studio.nds.config import ReconConfig, preset, scale_iterations
+from studio.overrides import apply_overrides
+from studio.runfolder import RunInfo, load_session_state, save_mesh, save_run
 
 
 class TrainingInterrupted(Exception):
@@ -75,10 +76,10 @@ def build_nerf_config(preset_name: str = "default", iterations: int | None = Non
 
 
 def saver_of(session, checkpoint: bool = False) -> Callable:
-    """The run-folder writer of a session: ``studio.runio.save_run`` for the mesh method,
+    """The run-folder writer of a session: ``studio.runfolder.save_run`` for the mesh method,
     ``studio.nerf.save_nerf_run`` for a radiance field; with ``checkpoint`` the writer for
     checkpoints during training (a field's then skips its marching-cubes mesh, seconds each)."""
-    from studio.reconstruct import ReconstructionSession
+    from studio.nds.session import ReconstructionSession
 
     if isinstance(session, ReconstructionSession):
         return save_run
@@ -172,7 +173,7 @@ def fit_run(spec: RunSpec, log: Callable[[str], None] | None = None) -> dict:
     """
     from studio.data import load_dataset
     from studio.evaluation import evaluate_run
-    from studio.reconstruct import ReconstructionSession
+    from studio.nds.session import ReconstructionSession
 
     t0 = time.perf_counter()
     logs: list[str] = []

@@ -8,14 +8,13 @@ write configs without it.
 from __future__ import annotations
 
 import dataclasses
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Literal
 
-from studio.losses import LossWeights
-from studio.polish import PolishConfig
-from studio.shader import ShaderConfig
+from studio.nds.losses import LossWeights
+from studio.nds.polish import PolishConfig
+from studio.nds.shader import ShaderConfig
 
 
 @dataclass
@@ -179,63 +178,6 @@ def scale_iterations(cfg: ReconConfig, iterations: int) -> ReconConfig:
     cfg.polish.epochs *= s
     cfg.optim.iterations = iterations
     return cfg
-
-
-def apply_overrides(cfg: ReconConfig, assignments: list[str]) -> ReconConfig:
-    """Set fields from ``section.field=value`` strings (``shader.encoding=gaussian``, ``seed=1``).
-
-    Values are Python literals (``True``, ``2e-3``, ``(500, 1000)``); anything else is taken as a
-    string. An unknown name is a ``ValueError`` that names it.
-    """
-    import ast
-
-    for a in assignments:
-        key, sep, value = a.partition("=")
-        *path, name = key.strip().split(".")
-        obj = cfg
-        for p in path:
-            obj = getattr(obj, p, None)
-            if not dataclasses.is_dataclass(obj):
-                break
-        is_field = dataclasses.is_dataclass(obj) and name in {f.name for f in dataclasses.fields(obj)}
-        if not (sep and value and is_field) or dataclasses.is_dataclass(getattr(obj, name)):
-            raise ValueError(f"{a!r}: no such setting (use section.field=value, e.g. shader.encoding=gaussian or seed=1)")
-        try:
-            v = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            v = value
-        old = getattr(obj, name)
-        if isinstance(old, tuple) and isinstance(v, (int, float)):
-            v = (v,)
-        elif isinstance(old, float) and isinstance(v, int) and not isinstance(v, bool):
-            v = float(v)
-        elif old is not None and not isinstance(v, type(old)) and not (isinstance(old, Path) and isinstance(v, str)):
-            raise ValueError(f"{a!r}: {key} takes a {type(old).__name__}, got {v!r}")
-        hint = typing.get_type_hints(type(obj)).get(name)
-        choices = typing.get_args(hint) if typing.get_origin(hint) is typing.Literal else ()
-        if choices and v not in choices:
-            raise ValueError(f"{a!r}: {key} is one of {', '.join(map(str, choices))}")
-        setattr(obj, name, Path(v) if isinstance(old, Path) else v)
-        if hasattr(obj, "__post_init__"):  # the section's own checks (e.g. ShaderConfig's)
-            try:
-                obj.__post_init__()
-            except ValueError:
-                setattr(obj, name, old)
-                raise
-    return cfg
-
-
-def config_to_dict(cfg: ReconConfig) -> dict:
-    def conv(x):
-        if isinstance(x, Path):
-            return str(x)
-        if isinstance(x, tuple):
-            return list(x)
-        if isinstance(x, dict):
-            return {k: conv(v) for k, v in x.items()}
-        return x
-
-    return conv(dataclasses.asdict(cfg))
 
 
 def config_from_dict(d: dict) -> ReconConfig:

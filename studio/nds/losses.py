@@ -3,7 +3,7 @@
 Pure functions returning scalar tensors on the inputs' device and dtype. The definitions and
 default weights are those of Neural Deferred Shading (Worchel et al. 2022) and its public
 implementation (``nds/losses/``); the weighted sum and the weight schedule (Laplacian and normal
-weights x4 after each remeshing) are the session's business (``studio.reconstruct``).
+weights x4 after each remeshing) are the session's business (``studio.nds.session``).
 """
 
 from __future__ import annotations

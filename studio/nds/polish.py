@@ -27,7 +27,7 @@ from studio.render import interpolate_packed, rasterize
 
 @dataclass
 class PolishConfig:
-    """Shader polish after the last iteration (not in NDS; see ``studio/polish.py``)."""
+    """Shader polish after the last iteration (not in NDS; see ``studio/nds/polish.py``)."""
 
     steps: int = 1000
     """Shader steps on the frozen final mesh (0: keep NDS's last-iterate shader); with

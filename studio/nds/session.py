@@ -24,11 +24,12 @@ import torch
 from torch import Tensor
 
 from studio.cameras import Cameras
-from studio.config import ReconConfig, config_to_dict
+from studio.nds.config import ReconConfig
+from studio.overrides import config_to_dict
 from studio.geometry import MeshTopology, face_cross, mean_edge_length, safe_remesh, vertex_normals
 from studio.geometry.visual_hull import load_init_mesh, sphere_mesh, visual_hull
 from studio.locks import WaitAwareRLock
-from studio.losses import (
+from studio.nds.losses import (
     LossWeights,
     edge_length_loss,
     laplacian_loss,
@@ -37,12 +38,13 @@ from studio.losses import (
     sample_subset,
     shading_loss,
 )
-from studio.polish import cosine_lr, gbuffer_samples, polish_step_count
+from studio.nds.polish import cosine_lr, gbuffer_samples, polish_step_count
 from studio.precision import PrecisionChoice, resolve_precision
 from studio.profiling import Profiler
 from studio.render import antialias, face_neighbors, interpolate_packed, rasterize
-from studio.shader import NeuralShader, shade
-from studio.snapshot import HEADLIGHT, LOSS_TERMS, Normalization, RenderSnapshot
+from studio.nds.shader import NeuralShader, shade
+from studio.nds.snapshot import LOSS_TERMS, RenderSnapshot
+from studio.normalization import HEADLIGHT, Normalization
 
 
 _GOOD_STATE_EVERY = 50  # iterations between copies of the last good state (for roll-backs)
@@ -444,7 +446,7 @@ class ReconstructionSession:
         return self.config.polish.steps > 0 and self.iteration >= self.config.optim.iterations and self.polished_at != self.iteration
 
     def polish_step(self) -> float:
-        """One shader step of the polish (``studio/polish.py``) on the current, frozen mesh;
+        """One shader step of the polish (``studio/nds/polish.py``) on the current, frozen mesh;
         the first one caches the training views' G-buffer samples. Returns its loss (``polish.loss``)."""
         pc = self.config.polish
         with self.lock, self.profiler("shader polish"):

@@ -418,7 +418,7 @@ def read_shader_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -
     if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(
             f"{str(path)!r} is not a studio shader checkpoint (no format={CHECKPOINT_FORMAT!r} "
-            "entry); write one with studio.shader.save_shader"
+            "entry); write one with studio.nds.shader.save_shader"
         )
     version = data.get("version")
     if not isinstance(version, int) or version > CHECKPOINT_VERSION:

@@ -12,42 +12,14 @@ import torch
 from torch import Tensor
 
 from studio.cameras import Cameras
+from studio.normalization import HEADLIGHT, Normalization
 from studio.geometry import vertex_normals
 from studio.render import antialias, face_neighbors, interpolate_packed, rasterize
-from studio.shader import NeuralShader, shade
+from studio.nds.shader import NeuralShader, shade
 
 
 LOSS_TERMS = ("total", "mask", "shading", "laplacian", "normal", "edge")
 """Objective terms recorded per iteration in ``ReconstructionSession.history``."""
-
-
-@dataclass
-class Normalization:
-    """World <-> normalized space: ``X_world = scale * X_norm + center``."""
-
-    center: Tensor  # [3]
-    scale: float
-
-    @staticmethod
-    def from_bbox(bbox: Tensor) -> "Normalization":
-        bbox = bbox.double()
-        return Normalization(((bbox[0] + bbox[1]) / 2).float(), float((bbox[1] - bbox[0]).max() / 2))
-
-    def to_world(self, V: Tensor) -> Tensor:
-        return V * self.scale + self.center.to(V)
-
-    def to_norm(self, V: Tensor) -> Tensor:
-        return (V - self.center.to(V)) / self.scale
-
-    def cameras(self, cams: Cameras) -> Cameras:
-        """The same cameras seeing normalized points: ``t' = (R c + t) / s``."""
-        c = self.center.to(cams.t)
-        t = (cams.R @ c + cams.t) / self.scale
-        return Cameras(cams.K, cams.R, t, cams.width, cams.height)
-
-
-HEADLIGHT = (0.0, 0.0, -1.0)
-"""Camera-axes light direction towards the viewer (the fallback of light-aware shaders)."""
 
 
 @dataclass
