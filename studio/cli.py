@@ -8,6 +8,7 @@ traceback.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 import time
@@ -21,6 +22,9 @@ import tyro
 from studio.batch.driver import Batch
 from studio.data.synth import SynthConfig
 from studio.poses import PosesConfig
+from studio.recipe import apply_settings, config_for, make_session, resume_config
+from studio.runfolder import RunError, RunFolder, RunInfo
+from studio.trainer import CheckpointPolicy, Trainer, TrainingInterrupted
 
 
 # --------------------------------------------------------------------------------- commands
@@ -79,25 +83,59 @@ class Reconstruct:
     light_dirs.txt), the shader takes it as an input; object: NDS's object-fixed lighting."""
     snapshot_every: int = 500
     """Write snapshots/mesh_NNNNN.ply and session.pt every N iterations (0: never)."""
-    checkpoint_seconds: float = 60.0
+    checkpoint_seconds: float = CheckpointPolicy.seconds
     """Also write the run folder and session.pt (atomically) after each remesh and whenever this
     many seconds of wall time passed since the last write (0: by --snapshot-every only), so a
     killed run loses at most about this much work, however slow the machine."""
     resume: bool = False
-    """Continue from OUT/session.pt."""
+    """Continue from OUT/session.pt with the settings saved in OUT/config.json. Setting flags
+    given with it (--iterations, --set, --seed, ...; not their defaults) change those settings,
+    and each change is printed; --preset starts from that preset's settings instead."""
     profile: bool = False
     """Write profile.json and print the hierarchical timing table at the end."""
     set: tuple[str, ...] = ()
     """Override any setting of the preset, applied last, as section.field=value: e.g.
     shader.encoding=gaussian weights.laplacian=20 optim.lr_shader=2e-3 (see config.json)."""
 
-    def config(self):
-        from studio.trainer import build_config, build_nerf_config
+    _SETTINGS = ("method", "preset", "iterations", "init", "init_mesh", "hull_resolution", "precision", "seed",
+                 "lighting", "set")
 
-        if self.method == "nerf":
-            return build_nerf_config(self.preset, self.iterations, self.set, self.seed)
-        return build_config(self.preset, self.iterations, self.set, self.seed, self.lighting, kind=self.init,
-                            mesh=self.init_mesh, hull_resolution=self.hull_resolution, precision=self.precision)
+    def config(self):
+        return config_for(self.method, self.preset, self.iterations, self.set, self.seed, self.lighting,
+                          kind=self.init, mesh=self.init_mesh, hull_resolution=self.hull_resolution,
+                          precision=self.precision)
+
+    def explicit_settings(self) -> list[str]:
+        """The setting flags given with other values than their defaults."""
+        defaults = {f.name: f.default for f in dataclasses.fields(Reconstruct) if f.name in self._SETTINGS}
+        return [k for k, v in defaults.items() if getattr(self, k) != v and k != "method"]
+
+    def _apply_explicit(self, cfg):
+        """``cfg`` with the setting flags given explicitly (--resume: on the saved settings)."""
+        given = self.explicit_settings()
+        if "preset" in given:
+            return self.config()
+        pick = {k: getattr(self, k) if k in given else None for k in ("iterations", "seed", "lighting", "precision")}
+        return apply_settings(cfg, self.method, pick["iterations"], self.set, pick["seed"], pick["lighting"],
+                              kind=self.init, mesh=self.init_mesh, hull_resolution=self.hull_resolution,
+                              precision=pick["precision"])
+
+    def _session(self, ds, folder: RunFolder, log):
+        """The session to train: a new one, or with --resume the saved one and its settings."""
+        cfg = self.config()
+        if self.resume:
+            state = folder.load_state(self.device)  # "nothing to resume from" first
+            cfg = resume_config(folder, self.method, self._apply_explicit if self.explicit_settings() else None, log)
+        session = make_session(ds, self.method, cfg, device=self.device, log=log, profile=self.profile)
+        if self.resume:
+            state.pop("config", None)  # the session was made with the resumed settings: keep them
+            try:
+                session.load_state_dict(state)
+            except (KeyError, RuntimeError, ValueError) as e:
+                raise RunError(f"{folder.path(RunFolder.STATE)}: cannot continue with these settings "
+                               f"({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
+            log(f"resumed from {folder.path(RunFolder.STATE)} at iteration {session.iteration}")
+        return session
 
     def run(self) -> int:
         import signal
@@ -105,13 +143,10 @@ class Reconstruct:
         from tqdm import tqdm
 
         from studio.data import load_dataset
-        from studio.trainer import TrainingInterrupted, train_to_folder
-        from studio.nds.session import ReconstructionSession
-        from studio.runfolder import RunInfo, load_session_state
 
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise ValueError("--device cuda: no CUDA device is available")
-        cfg = self.config()
+        self.config()  # a bad preset or --set fails before the data is read
         t0 = time.perf_counter()
         ds = load_dataset(self.data, downscale=self.downscale, holdout=self.holdout, pixel_offset=self.pixel_offset)
         t_read = time.perf_counter() - t0
@@ -123,21 +158,13 @@ class Reconstruct:
             bar = bars.get("polish") or bars.get("train")
             (bar.write if bar is not None else print)(msg)
 
-        if self.method == "nerf":
-            from studio.nerf import NerfSession
-
-            session = NerfSession.from_dataset(ds, cfg, device=self.device, log=log, profile=self.profile)
-        else:
-            session = ReconstructionSession.from_dataset(ds, cfg, device=self.device, log=log)
+        folder = RunFolder(self.out)
+        session = self._session(ds, folder, log)
+        cfg = session.config
         session.profiler.totals["reading data"] = t_read
         session.profiler.counts["reading data"] = 1
-        out = Path(self.out)
         info = RunInfo(str(Path(self.data).resolve()), self.holdout, self.downscale, self.pixel_offset, self.device,
                        " ".join(sys.argv))
-        if self.resume:
-            session.load_state_dict(load_session_state(out, self.device))
-            log(f"resumed from {out / 'session.pt'} at iteration {session.iteration}")
-        out.mkdir(parents=True, exist_ok=True)
         print(
             f"{ds.format} dataset {self.data}: {len(ds)} training views"
             + (f", {len(ds.heldout)} held out" if ds.heldout is not None else "")
@@ -173,27 +200,29 @@ class Reconstruct:
             bar.update(1)
             bar.set_postfix_str(f"{cfg.polish.loss.upper()} {loss:.4f}", refresh=False)
 
-        snapshot_every = self.snapshot_every if self.method == "mesh" else 0  # a field's mesh is a marching-cubes pass
+        # a field's mesh is a marching-cubes pass: no snapshots of it
+        policy = CheckpointPolicy(self.snapshot_every if self.method == "mesh" else 0, self.checkpoint_seconds)
         try:
-            train_to_folder(session, out, info, snapshot_every, self.checkpoint_seconds, on_step, on_polish)
+            Trainer(session, folder, info, policy, on_step=on_step, on_polish=on_polish).run()
         except TrainingInterrupted as e:
             for bar in bars.values():
                 bar.close()
             if e.phase == "training":
-                print(f"interrupted at iteration {session.iteration}; saved to {out} (resume with --resume)")
+                print(f"interrupted at iteration {session.iteration}; saved to {folder.root} (resume with --resume)")
             else:
-                print(f"polish interrupted; {out} holds the shader of iteration {session.iteration} before it")
+                print(f"polish interrupted; {folder.root} holds the shader of iteration {session.iteration} before it")
             return 130
         for bar in bars.values():
             bar.close()
-        (out / "log.txt").write_text("\n".join(logs) + "\n")
+        folder.write_log(logs)
         elapsed = time.perf_counter() - t0
+        out = folder.root
         print(f"done: {session.iteration} iterations in {elapsed:.1f} s; mesh {session.faces.shape[0]} faces -> {out}/mesh.ply"
               + (f", {out}/field.pt" if self.method == "nerf" else ""))
         if self.profile:
             from studio.precision import cpu_description
 
-            session.profiler.save(out / "profile.json")
+            folder.write_json(RunFolder.PROFILE, session.profiler.rows())
             print(f"machine: {cpu_description()}; {session.precision_choice}")
             print(session.profiler.table())
         return 0

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Iterator
 from pathlib import Path
@@ -15,7 +14,7 @@ from studio.cameras import Cameras
 from studio.metrics import mask_iou, psnr, ssim, surface_metrics
 from studio.nds.snapshot import RenderSnapshot
 from studio.normalization import Normalization
-from studio.runfolder import Run, RunError, atomic_write_bytes, load_run
+from studio.runfolder import Run, RunError, RunFolder, load_run
 
 
 def snapshot_of(run: Run, device: str = "cpu", precision: str | None = None) -> RenderSnapshot:
@@ -56,32 +55,6 @@ def scored_views(snap: RenderSnapshot, views) -> Iterator[tuple[dict, dict]]:
     for i in range(len(views)):
         pred = snap.render(views.cameras[i], "shaded", light_dir=views.light_dir(i))
         yield pred, view_metrics(pred, views.images[i].numpy(), views.masks[i].numpy())
-
-
-def fit_and_score(ds, cfg, log_every: int = 250):
-    """Reconstruct on ``ds`` (training views) and score its held-out views.
-
-    Returns (session, {"iou", "psnr", "ssim", "ssim_full", "seconds", "its", "faces"}); prints progress
-    every ``log_every`` iterations (0: silent).
-    """
-    import time
-
-    from studio.nds.session import ReconstructionSession
-
-    t0 = time.perf_counter()
-    session = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
-
-    def progress(r):
-        if log_every and r.iteration % log_every == 0:
-            print(f"  [{r.iteration}/{cfg.optim.iterations}] {time.perf_counter() - t0:.0f} s, {session.faces.shape[0]} faces", flush=True)
-
-    session.run(callback=progress)
-    wall = time.perf_counter() - t0
-    ho = ds.heldout if ds.heldout is not None else ds
-    per = [metrics for _, metrics in scored_views(session.snapshot(), ho)]
-    res = {k: float(np.mean([p[k] for p in per])) for k in METRIC_KEYS}
-    res.update(seconds=wall, its=cfg.optim.iterations / wall, faces=int(session.faces.shape[0]))
-    return session, res
 
 
 def error_panel(true: np.ndarray, pred: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -149,10 +122,10 @@ def evaluate_run(
         g = trimesh.load(gt, force="mesh", process=False)
         metrics.update(surface_metrics(run.vertices, run.faces, np.asarray(g.vertices), np.asarray(g.faces), samples))
     metrics["per_view"] = [{"name": views.names[i], **per_view[i]} for i in range(len(views))]
-    out = Path(run_dir)
-    atomic_write_bytes(out / "metrics.json", json.dumps(metrics, indent=2).encode())
+    folder = RunFolder(run_dir)
+    folder.write_metrics(metrics)
     if panels:
-        iio.imwrite(out / "heldout.png", np.concatenate(panels, 0))
+        folder.write_image(RunFolder.HELDOUT, np.concatenate(panels, 0))
     return {k: v for k, v in metrics.items() if k != "per_view"}
 
 

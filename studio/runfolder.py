@@ -1,15 +1,26 @@
-"""Run folders: the one reader and writer. ``reconstruct``, the studio's "Save run" and
-"Resume", ``evaluate``, ``render``, ``app.py RUN_DIR`` and the benchmarks all go through here.
+"""Run folders: :class:`RunFolder` names every file of a run and is the only code that writes
+one; :func:`load_run` and :func:`load_session_state` read them back. ``reconstruct``, the
+studio's "Save run" / "Resume" / autosave, ``evaluate``, ``render``, batch tasks,
+``app.py RUN_DIR`` and the benchmarks all go through here.
 
-Layout of ``DIR``::
+Layout of a run folder ``DIR`` (either method; a file only the other method writes is absent)::
 
+    config.json     {"method", "run": RunInfo, "iteration", "normalization", "precision",
+                     "running" (mesh: weights and step sizes the session ended with),
+                     "mesh" (nerf: the extraction record), "recon": the full config}
     mesh.ply        the reconstructed mesh, world units (the dataset's own)
-    shader.pt       self-describing shader checkpoint; extra = {"normalization": {...}, ...}
-    config.json     {"run": RunInfo, "iteration", "normalization", "precision", "running",
-                     "recon": the full ReconConfig}: everything needed to rerun or score it
+    shader.pt       mesh method: self-describing shader checkpoint, extra = {"normalization", ...}
+    field.pt        nerf: self-describing radiance-field checkpoint (studio.nerf.load_field)
+    mesh.glb        the textured mesh: glTF 2.0, base-colour texture embedded   (texture stage)
+    mesh.obj, mesh.mtl, texture.png   the same as OBJ + MTL + PNG              (texture stage)
+    appearance.pt   the texture's view-dependent part, self-describing         (texture stage)
     losses.csv      per-iteration loss terms
     snapshots/      mesh_NNNNN.ply every N iterations (``reconstruct --snapshot-every``)
-    session.pt      full session state for ``--resume`` and the studio's Resume (atomic)
+    session.pt      full session state for ``--resume`` and the studio's Resume
+    log.txt         the run's messages (``reconstruct``, batch tasks)
+    profile.json    the timing table (``reconstruct --profile``)
+    metrics.json    held-out scores (``evaluate``), heldout.png: true | rendered | error
+    task.json       a batch task's process, host, status and time (``studio batch``)
 
 Every file is written atomically (a temporary file in the same folder, then a rename), so a
 run killed at any moment leaves the previous complete version of each file.
@@ -22,7 +33,6 @@ import dataclasses
 import io
 import json
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal, Sequence
@@ -33,7 +43,7 @@ import trimesh
 
 from studio.checkpoint import atomic_write_bytes
 from studio.overrides import config_to_dict
-from studio.nds.shader import NeuralShader, load_shader, read_shader_checkpoint, save_shader
+from studio.nds.shader import NeuralShader, load_shader, read_shader_checkpoint, shader_payload
 from studio.nds.snapshot import LOSS_TERMS
 from studio.normalization import Normalization
 
@@ -84,10 +94,6 @@ def mesh_bytes(V: np.ndarray, F: np.ndarray, fmt: MeshFormat = "ply") -> bytes:
     return data.encode() if isinstance(data, str) else bytes(data)
 
 
-def save_mesh(path: Path, V: np.ndarray, F: np.ndarray) -> None:
-    atomic_write_bytes(Path(path), mesh_bytes(V, F, Path(path).suffix.lstrip(".") or "ply"))
-
-
 def losses_csv_bytes(history: dict[str, list[float]], columns: Sequence[str] = LOSS_TERMS) -> bytes:
     """losses.csv of a history: ``iteration`` and ``columns`` (the mesh method's loss terms by
     default; a NeRF run passes its own), one row per iteration, a missing column as zeros."""
@@ -101,20 +107,11 @@ def losses_csv_bytes(history: dict[str, list[float]], columns: Sequence[str] = L
     return buf.getvalue().encode()
 
 
-def write_losses_csv(path: Path, history: dict[str, list[float]]) -> None:
-    atomic_write_bytes(Path(path), losses_csv_bytes(history))
-
-
-def normalization_dict(session: "ReconstructionSession") -> dict:
-    """``{"center": [x, y, z], "scale": s}`` with ``X_world = scale * X_norm + center``."""
-    return {"center": [float(c) for c in session.norm.center.cpu().tolist()], "scale": float(session.norm.scale)}
-
-
 def shader_extra(session: "ReconstructionSession", dataset_path: str | os.PathLike | None = None) -> dict:
     """The ``extra`` of a run's shader checkpoint: the scene normalization, the iteration, the
     dataset, and for light-aware shaders the default light of novel views (camera axes)."""
     extra = {
-        "normalization": normalization_dict(session),
+        "normalization": session.norm.as_dict(),
         "iteration": int(session.iteration),
         "dataset": None if dataset_path is None else str(dataset_path),
     }
@@ -124,42 +121,129 @@ def shader_extra(session: "ReconstructionSession", dataset_path: str | os.PathLi
 
 
 def shader_bytes(session: "ReconstructionSession", info: RunInfo | None = None) -> bytes:
-    """The shader checkpoint (``save_shader`` format, as in ``shader.pt``) as bytes, for a download."""
-    with session.lock, tempfile.TemporaryDirectory() as tmp:
-        path = save_shader(session.shader, Path(tmp) / "shader.pt", extra=shader_extra(session, (info or RunInfo()).data))
-        return path.read_bytes()
-
-
-def save_run(session: "ReconstructionSession", out: str | os.PathLike, info: RunInfo | None = None,
-             state: bool = True) -> Path:
-    """Write mesh.ply, shader.pt, config.json, losses.csv (and session.pt) for ``session``.
-
-    The files are taken under ``session.lock`` (one consistent iteration) and each is written
-    atomically. Returns the folder.
-    """
-    out = Path(out)
-    info = info if info is not None else RunInfo()
-    out.mkdir(parents=True, exist_ok=True)
+    """The shader checkpoint (as in ``shader.pt``) as bytes, for a download."""
     with session.lock:
-        V, F = session.mesh_world()
-        save_mesh(out / "mesh.ply", V, F)
-        save_shader(session.shader, out / "shader.pt", extra=shader_extra(session, info.data))
-        cfg = {
-            "run": info.as_dict(),
-            "iteration": int(session.iteration),
-            "normalization": normalization_dict(session),
-            "precision": session.precision_choice.as_dict(),
-            "running": {"weights": dataclasses.asdict(session.weights), "lr_vertices": float(session.lr_vertices),
-                        "lr_shader": float(session.lr_shader)},
-            "recon": config_to_dict(session.config),
-        }
-        atomic_write_bytes(out / "config.json", json.dumps(cfg, indent=2).encode())
-        write_losses_csv(out / "losses.csv", session.history)
-        if state:
-            buf = io.BytesIO()
-            torch.save(session.state_dict(), buf)
-            atomic_write_bytes(out / "session.pt", buf.getvalue())
-    return out
+        buf = io.BytesIO()
+        torch.save(shader_payload(session.shader, shader_extra(session, (info or RunInfo()).data)), buf)
+        return buf.getvalue()
+
+
+class RunFolder:
+    """One run folder (see the module doc for its layout): the names of its files, and the only
+    writer of them. Every ``write_*`` is atomic and creates the folder when needed."""
+
+    CONFIG = "config.json"
+    MESH = "mesh.ply"
+    SHADER = "shader.pt"
+    FIELD = "field.pt"
+    GLB = "mesh.glb"
+    OBJ = "mesh.obj"
+    MTL = "mesh.mtl"
+    TEXTURE = "texture.png"
+    APPEARANCE = "appearance.pt"
+    LOSSES = "losses.csv"
+    SNAPSHOTS = "snapshots"
+    STATE = "session.pt"
+    LOG = "log.txt"
+    PROFILE = "profile.json"
+    METRICS = "metrics.json"
+    HELDOUT = "heldout.png"
+    TASK = "task.json"
+
+    def __init__(self, root: str | os.PathLike) -> None:
+        self.root = Path(root)
+
+    def __fspath__(self) -> str:
+        return str(self.root)
+
+    def __repr__(self) -> str:
+        return f"RunFolder({str(self.root)!r})"
+
+    def path(self, name: str) -> Path:
+        return self.root / name
+
+    def snapshot_path(self, iteration: int) -> Path:
+        return self.root / self.SNAPSHOTS / f"mesh_{int(iteration):05d}.ply"
+
+    def has_state(self) -> bool:
+        return self.path(self.STATE).is_file()
+
+    # ------------------------------------------------------------------ writers
+    def write_bytes(self, name: str, data: bytes) -> Path:
+        """``data`` as the file ``name`` (a name of the layout, or ``snapshots/...``)."""
+        return atomic_write_bytes(self.root / name, data)
+
+    def write_json(self, name: str, obj) -> Path:
+        return self.write_bytes(name, json.dumps(obj, indent=2).encode())
+
+    def write_torch(self, name: str, payload) -> Path:
+        buf = io.BytesIO()
+        torch.save(payload, buf)
+        return self.write_bytes(name, buf.getvalue())
+
+    def write_mesh(self, V: np.ndarray, F: np.ndarray, name: str = MESH) -> Path:
+        return self.write_bytes(name, mesh_bytes(V, F, Path(name).suffix.lstrip(".") or "ply"))
+
+    def write_snapshot(self, iteration: int, V: np.ndarray, F: np.ndarray) -> Path:
+        return self.write_mesh(V, F, str(self.snapshot_path(iteration).relative_to(self.root)))
+
+    def write_losses(self, history: dict[str, list[float]], columns: Sequence[str] = LOSS_TERMS) -> Path:
+        return self.write_bytes(self.LOSSES, losses_csv_bytes(history, columns))
+
+    def write_state(self, state: dict) -> Path:
+        return self.write_torch(self.STATE, state)
+
+    def write_log(self, lines: Sequence[str]) -> Path:
+        return self.write_bytes(self.LOG, ("\n".join(lines) + "\n").encode())
+
+    def write_metrics(self, metrics: dict) -> Path:
+        return self.write_json(self.METRICS, metrics)
+
+    def write_image(self, name: str, image: np.ndarray) -> Path:
+        """An [H, W, 3 or 4] uint8 image as PNG."""
+        import imageio.v3 as iio
+
+        return self.write_bytes(name, iio.imwrite("<bytes>", np.asarray(image), extension=".png"))
+
+    def write_mesh_run(self, session: "ReconstructionSession", info: RunInfo | None = None, state: bool = True) -> Path:
+        """The mesh method's files: mesh.ply, shader.pt, config.json, losses.csv (and session.pt),
+        taken under ``session.lock`` (one consistent iteration). Returns the folder."""
+        info = info if info is not None else RunInfo()
+        with session.lock:
+            V, F = session.mesh_world()
+            self.write_mesh(V, F)
+            self.write_torch(self.SHADER, shader_payload(session.shader, shader_extra(session, info.data)))
+            self.write_json(self.CONFIG, {
+                "method": "mesh",
+                "run": info.as_dict(),
+                "iteration": int(session.iteration),
+                "normalization": session.norm.as_dict(),
+                "precision": session.precision_choice.as_dict(),
+                "running": {"weights": dataclasses.asdict(session.weights), "lr_vertices": float(session.lr_vertices),
+                            "lr_shader": float(session.lr_shader)},
+                "recon": config_to_dict(session.config),
+            })
+            self.write_losses(session.history)
+            if state:
+                self.write_state(session.state_dict())
+        return self.root
+
+    # ------------------------------------------------------------------ readers
+    def read_config(self) -> dict:
+        """``config.json`` as a dict; RunError naming it when missing or not a JSON object."""
+        path = self.path(self.CONFIG)
+        try:
+            cfg = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise RunError(f"{path}: missing (is {self.root} a run folder?)") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise RunError(f"{path}: not valid JSON ({e})") from None
+        if not isinstance(cfg, dict):
+            raise RunError(f"{path}: not a run configuration (a JSON object expected)")
+        return cfg
+
+    def load_state(self, device: str | torch.device = "cpu") -> dict:
+        return load_session_state(self.root, device)
 
 
 def load_session_state(root: str | os.PathLike, device: str | torch.device = "cpu") -> dict:
@@ -252,7 +336,7 @@ def load_run(root: Path, need_shader: bool = True) -> Run:
             light_camera = torch.tensor(extra["light_camera"], dtype=torch.float32)
         n = extra.get("normalization") or config.get("normalization")
         if n:
-            norm = Normalization(torch.tensor(n["center"], dtype=torch.float32), float(n["scale"]))
+            norm = Normalization.from_dict(n)
     elif need_shader:
         raise RunError(f"{sp}: missing shader checkpoint")
     if norm is None:

@@ -15,6 +15,7 @@ from studio.data import DatasetError, load_dataset
 from studio.nds.config import preset
 from studio.nds.session import ReconstructionError, ReconstructionSession
 from studio.nds.shader import NeuralShader, ShaderConfig, light_features, load_shader, save_shader, shade
+from studio.trainer import Trainer
 
 
 def test_light_features_are_lambert_and_phong_cosines():
@@ -118,7 +119,7 @@ def _fit_shader(root, ds, lighting, cosines=False, iterations=600):
     cfg.remesh.iterations = ()
     cfg.polish.steps = 0  # NDS's own shader training is what is compared
     s = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
-    s.run()
+    Trainer(s).run()
     ho, err = ds.heldout, []
     for i in range(len(ho)):
         m = ho.masks[i].numpy() > 0.5
@@ -181,7 +182,7 @@ def test_studio_renders_novel_views_under_the_users_sun(random_sun_scene):
     cfg = preset("fast")
     cfg.init.kind, cfg.init.mesh = "mesh", root / "gt_mesh.ply"
     session = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
-    session.run(150)  # long enough that the head has learnt the sun (difference 0.0117 in bf16 after 60)
+    Trainer(session).run(150)  # long enough that the head has learnt the sun (difference 0.0117 in bf16 after 60)
     st = Studio(session, ds, port=free_port(), options=StudioOptions(autostart=False, eval_every=0)).start()
     try:
         assert st.panels.view.sun is not None  # sliders only for a light-aware shader

@@ -22,6 +22,7 @@ from studio.nerf.config import NerfConfig, nerf_config_from_dict, nerf_config_to
 from studio.nerf.field import RadianceField, load_field, read_field_checkpoint, save_field
 from studio.nerf.hashgrid import GridLayout, grid_layout, hash_encode, hash_encode_jacobian, hash_encode_reference
 from studio.nerf.render import composite, pixel_rays, ray_box, transmittance
+from studio.trainer import Trainer
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -195,7 +196,7 @@ def tiny():
     bbox = torch.tensor([[-0.85] * 3, [0.85] * 3])
     s = NerfSession(img, mask, cams, bbox, _tiny_config())
     before = s.snapshot().render(cams[0])
-    s.run()
+    Trainer(s).run()
     return s, cams, img, mask, before
 
 

@@ -1,6 +1,6 @@
 """The NeRF baseline through the commands a user runs: ``reconstruct --method nerf`` writes a
 run folder that ``evaluate``, ``render`` and ``--resume`` understand, with the same metric keys
-as a mesh run; a batch can run it too (``studio.trainer.fit_run``)."""
+as a mesh run; a batch can run it too (``studio.recipe.fit_run``)."""
 
 from __future__ import annotations
 
@@ -80,7 +80,7 @@ def test_a_mesh_preset_with_method_nerf_is_a_clear_error(tmp_path):
 
 
 def test_fit_run_runs_the_nerf_method_like_a_batch_task(tmp_path):
-    from studio.trainer import RunSpec, fit_run
+    from studio.recipe import RunSpec, fit_run
 
     data, _ = make_scene(tmp_path / "scene", n_views=8, size=32)
     res = fit_run(RunSpec("n", str(data), str(tmp_path / "run"), "fast", 30, SMALL, holdout=4, samples=2000, method="nerf",

@@ -16,6 +16,7 @@ from studio.metrics import psnr
 from studio.nds.polish import cosine_lr, gbuffer_samples
 from studio.nds.config import preset, scale_iterations
 from studio.nds.session import ReconstructionSession
+from studio.trainer import Trainer
 
 
 def test_samples_are_the_first_surface_hits_of_the_pixel_rays():
@@ -71,7 +72,7 @@ def trained(tmp_path_factory):
     cfg.init.hull_resolution = 16
     cfg.polish.steps = 0
     s = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
-    s.run()
+    Trainer(s).run()
     return ds, s
 
 
@@ -135,7 +136,7 @@ def test_an_epoch_polish_runs_its_computed_steps_and_decays_to_zero(tmp_path):
     cfg.remesh.iterations = ()
     cfg.polish.batch, cfg.polish.epochs = 512, 1.5
     s = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
-    s.run()
+    Trainer(s).run()
     assert not s.polish_pending and s.polished_at == 20
     S = int(sum(m.sum() for m in ds.masks))  # upper bound: pixels inside the true masks
     assert 1 <= s.polish_steps <= math.ceil(1.5 * S / 512)

@@ -22,9 +22,10 @@ import torch
 from net_utils import free_port, wait_until
 from scene_utils import make_scene
 from studio.data import load_dataset
-from studio.trainer import build_nerf_config
+from studio.recipe import build_nerf_config
 from studio.runfolder import RunError, RunInfo
 from studio.ui.runner import Runner, RunnerOptions
+from studio.trainer import Trainer
 
 ROOT = Path(__file__).resolve().parents[1]
 # a field sized to a 32 x 32 scene (the presets are sized to 256-400 px captures), as tests/test_nerf_cli.py
@@ -52,7 +53,7 @@ def runs(scene, tmp_path_factory):
     data, ds = scene
     tmp = tmp_path_factory.mktemp("runs")
     s = nerf_session(ds)
-    s.run()
+    Trainer(s).run()
     nerf_dir = save_nerf_run(s, tmp / "nerf_run", RunInfo(str(data.resolve()), holdout=4))
     mesh_dir = tmp / "mesh_run"
     with pytest.raises(SystemExit) as e:

@@ -5,7 +5,7 @@
 - :mod:`studio.batch.results` writes ``results.csv`` / ``results.md`` atomically and reads
   finished runs back for a rerun;
 - :mod:`studio.batch.driver` (imports Ray, an optional dependency: ``pip install -e
-  ".[batch]"``) submits each run as one task (``studio.trainer.fit_run``: reconstruct + evaluate)
+  ".[batch]"``) submits each run as one task (``studio.recipe.fit_run``: reconstruct + evaluate)
   and collects the rows.
 """
 

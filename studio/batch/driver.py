@@ -1,4 +1,4 @@
-"""The batch driver: every run of a catalogue as one Ray task (``studio.trainer.fit_run``:
+"""The batch driver: every run of a catalogue as one Ray task (``studio.recipe.fit_run``:
 reconstruct + evaluate into ``OUT/<run>/``), the rows collected into ``OUT/results.csv``.
 
 Ray is imported only when there is something to run (``pip install -e ".[batch]"``). Without
@@ -11,7 +11,6 @@ task's CPUs and the OpenMP wait policy before torch loads.
 
 from __future__ import annotations
 
-import json
 import os
 import time
 import traceback
@@ -23,7 +22,7 @@ import tyro
 
 from studio.batch.catalogue import BatchRun, read_catalogue, runs_of
 from studio.batch.results import read_finished, write_results
-from studio.runfolder import atomic_write_bytes
+from studio.runfolder import RunFolder
 
 
 def _one_line(e: BaseException) -> str:
@@ -39,21 +38,20 @@ def run_task(spec: dict) -> dict:
     """
     import socket
 
-    from studio.trainer import RunSpec, fit_run
+    from studio.recipe import RunSpec, fit_run
 
-    out = Path(spec["out"])
-    out.mkdir(parents=True, exist_ok=True)
+    folder = RunFolder(spec["out"])
     task = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.time(), "status": "running"}
-    atomic_write_bytes(out / "task.json", json.dumps(task).encode())
+    folder.write_json(RunFolder.TASK, task)
     t0 = time.perf_counter()
     try:
         metrics = fit_run(RunSpec(**spec))
     except Exception as e:  # noqa: BLE001 - a failed run is a row, not a crash of the batch
         task.update(status="failed", error=_one_line(e), seconds=time.perf_counter() - t0, traceback=traceback.format_exc())
-        atomic_write_bytes(out / "task.json", json.dumps(task, indent=2).encode())
+        folder.write_json(RunFolder.TASK, task)
         return {"status": "failed", "error": task["error"], "seconds": task["seconds"]}
     task.update(status="ok", seconds=metrics["seconds"])
-    atomic_write_bytes(out / "task.json", json.dumps(task, indent=2).encode())
+    folder.write_json(RunFolder.TASK, task)
     scalars = {k: v for k, v in metrics.items() if isinstance(v, (int, float)) and not isinstance(v, bool)
                and k not in ("seconds", "fit_seconds", "iterations")}  # as a rerun reads metrics.json back
     return {"status": "ok", "error": "", "seconds": metrics["seconds"], "iterations": metrics["iterations"],
@@ -116,7 +114,7 @@ class Batch:
         return runs, specs
 
     def _config(self, preset: str, iterations: int | None, sets):
-        from studio.trainer import build_config, build_nerf_config
+        from studio.recipe import build_config, build_nerf_config
 
         return (build_nerf_config if self.method == "nerf" else build_config)(preset, iterations, sets)
 

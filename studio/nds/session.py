@@ -24,11 +24,12 @@ import torch
 from torch import Tensor
 
 from studio.cameras import Cameras
-from studio.nds.config import ReconConfig
+from studio.nds.config import ReconConfig, config_from_dict
 from studio.overrides import config_to_dict
 from studio.geometry import MeshTopology, face_cross, mean_edge_length, safe_remesh, vertex_normals
 from studio.geometry.visual_hull import load_init_mesh, sphere_mesh, visual_hull
 from studio.locks import WaitAwareRLock
+from studio.method import MessageLog, checked_lights, fused_adam, mean_light_camera
 from studio.nds.losses import (
     LossWeights,
     edge_length_loss,
@@ -44,7 +45,7 @@ from studio.profiling import Profiler
 from studio.render import antialias, face_neighbors, interpolate_packed, rasterize
 from studio.nds.shader import NeuralShader, shade
 from studio.nds.snapshot import LOSS_TERMS, RenderSnapshot
-from studio.normalization import HEADLIGHT, Normalization
+from studio.normalization import Normalization
 
 
 _GOOD_STATE_EVERY = 50  # iterations between copies of the last good state (for roll-backs)
@@ -64,17 +65,7 @@ class StepResult:
     remeshed: bool = False
 
 
-def _adam(params, lr: float) -> torch.optim.Adam:
-    """Adam with the fused kernel where it exists (CPU and CUDA float tensors, torch >= 2.4):
-    one pass over each tensor instead of a dozen."""
-    params = list(params)
-    try:
-        return torch.optim.Adam(params, lr=lr, fused=True)
-    except (RuntimeError, TypeError, ValueError):
-        return torch.optim.Adam(params, lr=lr)
-
-
-class ReconstructionSession:
+class ReconstructionSession(MessageLog):
     """One NDS optimization, advanced by :meth:`step`.
 
     Args:
@@ -89,6 +80,8 @@ class ReconstructionSession:
         light_dirs: [N, 3] unit directions towards each training view's light (world axes), when
             known; used by the shader when ``config.lighting`` is "auto" (see :class:`ReconConfig`).
     """
+
+    method = "mesh"
 
     def __init__(
         self,
@@ -137,7 +130,7 @@ class ReconstructionSession:
         torch.manual_seed(self.config.seed)
         self.shader = NeuralShader(self.config.shader).to(self.device)
         self.lr_shader = self.config.optim.lr_shader  # running step size (halved by a roll-back), like lr_vertices
-        self.shader_optimizer = _adam(self.shader.parameters(), self.lr_shader)
+        self.shader_optimizer = fused_adam(self.shader.parameters(), self.lr_shader)
         self.topology_version = 0  # +1 with every new face list (remesh, reset, resume)
         self._set_mesh(V0, F0)
         self.iteration = 0
@@ -177,27 +170,14 @@ class ReconstructionSession:
                     + ("lighting is 'object'" if light_dirs is not None else "this dataset records none (poses.json light_dir or light_dirs.txt)")
                 )
             return None
-        L = torch.as_tensor(light_dirs, dtype=torch.float32, device=self.device)
-        if L.shape != (self.n_views, 3) or not bool(torch.isfinite(L).all()):
-            raise ReconstructionError(f"light_dirs must be finite, [{self.n_views}, 3]; got {tuple(L.shape)}")
+        L = checked_lights(light_dirs, self.n_views, self.device, ReconstructionError)
         cfg.shader.light_input = True
-        return torch.nn.functional.normalize(L, dim=-1)
+        return L
 
     @property
     def light_camera(self) -> Tensor | None:
-        """[3] the training views' mean light direction in camera axes (unit), the light novel
-        views get by default (the sun-observer geometry of the capture); None without lights."""
-        if self.light_dirs is None:
-            return None
-        lc = torch.nn.functional.normalize((self.cameras.R @ self.light_dirs[:, :, None])[..., 0].mean(0), dim=0)
-        if not bool(torch.isfinite(lc).all()) or float(lc.norm()) < 0.5:
-            lc = lc.new_tensor(HEADLIGHT)  # lights all around
-        return lc
-
-    def log(self, msg: str) -> None:
-        self.messages.append(msg)
-        if self._log_fn is not None:
-            self._log_fn(msg)
+        """[3] the default light of novel views in camera axes (``studio.method.mean_light_camera``)."""
+        return mean_light_camera(self.cameras, self.light_dirs)
 
     def _initial_mesh(self) -> tuple[Tensor, Tensor]:
         init = self.config.init
@@ -223,7 +203,7 @@ class ReconstructionSession:
         self.topology_version += 1
 
     def _new_vertex_optimizer(self) -> None:
-        self.vertex_optimizer = _adam([self.offsets], self.lr_vertices)
+        self.vertex_optimizer = fused_adam([self.offsets], self.lr_vertices)
 
     # ------------------------------------------------------------------ state for viewers
     @property
@@ -264,7 +244,7 @@ class ReconstructionSession:
             self.generator = torch.Generator().manual_seed(self.config.seed)
             self.shader = NeuralShader(self.config.shader).to(self.device)
             self.lr_shader = self.config.optim.lr_shader
-            self.shader_optimizer = _adam(self.shader.parameters(), self.lr_shader)
+            self.shader_optimizer = fused_adam(self.shader.parameters(), self.lr_shader)
             self._set_mesh(*self.initial_mesh)
             self.weights = copy.deepcopy(self.config.weights)
             self.lr_vertices = self.config.optim.lr_vertices
@@ -422,22 +402,12 @@ class ReconstructionSession:
                 self.offsets.zero_()
         self.set_lr(vertices=self.lr_vertices * 0.5, shader=self.lr_shader * 0.5)
         self._new_vertex_optimizer()
-        self.shader_optimizer = _adam(self.shader.parameters(), self.lr_shader)
+        self.shader_optimizer = fused_adam(self.shader.parameters(), self.lr_shader)
         self.log(
             f"iteration {self.iteration}: non-finite loss or gradient; rolled back to the last good state "
             f"and halved the step sizes (vertices {self.lr_vertices:.2g}, shader {self.lr_shader:.2g})"
         )
         return False
-
-    def run(self, iterations: int | None = None, callback: Callable[[StepResult], None] | None = None) -> None:
-        """Step until ``iterations`` (default: the configured total)."""
-        end = self.config.optim.iterations if iterations is None else iterations
-        while self.iteration < end:
-            r = self.step()
-            if callback is not None:
-                callback(r)
-        if iterations is None:
-            self.polish()
 
     # ------------------------------------------------------------------ shader polish
     @property
@@ -461,7 +431,7 @@ class ReconstructionSession:
                     self.log("shader polish skipped: the mesh covers no pixel of the true masks")
                     self.polished_at = self.iteration
                     return float("nan")
-                self._polish_state = (samples, _adam(self.shader.parameters(), pc.lr), g)
+                self._polish_state = (samples, fused_adam(self.shader.parameters(), pc.lr), g)
                 self.polish_steps = polish_step_count(pc, samples["position"].shape[0])
                 self.log(f"polishing the shader on the final mesh: {self.polish_steps} steps of {pc.batch} over "
                          f"{samples['position'].shape[0]} samples of {self.n_views} views"
@@ -525,15 +495,24 @@ class ReconstructionSession:
                 "generator": self.generator.get_state(),
                 "torch_rng": torch.get_rng_state(),
                 "config": config_to_dict(self.config),
+                "method": "mesh",
             })
 
     def load_state_dict(self, s: dict) -> None:
+        """Continue from :meth:`state_dict`, its settings included (a state saved before they
+        were recorded keeps this session's)."""
         with self.lock:
+            if s.get("method", "mesh") != "mesh":
+                raise ReconstructionError("not a mesh session state (a NeRF run's session.pt?)")
+            if isinstance(s.get("config"), dict):
+                light_input = self.config.shader.light_input
+                self.config = config_from_dict(s["config"])
+                self.config.shader.light_input = light_input  # the data's lights decide it (_lights)
             self._set_mesh(s["base_vertices"], s["faces"])
             with torch.no_grad():
                 self.offsets.copy_(s["offsets"].to(self.device))
             self.shader.load_state_dict(s["shader"])
-            self.shader_optimizer = _adam(self.shader.parameters(), s["lr_shader"])
+            self.shader_optimizer = fused_adam(self.shader.parameters(), s["lr_shader"])
             self.shader_optimizer.load_state_dict(s["shader_optimizer"])
             self.lr_vertices = s["lr_vertices"]
             self._new_vertex_optimizer()

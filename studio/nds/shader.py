@@ -373,28 +373,29 @@ def shade(
 CHECKPOINT_FORMAT = "studio-shader"
 CHECKPOINT_VERSION = 1
 
-def save_shader(shader: NeuralShader, path: str | os.PathLike, extra: dict | None = None) -> Path:
-    """Write a self-describing shader checkpoint atomically; returns the path.
-
-    The file holds ``{"format": "studio-shader", "version": 1, "config": asdict(config),
-    "state_dict": ..., "extra": extra}`` (tensors on the CPU). It is written to a temporary file
-    in the same directory and moved into place with ``os.replace``, so a crash never leaves a
-    half-written checkpoint under ``path``. ``extra`` (e.g. the scene normalization, the
-    iteration) must contain only plain Python values and tensors.
-    """
-    path = Path(path)
+def shader_payload(shader: NeuralShader, extra: dict | None = None) -> dict:
+    """The self-describing checkpoint of a shader: ``{"format": "studio-shader", "version": 1,
+    "config": asdict(config), "state_dict": ..., "extra": extra}`` (tensors on the CPU).
+    ``extra`` (e.g. the scene normalization, the iteration) must hold only plain Python values
+    and tensors."""
     if extra is not None:
         if not isinstance(extra, dict):
             raise TypeError(f"extra must be a dict or None, got {type(extra).__name__}")
         check_plain(extra)
-    payload = {
+    return {
         "format": CHECKPOINT_FORMAT,
         "version": CHECKPOINT_VERSION,
         "config": asdict(shader.config),
         "state_dict": {k: v.detach().cpu() for k, v in shader.state_dict().items()},
         "extra": extra,
     }
-    return atomic_torch_save(payload, path)
+
+
+def save_shader(shader: NeuralShader, path: str | os.PathLike, extra: dict | None = None) -> Path:
+    """Write :func:`shader_payload` atomically (a temporary file in the same directory, then
+    ``os.replace``: a crash never leaves a half-written checkpoint under ``path``); returns the
+    path. Run folders write theirs through ``studio.runfolder.RunFolder``."""
+    return atomic_torch_save(shader_payload(shader, extra), Path(path))
 
 
 def read_shader_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> dict:

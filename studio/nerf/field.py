@@ -196,13 +196,10 @@ class RadianceField(nn.Module):
 
 
 # ---------------------------------------------------------------------------------- checkpoints
-def save_field(field: RadianceField, path: str | os.PathLike, normalization: dict | None = None,
-               extra: dict | None = None) -> Path:
-    """Write ``{"format": "studio-nerf-field", "version", "config": {"grid", "field"},
-    "state_dict", "normalization": {"center", "scale"}, "extra"}`` atomically (temporary file,
-    then rename). ``extra`` (the occupancy grid, the box, the step, the default light...) must
-    hold only plain values and tensors. Returns the path."""
-    path = Path(path)
+def field_payload(field: RadianceField, normalization: dict | None = None, extra: dict | None = None) -> dict:
+    """``{"format": "studio-nerf-field", "version", "config": {"grid", "field"}, "state_dict",
+    "normalization": {"center", "scale"}, "extra"}``; ``extra`` (the occupancy grid, the box, the
+    step, the default light...) must hold only plain values and tensors."""
     payload = {
         "format": FIELD_FORMAT,
         "version": FIELD_VERSION,
@@ -213,7 +210,14 @@ def save_field(field: RadianceField, path: str | os.PathLike, normalization: dic
     }
     check_plain(payload["normalization"], "normalization")
     check_plain(payload["extra"], "extra")
-    return atomic_torch_save(payload, path)
+    return payload
+
+
+def save_field(field: RadianceField, path: str | os.PathLike, normalization: dict | None = None,
+               extra: dict | None = None) -> Path:
+    """Write :func:`field_payload` atomically (temporary file, then rename); returns the path.
+    Run folders write theirs through ``studio.runfolder.RunFolder``."""
+    return atomic_torch_save(field_payload(field, normalization, extra), Path(path))
 
 
 def read_field_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> dict:

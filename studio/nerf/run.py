@@ -12,12 +12,11 @@ Layout of ``DIR``::
     losses.csv    iteration and the terms of ``NERF_LOSS_TERMS``
     session.pt    full session state for ``--resume`` (atomic)
 
-Every file goes through ``studio.runfolder.atomic_write_bytes`` (or ``save_field``, atomic too).
+Every file is written by ``studio.runfolder.RunFolder`` (atomically).
 """
 
 from __future__ import annotations
 
-import io
 import json
 import os
 from pathlib import Path
@@ -26,10 +25,10 @@ from typing import TYPE_CHECKING
 import torch
 
 from studio.nerf.config import nerf_config_to_dict
-from studio.nerf.field import field_from_checkpoint, read_field_checkpoint, save_field
+from studio.nerf.field import field_from_checkpoint, field_payload, read_field_checkpoint
 from studio.nerf.occupancy import OccupancyGrid
 from studio.nerf.render import FieldSnapshot
-from studio.runfolder import RunError, RunInfo, atomic_write_bytes, losses_csv_bytes, save_mesh
+from studio.runfolder import RunError, RunFolder, RunInfo
 from studio.normalization import Normalization
 
 if TYPE_CHECKING:
@@ -38,10 +37,6 @@ if TYPE_CHECKING:
 __all__ = ["field_extra", "is_nerf_run", "load_nerf_run", "save_nerf_run", "snapshot_from_checkpoint"]
 
 LOSS_COLUMNS = ("total", "color", "opacity", "psnr", "samples", "evaluated")  # = studio.nerf.session.NERF_LOSS_TERMS
-
-
-def _normalization(norm: Normalization) -> dict:
-    return {"center": [float(c) for c in norm.center.cpu().tolist()], "scale": float(norm.scale)}
 
 
 def field_extra(session: "NerfSession", dataset: str | None = None) -> dict:
@@ -68,44 +63,41 @@ def _previous_mesh_info(out: Path) -> dict | None:
         return None
 
 
-def save_nerf_run(session: "NerfSession", out: str | os.PathLike, info: RunInfo | None = None, state: bool = True,
+def save_nerf_run(session: "NerfSession", out: str | os.PathLike | RunFolder, info: RunInfo | None = None, state: bool = True,
                   mesh: bool = True) -> Path:
-    """Write field.pt, mesh.ply, config.json, losses.csv (and session.pt) for ``session``, under its
-    lock (one consistent iteration), each file atomically. Returns the folder.
+    """Write field.pt, mesh.ply, config.json, losses.csv (and session.pt) for ``session`` through
+    :class:`~studio.runfolder.RunFolder`, under its lock (one consistent iteration), each file
+    atomically. Returns the folder.
 
     Extracting the mesh is a marching-cubes pass (15-50 s on the satellite at 0.5 px voxels on
     2 cores, cached per iteration): with ``mesh=False`` (the checkpoints during training) it is
     skipped, and a ``mesh.ply`` already in the folder stays with its record in config.json's
     ``"mesh"`` (whose ``"iteration"`` says which field it came from; None without one)."""
-    out = Path(out)
+    folder = out if isinstance(out, RunFolder) else RunFolder(out)
     info = info if info is not None else RunInfo()
-    out.mkdir(parents=True, exist_ok=True)
     with session.lock:
-        save_field(session.field, out / "field.pt", _normalization(session.norm), field_extra(session, info.data))
+        norm = session.norm.as_dict()
+        folder.write_torch(RunFolder.FIELD, field_payload(session.field, norm, field_extra(session, info.data)))
         if mesh:
             V, F = session.mesh_world()
-            save_mesh(out / "mesh.ply", V, F)
+            folder.write_mesh(V, F)
             mesh_record = {k: (float(v) if isinstance(v, float) else v) for k, v in session.mesh_info.items()}
             mesh_record["iteration"] = int(session.iteration)
         else:
-            mesh_record = _previous_mesh_info(out) if (out / "mesh.ply").is_file() else None
-        cfg = {
+            mesh_record = _previous_mesh_info(folder.root) if folder.path(RunFolder.MESH).is_file() else None
+        folder.write_json(RunFolder.CONFIG, {
             "method": "nerf",
             "run": info.as_dict(),
             "iteration": int(session.iteration),
-            "normalization": _normalization(session.norm),
+            "normalization": norm,
             "precision": session.precision_choice.as_dict(),
             "mesh": mesh_record,
             "recon": nerf_config_to_dict(session.config),
-        }
-        atomic_write_bytes(out / "config.json", json.dumps(cfg, indent=2).encode())
-        # losses.csv with the NeRF's own columns (the mesh method's by default)
-        atomic_write_bytes(out / "losses.csv", losses_csv_bytes(session.history, LOSS_COLUMNS))
+        })
+        folder.write_losses(session.history, LOSS_COLUMNS)  # the NeRF's own columns
         if state:
-            buf = io.BytesIO()
-            torch.save(session.state_dict(), buf)
-            atomic_write_bytes(out / "session.pt", buf.getvalue())
-    return out
+            folder.write_state(session.state_dict())
+    return folder.root
 
 
 def snapshot_from_checkpoint(data: dict, where: str = "field.pt", device: str | torch.device = "cpu") -> FieldSnapshot:
@@ -114,7 +106,7 @@ def snapshot_from_checkpoint(data: dict, where: str = "field.pt", device: str | 
     field = field_from_checkpoint(data, where).to(device)
     n, extra = data.get("normalization"), data.get("extra") or {}
     try:
-        norm = Normalization(torch.tensor(n["center"], dtype=torch.float32), float(n["scale"]))
+        norm = Normalization.from_dict(n)
         grid = OccupancyGrid.from_state_dict(extra["grid"], device)
         step = float(extra["step"])
     except (KeyError, TypeError, ValueError, RuntimeError) as e:

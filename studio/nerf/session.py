@@ -32,6 +32,7 @@ from torch import Tensor
 
 from studio.cameras import Cameras
 from studio.locks import WaitAwareRLock
+from studio.method import MessageLog, checked_lights, fused_adam, mean_light_camera
 from studio.nerf.config import NerfConfig, nerf_config_to_dict
 from studio.nerf.field import RadianceField
 from studio.nerf.mesh import extract_mesh
@@ -39,7 +40,7 @@ from studio.nerf.occupancy import OccupancyGrid, footprint
 from studio.nerf.render import FieldSnapshot, distortion, pixel_rays, render_rays
 from studio.precision import PrecisionChoice, resolve_precision
 from studio.profiling import Profiler
-from studio.normalization import HEADLIGHT, Normalization
+from studio.normalization import Normalization
 
 NERF_LOSS_TERMS = ("total", "color", "opacity", "psnr", "samples", "evaluated")
 """Recorded per iteration in ``NerfSession.history`` (besides "iteration"): the objective, its
@@ -57,20 +58,15 @@ class NerfStepResult:
     views: list[int]
     losses: dict[str, float]
     seconds: float
-    remeshed: bool = False  # never: the field has no mesh to remesh (ReconstructionSession's StepResult)
     grid_updated: bool = False
 
 
 def _adam(params, lr: float, weight_decay: float = 0.0) -> torch.optim.Adam:
     """Instant-NGP's Adam (betas 0.9 / 0.99, eps 1e-15), fused where available."""
-    kw = dict(lr=lr, betas=(0.9, 0.99), eps=1e-15, weight_decay=weight_decay)
-    try:
-        return torch.optim.Adam(params, fused=True, **kw)
-    except (RuntimeError, TypeError, ValueError):
-        return torch.optim.Adam(params, **kw)
+    return fused_adam(params, lr, betas=(0.9, 0.99), eps=1e-15, weight_decay=weight_decay)
 
 
-class NerfSession:
+class NerfSession(MessageLog):
     """One NeRF fit, advanced by :meth:`step`.
 
     Args:
@@ -86,6 +82,8 @@ class NerfSession:
         light_dirs: [N, 3] unit directions towards each view's sun (world axes), when known;
             a colour input when ``config.lighting`` is "auto".
     """
+
+    method = "nerf"
 
     def __init__(self, images: Tensor, masks: Tensor, cameras: Cameras, bbox: Tensor, config: NerfConfig | None = None,
                  device: str | torch.device = "cpu", log: Callable[[str], None] | None = None, profile: bool = False,
@@ -164,13 +162,11 @@ class NerfSession:
             if cfg.field.normal_input is None:
                 cfg.field.normal_input = False
             return None
-        L = torch.as_tensor(light_dirs, dtype=torch.float32, device=self.device)
-        if L.shape != (self.n_views, 3) or not bool(torch.isfinite(L).all()):
-            raise NerfError(f"light_dirs must be finite, [{self.n_views}, 3]; got {tuple(L.shape)}")
+        L = checked_lights(light_dirs, self.n_views, self.device, NerfError)
         cfg.field.light_input = True
         if cfg.field.normal_input is None:  # shading under a moving sun needs the surface's normal
             cfg.field.normal_input = True
-        return torch.nn.functional.normalize(L, dim=-1)
+        return L
 
     def _optimizer(self) -> torch.optim.Adam:
         o = self.config.optim
@@ -178,22 +174,11 @@ class NerfSession:
                   {"params": self.field.mlp_parameters(), "weight_decay": o.weight_decay}]
         return _adam(groups, o.lr)
 
-    def log(self, msg: str) -> None:
-        self.messages.append(msg)
-        if self._log_fn is not None:
-            self._log_fn(msg)
-
     # ------------------------------------------------------------------ state for viewers
     @property
     def light_camera(self) -> Tensor | None:
-        """[3] the training views' mean sun direction in camera axes (unit), the sun novel views
-        get by default; None without lights (as ``ReconstructionSession.light_camera``)."""
-        if self.light_dirs is None:
-            return None
-        lc = torch.nn.functional.normalize((self.cameras.R @ self.light_dirs[:, :, None])[..., 0].mean(0), dim=0)
-        if not bool(torch.isfinite(lc).all()) or float(lc.norm()) < 0.5:
-            lc = lc.new_tensor(HEADLIGHT)
-        return lc
+        """[3] the default light of novel views in camera axes (``studio.method.mean_light_camera``)."""
+        return mean_light_camera(self.cameras, self.light_dirs)
 
     @property
     def polish_pending(self) -> bool:
@@ -322,15 +307,7 @@ class NerfSession:
                 self.history[k].append(losses[k])
             self.last_views = torch.unique(view).tolist()
             self.last_step_seconds = time.perf_counter() - t0
-            return NerfStepResult(self.iteration, self.last_views, losses, self.last_step_seconds, False, updated)
-
-    def run(self, iterations: int | None = None, callback: Callable[[NerfStepResult], None] | None = None) -> None:
-        """Step until ``iterations`` (default: the configured total)."""
-        end = self.config.optim.iterations if iterations is None else iterations
-        while self.iteration < end:
-            r = self.step()
-            if callback is not None:
-                callback(r)
+            return NerfStepResult(self.iteration, self.last_views, losses, self.last_step_seconds, updated)
 
     # ------------------------------------------------------------------ persistence
     def state_dict(self) -> dict:

@@ -17,7 +17,7 @@ in a :class:`Method`:
   (``module``: the shader, or the field) and the snapshot built around such a copy;
 - **reset, steering and run folders:** reset (the mesh session's own; a field goes back to
   its state when the runner took it), the loss weights and learning rates a panel steers, and
-  the run-folder writer (``studio.trainer.saver_of``, the one ``reconstruct`` uses).
+  the run-folder writer (``studio.trainer.write_run``, the one ``reconstruct`` uses).
 
 Every method here that touches the model takes ``session.lock`` (re-entrant) itself or is
 called by the runner with it held; none takes the runner's own locks.
@@ -33,7 +33,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from studio.runfolder import RunInfo
+from studio.runfolder import RunFolder, RunInfo
+from studio.trainer import write_run
 
 
 class Method:
@@ -107,10 +108,9 @@ class Method:
         raise ValueError(f"remeshing does not apply to the {self.name} method")
 
     def save(self, out: str | Path, info: RunInfo) -> Path:
-        """Write the run folder (``studio.trainer.saver_of``: the writer ``reconstruct`` uses)."""
-        from studio.trainer import saver_of
-
-        return saver_of(self.session)(self.session, out, info)
+        """Write the run folder (``studio.trainer.write_run``: the writer ``reconstruct`` uses)."""
+        write_run(self.session, RunFolder(out), info)
+        return Path(out)
 
     def load_state(self, state: dict) -> None:
         """Continue from a ``session.pt`` state (lock held)."""

@@ -52,6 +52,7 @@ import torch
 from studio.cameras import Cameras
 from studio.data import Dataset
 from studio.runfolder import RunInfo, load_session_state
+from studio.trainer import CheckpointPolicy, Trainer
 from studio.ui.methods import Method, method_for
 from studio.ui.runner_options import RunnerOptions, lower_priority, training_threads
 from studio.ui.runstats import DutyCycle, StepRate, TimingWindow, eval_views, mean_scores
@@ -110,7 +111,11 @@ class Runner:
         self.info = info if info is not None else RunInfo()
         self.on_notice = on_notice
         self.autosave_dir = Path(autosave_dir) if autosave_dir is not None else None
-        self._last_save = time.monotonic()
+        # the one training loop (studio.trainer), stepped a unit at a time by the train thread
+        self.trainer = Trainer(session, None, self.info,
+                               CheckpointPolicy(snapshot_every=0, seconds=self.options.checkpoint_seconds),
+                               writer=self._autosave if self.autosave_dir is not None else None,
+                               checkpoint_ready=self.method.mesh_current)
         self.errors: list[str] = []
         self._cv = threading.Condition()
         self._state: State = "training" if self.options.autostart else "paused"
@@ -235,8 +240,8 @@ class Runner:
         self.pause()
         s = self.session
         with s.lock:
-            if s.iteration < s.config.optim.iterations:
-                s.step()
+            if self.trainer.phase == "training":
+                self.trainer.advance()
                 self._after_step(force_publish=True)
 
     def reset(self) -> None:
@@ -332,11 +337,9 @@ class Runner:
             with s.lock:
                 if self._state != "training":  # paused while we waited for the lock
                     continue
-                if s.iteration >= s.config.optim.iterations:
-                    self._finish_turn()
-                    continue
+                phase = self.trainer.phase
                 try:
-                    r = s.step()
+                    self.trainer.advance()  # a step, a polish step, or the final write
                 except Exception as e:  # noqa: BLE001 - show the error, keep the studio alive
                     self._set_state("paused")
                     msg = f"iteration {s.iteration}: {type(e).__name__}: {e}"
@@ -344,31 +347,34 @@ class Runner:
                     self.errors.append(msg)
                     self._notice("Training stopped", msg, "red")
                     continue
-                self._after_step()
-                self._autosave(r.remeshed)
+                if phase == "training":
+                    self._after_step()
+                elif phase == "polish":
+                    self._after_polish_step()
+                else:
+                    self._complete()
             # Let GUI callbacks, snapshots and the eval thread take the lock between steps: a lock
             # released and re-acquired at once by the same thread is rarely handed over. Only when
             # one waits (a sleep after every step was ~5 % of the training time; studio.locks).
             if s.lock.waiting:
                 time.sleep(0.002)
 
-    def _finish_turn(self) -> None:
-        """After the last iteration (lock held): the shader polish a few steps a turn, then done."""
+    def _after_polish_step(self) -> None:
+        """After a polish step (lock held): novel views follow the polish; its end is scored."""
         s = self.session
-        if s.polish_pending:
-            for _ in range(10):
-                if s.polish_pending:
-                    s.polish_step()
-            if self._snapshot_wanted:
-                self._take_snapshot()  # novel views follow the polish
-            if not s.polish_pending and self.dataset.heldout is not None and self.options.eval_every:
-                with self._cv:
-                    self._last_eval_iteration = -1  # score the polished shader once more
-                self._eval_wanted.set()
-            return
+        if self._snapshot_wanted:
+            self._take_snapshot()
+        if not s.polish_pending and self.dataset.heldout is not None and self.options.eval_every:
+            with self._cv:
+                self._last_eval_iteration = -1  # score the polished shader once more
+            self._eval_wanted.set()
+
+    def _complete(self) -> None:
+        """After the final write (lock held): the final mesh shown, then the state says so (so
+        whoever sees "completed" finds the folder written)."""
+        s = self.session
         if self._published.iteration != s.iteration:
-            self._publish(time.perf_counter())  # the final mesh (a field's: extracted once, saved below)
-        self._autosave(True)  # before the state says so: whoever sees "completed" finds the folder written
+            self._publish(time.perf_counter())  # the final mesh (a field's: extracted once)
         self._set_state("completed")
         s.log(f"training complete at iteration {s.iteration}")
 
@@ -387,20 +393,15 @@ class Runner:
         if self._eval_owed(s.iteration):
             self._eval_wanted.set()
 
-    def _autosave(self, now: bool) -> None:
-        """Checkpoint into ``autosave_dir`` (session lock held) when ``now`` or overdue."""
-        if self.autosave_dir is None:
-            return
-        every = self.options.checkpoint_seconds
-        overdue = every > 0 and time.monotonic() - self._last_save >= every and self.method.mesh_current()
-        if now or overdue:
-            try:
-                self.method.save(self.autosave_dir, self.info)
-            except OSError as e:  # a full disk must not stop training; say it once per failure
-                msg = f"autosave to {self.autosave_dir} failed: {e}"
-                self.session.log(msg)
-                self._notice("Autosave failed", msg, "red")
-            self._last_save = time.monotonic()
+    def _autosave(self, checkpoint: bool) -> None:
+        """The trainer's writer (session lock held): the run folder into ``autosave_dir`` with
+        the method's writer; a failed write (a full disk) is said, and training goes on."""
+        try:
+            self.method.save(self.autosave_dir, self.info)
+        except OSError as e:
+            msg = f"autosave to {self.autosave_dir} failed: {e}"
+            self.session.log(msg)
+            self._notice("Autosave failed", msg, "red")
 
     # ================================================================== publication
     def _publish(self, now: float) -> None:
