@@ -11,7 +11,6 @@ point at the embedded satellite scene (symlinks), ``--preset fast --iterations N
 
 from __future__ import annotations
 
-import argparse
 import os
 import secrets
 import subprocess
@@ -20,9 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from rate import default_scene_path, machine_line  # noqa: E402
+import common
 
 
 def run_batch(catalogue: Path, out: Path, cpus: int, iterations: int, env: dict) -> tuple[float, int, str]:
@@ -35,13 +32,15 @@ def run_batch(catalogue: Path, out: Path, cpus: int, iterations: int, env: dict)
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = common.parser(__doc__)
     ap.add_argument("--runs", type=int, default=4)
     ap.add_argument("--iterations", type=int, default=200)
     args = ap.parse_args()
     cores = os.cpu_count() or 1
-    print(f"machine: {machine_line()}")
-    scene = default_scene_path()
+    machine = common.machine()
+    print(common.machine_text(machine))
+    scene = common.default_scene_path()
+    rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         cat = tmp / "catalogue"
@@ -55,10 +54,17 @@ def main() -> None:
         env.pop("RAY_ADDRESS", None)
         env.pop("OMP_WAIT_POLICY", None)
         print(f"{args.runs} runs of the satellite scene, preset fast, {args.iterations} iterations, {cores} cores")
-        print(f"{'cpus/task':>9} {'concurrent':>10} {'wall s':>8} {'runs/hour':>9}  rc  last line")
         for cpus in (cores, 1):
             wall, rc, last = run_batch(cat, tmp / f"out{cpus}", cpus, args.iterations, env)
-            print(f"{cpus:>9} {cores // cpus:>10} {wall:>8.1f} {3600 * args.runs / wall:>9.1f}  {rc:>2}  {last}")
+            rows.append({"cpus_per_task": cpus, "concurrent": cores // cpus, "wall_s": wall,
+                         "runs_per_hour": 3600 * args.runs / wall, "rc": rc, "last_line": last})
+            print(f"--cpus-per-task {cpus}: {wall:.1f} s, rc {rc}: {last}", flush=True)
+    common.print_table(rows, ["cpus_per_task", "concurrent", "wall_s", "runs_per_hour", "rc"],
+                       ["`--cpus-per-task`", "concurrent tasks", "wall time s", "runs per hour", "rc"], digits=1)
+    summary = [common.case(f"`studio batch`, {args.runs} satellite runs (`fast`, {args.iterations} it.), `--cpus-per-task {r['cpus_per_task']}`",
+                           f"{r['wall_s']:.1f} s, {r['runs_per_hour']:.1f} runs/h" + ("" if r["rc"] == 0 else f" (rc {r['rc']})"))
+               for r in rows]
+    common.write_result("batch_scaling", rows, machine, summary, args=args)
 
 
 if __name__ == "__main__":

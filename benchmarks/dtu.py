@@ -8,7 +8,7 @@
 ``lego`` is ``../shared/data/nerf_synthetic_lego_400`` (100 views, 400x400, its alpha the
 mask; no pixel offset). Every 8th view held out; 400x300 images (DTU); prints held-out mask
 IoU, PSNR and SSIM inside the true mask, the wall time of the whole run (loading, training, polish, scoring), iterations per
-second of it and the final face count per scan and preset. Each run is ``studio.trainer.fit_run``,
+second of it and the final face count per scan and preset. Each run is ``studio.recipe.fit_run``,
 what a ``studio batch`` task runs. ``--methods mesh nerf`` adds the volumetric baseline
 (``studio.nerf``) on the same split with the same scoring code (rows ``nerf``, ``nerf-fast``).
 Goals: IoU >= 0.97 and PSNR >= 25 dB (default preset); 2000 iterations <= 10 min on 2 cores;
@@ -17,24 +17,16 @@ Goals: IoU >= 0.97 and PSNR >= 25 dB (default preset); 2000 iterations <= 10 min
 
 from __future__ import annotations
 
-import os
-
-import sys  # noqa: E402
-
-# the package, not benchmarks/studio.py, must answer `import studio`
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-import studio  # noqa: E402
+import common  # noqa: I001  (first: the repository root on sys.path)
+import studio
 
 # spinning OpenMP threads when the machine is idle, as `python -m studio reconstruct` does
 WAIT_POLICY = studio.spin_if_idle()
 
-import argparse
-import json
 import tempfile
 from pathlib import Path
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+from common import DATA
 # The 400x300 folders were resized from 1600x1200 originals with PIL's centre-aligned filters
 # while world_mat was only multiplied by s = 1/4 (the data README), so the centre of the top-left
 # pixel lies at 0.5 - 0.5 s = 0.375 in the cameras' pixel coordinates (checked: the 400 px
@@ -46,9 +38,9 @@ PIXEL_OFFSET = 0.5 - 0.5 * 400 / 1600
 
 def run(scan: str, preset_name: str, iterations: int | None, holdout: int, out: Path | None,
         assignments: list[str] | None = None, pixel_offset: float = PIXEL_OFFSET, method: str = "mesh") -> dict:
-    """One scan with ``studio.trainer.fit_run``, the function a batch task runs (reconstruct into a
+    """One scan with ``studio.recipe.fit_run``, the function a batch task runs (reconstruct into a
     run folder, then ``evaluate``): the same code path and scoring as ``studio batch``."""
-    from studio.trainer import RunSpec, build_config, build_nerf_config, fit_run
+    from studio.recipe import RunSpec, build_config, build_nerf_config, fit_run
 
     try:
         (build_nerf_config if method == "nerf" else build_config)(preset_name, iterations, assignments or [])
@@ -69,7 +61,7 @@ def run(scan: str, preset_name: str, iterations: int | None, holdout: int, out: 
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = common.parser(__doc__)
     ap.add_argument("--scans", nargs="+", default=["65", "24", "37"])
     ap.add_argument("--presets", nargs="+", default=["default"])
     ap.add_argument("--methods", nargs="+", default=["mesh"], choices=["mesh", "nerf"],
@@ -79,7 +71,6 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=None)
     ap.add_argument("--holdout", type=int, default=8)
     ap.add_argument("--out", type=Path, default=None, help="also save each run folder here")
-    ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--pixel-offset", type=float, default=PIXEL_OFFSET,
                     help=f"centre of the top-left pixel in the cameras' pixel coordinates (default {PIXEL_OFFSET}, see above; 0: as stored)")
     ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
@@ -88,9 +79,8 @@ def main() -> None:
     if not DATA.exists():
         print(f"skipped: {DATA} not found")
         return
-    from studio.precision import machine_line
-
-    print(f"machine: {machine_line()}, pixel offset {args.pixel_offset}")
+    machine = common.machine()
+    print(f"{common.machine_text(machine)}, pixel offset {args.pixel_offset}")
     print("IoU: the rendered silhouettes (a NeRF's opacity > 1/2); meshIoU: a NeRF's mesh.ply; fit s: load, train, write"
           " the run folder (the reconstruct command); time s: with the scoring; it/s: iterations / time s")
     print(f"{'scan':>5} {'preset':>16} {'IoU':>7} {'meshIoU':>7} {'PSNR':>7} {'SSIM':>6} {'fit s':>7} {'time s':>8} {'it/s':>6} {'faces':>8}")
@@ -112,8 +102,13 @@ def main() -> None:
                 f"{r['its']:>6.2f} {r['faces']:>8d}",
                 flush=True,
             )
-    if args.json:
-        args.json.write_text(json.dumps(rows, indent=2))
+    summary = []
+    for r in rows:
+        label = r["preset"] if r["method"] == "mesh" else "nerf " + r["preset"]
+        what = f"{'lego' if r['scan'] == 'lego' else 'dtu_scan' + r['scan']}_400, {label}, held-out IoU / PSNR / SSIM in mask (`fit_run`)"
+        goal = ">= 0.97 / >= 25 dB" if r["scan"] == "65" and r["method"] == "mesh" and r["preset"] == "default" else ""
+        summary.append(common.case(what, f"{r['iou']:.4f} / {r['psnr']:.2f} dB / {r['ssim']:.3f}, {r['seconds']:.0f} s", goal))
+    common.write_result("dtu", rows, machine, summary, args=args)
 
 
 if __name__ == "__main__":

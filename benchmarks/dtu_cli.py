@@ -16,7 +16,6 @@ Goals (issue 19, 2 cores, AVX2 and AMX machines alike): <= 600 s, IoU >= 0.97, P
 
 from __future__ import annotations
 
-import argparse
 import subprocess
 import sys
 import tempfile
@@ -24,14 +23,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-from rate import machine_line  # benchmarks/rate.py, this script's folder
 
-ROOT = Path(__file__).resolve().parents[1]
-DATA = ROOT.parent / "shared" / "data"
+import common
+from common import DATA, ROOT
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = common.parser(__doc__)
     ap.add_argument("--scan", default="65")
     ap.add_argument("--preset", default="default")
     ap.add_argument("--out", type=Path, default=None, help="run folder (default: a temporary one)")
@@ -44,7 +42,8 @@ def main() -> None:
         return
     tmp = tempfile.TemporaryDirectory()
     out = args.out or Path(tmp.name) / "run"
-    print(f"machine: {machine_line()}", flush=True)  # from a child: torch stays unloaded here until the run is timed
+    machine = common.machine()  # from a child: torch stays unloaded here until the run is timed
+    print(common.machine_text(machine), flush=True)
     cmd = [sys.executable, "-m", "studio", "reconstruct", str(data), "--out", str(out), "--holdout", "8",
            "--pixel-offset", "0.375", "--preset", args.preset] + (["--set", *args.set] if args.set else [])
     wall = float("nan")
@@ -63,7 +62,6 @@ def main() -> None:
     import imageio.v3 as iio
     from skimage.metrics import peak_signal_noise_ratio
 
-    sys.path.insert(0, str(ROOT))
     from studio.data import load_dataset
 
     ds = load_dataset(data, holdout=8, pixel_offset=0.375)
@@ -76,11 +74,19 @@ def main() -> None:
         mask = iio.imread(out / "render_mask" / f"{name}.png") > 127
         psnr = peak_signal_noise_ratio(photo[true].astype(np.float64), shaded[true], data_range=1.0)
         iou = (mask & true).sum() / (mask | true).sum()
-        rows.append((name, iou, psnr))
+        rows.append({"view": name, "iou": float(iou), "psnr": float(psnr)})
         print(f"  view {name}: IoU {iou:.4f}, PSNR in mask {psnr:.2f} dB")
-    iou, psnr = float(np.mean([r[1] for r in rows])), float(np.mean([r[2] for r in rows]))
-    print(f"\n{'scan':>5} {'preset':>8} {'wall s':>7} {'IoU':>7} {'PSNR':>6}   goals: <= 600 s, >= 0.97, >= 25 dB")
-    print(f"{args.scan:>5} {args.preset:>8} {wall:>7.1f} {iou:>7.4f} {psnr:>6.2f}")
+    iou, psnr = float(np.mean([r["iou"] for r in rows])), float(np.mean([r["psnr"] for r in rows]))
+    total = {"scan": args.scan, "preset": args.preset, "wall_s": wall, "iou": iou, "psnr": psnr}
+    common.print_table([total], ["scan", "preset", "wall_s", "iou", "psnr"], ["scan", "preset", "wall s", "IoU", "PSNR in mask"], digits=4)
+    print("goals: <= 600 s, IoU >= 0.97, PSNR >= 25 dB")
+    default = args.preset == "default" and not args.set
+    summary = [common.case(f"dtu_scan{args.scan}_400, whole `reconstruct` command (`--preset {args.preset}`"
+                           + (f" `--set {' '.join(args.set)}`" if args.set else "") + "), wall",
+                           f"{wall:.0f} s", "<= 600 s" if default else "")] * (not args.skip_run)
+    summary += [common.case(f"dtu_scan{args.scan}_400 held-out mask IoU / PSNR in mask (PNGs)",
+                            f"{iou:.4f} / {psnr:.2f} dB", ">= 0.97 / >= 25 dB" if default else "")]
+    common.write_result("dtu_cli", [total, *rows], machine, summary, args=args)
 
 
 if __name__ == "__main__":

@@ -20,26 +20,17 @@ SSIM >= 0.9, Chamfer <= 0.5% of the bounding-box diagonal.
 
 from __future__ import annotations
 
-import os
-
-import sys  # noqa: E402
-
-# the package, not benchmarks/studio.py, must answer `import studio`
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-import studio  # noqa: E402
+import common  # noqa: I001  (first: the repository root on sys.path)
+import studio
 
 # spinning OpenMP threads when the machine is idle, as `python -m studio reconstruct` does
 WAIT_POLICY = studio.spin_if_idle()
 
-import argparse
 import json
-import os
+import tempfile
 from pathlib import Path
 
-import tempfile
-
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+from common import DATA
 
 
 def scene_dir(name: str) -> Path | None:
@@ -61,10 +52,10 @@ def scene_dir(name: str) -> Path | None:
 
 def run(root: Path, preset_name: str, iterations: int | None, holdout: int, save: Path | None, lighting: str = "auto",
         assignments: list[str] | None = None, method: str = "mesh") -> dict:
-    """One scene with ``studio.trainer.fit_run``, the function a ``studio batch`` task runs:
+    """One scene with ``studio.recipe.fit_run``, the function a ``studio batch`` task runs:
     reconstruct into a run folder, then ``evaluate`` (held-out views, and the surface metrics
     against the scene's gt_mesh.ply)."""
-    from studio.trainer import RunSpec, build_config, build_nerf_config, fit_run
+    from studio.recipe import RunSpec, build_config, build_nerf_config, fit_run
 
     sets = [f"lighting={lighting}", *(assignments or [])]
     try:
@@ -83,7 +74,7 @@ def run(root: Path, preset_name: str, iterations: int | None, holdout: int, save
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = common.parser(__doc__)
     ap.add_argument("--scenes", nargs="+", default=["satellite", "hubble"])
     ap.add_argument("--presets", nargs="+", default=["default", "silhouette-only"])
     ap.add_argument("--lighting", nargs="+", default=["auto", "object"], choices=["auto", "object"],
@@ -97,11 +88,9 @@ def main() -> None:
     ap.add_argument("--nerf-set", nargs="+", default=[], metavar="KEY=VALUE", help="override config fields of every NeRF run")
     ap.add_argument("--holdout", type=int, default=6, help="every k-th pose held out (60 views: 10 held out)")
     ap.add_argument("--out", type=Path, default=None)
-    ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
-    from studio.precision import machine_line
-
-    print(f"machine: {machine_line()}")
+    machine = common.machine()
+    print(common.machine_text(machine))
     print("SSIM: LEO's image SSIM (whole frame, black background); SSIMm: inside the true mask only")
     print("IoU: the rendered silhouettes (a NeRF's opacity > 1/2); meshIoU: its mesh.ply's (the mesh method: the same);"
           " fit s: the reconstruct command's part (load, train, write the run folder); time s: with the scoring")
@@ -129,8 +118,15 @@ def main() -> None:
                 f"{r['fit_seconds']:>6.0f} {r['seconds']:>7.0f}",
                 flush=True,
             )
-    if args.json:
-        args.json.write_text(json.dumps(rows, indent=2))
+    summary = []
+    for r in rows:
+        label = ("nerf " if r["method"] == "nerf" else "") + r["preset"] + (" +sun" if r["light_input"] else "")
+        goal = "IoU >= 0.97, SSIM >= 0.9, Chamfer <= 0.5 %" if r["scene"] == "satellite" and r["preset"] == "default" else ""
+        summary.append(common.case(
+            f"{r['scene']}, LEO split, {label}: IoU, SSIM, SSIMm, PSNR, Chamfer, fit",
+            f"{r['iou']:.4f}, {r['ssim_full']:.3f}, {r['ssim']:.3f}, {r['psnr']:.2f} dB, {100 * r['chamfer_rel']:.2f} %, {r['fit_seconds']:.0f} s",
+            goal))
+    common.write_result("leo", rows, machine, summary, args=args)
 
 
 if __name__ == "__main__":

@@ -11,33 +11,25 @@ on dtu_scan65_400, MLP within 2x of matmul throughput.
 
 from __future__ import annotations
 
-import os
-
-import sys  # noqa: E402
-
-# the package, not benchmarks/studio.py, must answer `import studio`
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-import studio  # noqa: E402
+import common  # noqa: I001  (first: the repository root on sys.path)
+import studio
 
 # spinning OpenMP threads when the machine is idle, as `python -m studio reconstruct` does
 WAIT_POLICY = studio.spin_if_idle()
 
-import argparse
 import statistics
 import time
-from pathlib import Path
 
 import torch
 
 from studio.nds.config import preset, scale_iterations
 from studio.overrides import apply_overrides
 
-from studio.nds.session import ReconstructionSession, _adam
-from studio.precision import cpu_description
+from studio.method import fused_adam  # noqa: E402
+from studio.nds.session import ReconstructionSession  # noqa: E402
 from studio.nds.shader import NeuralShader, ShaderConfig, shade
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+from common import DATA  # noqa: E402
 
 
 def load_scene(name: str):
@@ -57,14 +49,7 @@ def load_scene(name: str):
 
 def median_time(fn, reps: int = 15, warmup: int = 3) -> float:
     """Median seconds of ``reps`` calls of ``fn`` after ``warmup`` untimed ones."""
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
+    return common.spread(common.repeat(fn, reps, warmup))["median"]
 
 
 def matmul_gflops(dtype: torch.dtype, n: int = 2048, reps: int = 5) -> float:
@@ -72,20 +57,14 @@ def matmul_gflops(dtype: torch.dtype, n: int = 2048, reps: int = 5) -> float:
     b = torch.randn(n, n)
     if dtype == torch.bfloat16:
         a, b = a.bfloat16(), b.bfloat16()
-    a @ b
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        a @ b
-        ts.append(time.perf_counter() - t0)
-    return 2 * n**3 / min(ts) / 1e9
+    return 2 * n**3 / common.spread(common.repeat(lambda: a @ b, reps, warmup=1))["min"] / 1e9
 
 
 def mlp_gflops(points: int, precision: str, reps: int = 5, config: ShaderConfig | None = None) -> tuple[float, float]:
     """Achieved GFLOP/s of shader forward+backward+Adam on ``points`` points (3x forward FLOPs),
     with the session's own optimizer (fused Adam where torch has it)."""
     sh = NeuralShader(config)
-    opt = _adam(sh.parameters(), 1e-3)
+    opt = fused_adam(sh.parameters(), 1e-3)
     n_params = sum(p.numel() for p in sh.parameters())
     x = torch.rand(points, 3) * 2 - 1
     nrm = torch.nn.functional.normalize(torch.randn(points, 3), dim=-1)
@@ -123,14 +102,15 @@ def gemm_floor_gflops(points: int, precision: str, reps: int = 15, config: Shade
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = common.parser(__doc__)
     ap.add_argument("--scenes", nargs="+", default=["satellite", "dtu65"])
     ap.add_argument("--iterations", type=int, default=200)
     ap.add_argument("--preset", default="default")
     ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", help="override settings, as reconstruct --set")
     ap.add_argument("--precision", nargs="+", default=["auto"], help="auto (studio.precision: bf16 only where fast), bf16, fp32")
     args = ap.parse_args()
-    print(f"machine: {cpu_description()}")
+    machine = common.machine()
+    print(common.machine_text(machine))
     summary = []
     for name in args.scenes:
         ds = load_scene(name)
@@ -178,10 +158,16 @@ def main() -> None:
                 f"ratio {mm / gg:.2f}x; everything else (activations, bias, encoding, padding, casts, Adam) "
                 f"{(mt - gt) * 1e3:.1f} ms (MLP / its own GEMMs = {mt / gt:.2f}x)"
             )
-            summary.append((name, prec, its, 1 / t_iter, projected, mm / mg))
-    print(f"\n{'scene':>10} {'precision':>9} {'it/s':>7} {'no remesh':>9} {'@2000':>7} {'matmul/MLP':>11}")
-    for n, p, i, i2, i3, r in summary:
-        print(f"{n:>10} {p:>9} {i:>7.2f} {i2:>9.2f} {i3:>7.2f} {r:>11.2f}")
+            summary.append({"scene": name, "precision": prec, "its": its, "its_no_remesh": 1 / t_iter, "its_2000": projected,
+                            "matmul_gflops": mm, "mlp_gflops": mg, "gemm_gflops": gg, "matmul_over_mlp": mm / mg,
+                            "points": pts, "faces": int(session.faces.shape[0]), "iterations": args.iterations,
+                            "preset": args.preset, "set": list(args.set)})
+    common.print_table(summary, ["scene", "precision", "its", "its_no_remesh", "its_2000", "matmul_over_mlp"],
+                       ["scene", "precision", "it/s", "no remesh", "@2000", "matmul/MLP"], digits=2)
+    cases = [common.case(f"{r['scene']}, `--preset {r['preset']}`, {r['iterations']} iterations in one process, {r['precision']}",
+                         f"{r['its_no_remesh']:.2f} it/s without the remeshes; MLP at {r['matmul_over_mlp']:.2f}x of matmul time",
+                         "MLP within 2x of matmul") for r in summary]
+    common.write_result("pipeline", summary, machine, cases, args=args)
 
 
 if __name__ == "__main__":

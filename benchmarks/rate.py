@@ -13,41 +13,27 @@ and with ``--repeats`` > 1 the median of the repeats.
 
 from __future__ import annotations
 
-import argparse
 import os
 import re
-import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-DATA = ROOT.parent / "shared" / "data"
+import common
+from common import DATA, ROOT, default_scene_path  # noqa: F401  (default_scene_path: other scripts import it from here)
+
 SCENES = {
     "satellite": (None, 6, 0.0),  # the embedded default scene (studio.data.procedural.default_scene)
     "dtu65": (DATA / "dtu_scan65_400", 8, 0.375),
 }
-
-
-def in_child(code: str) -> str:
-    """The last line a fresh ``python -c code`` prints: asks torch-loading questions (the machine,
-    the embedded scene's path) without loading torch here, where spinning OpenMP threads of an
-    idle parent would slow the timed children (measured: the satellite's t(230) 43 s -> 89 s)."""
-    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
-    if p.returncode:
-        raise SystemExit(f"python -c {code!r} failed:\n{p.stderr[-2000:]}")
-    return p.stdout.strip().splitlines()[-1]
+GOALS = {"satellite": ">= 15 it/s", "dtu65": ">= 4 it/s"}
 
 
 def machine_line() -> str:
-    return in_child("from studio.precision import machine_line; print(machine_line())")
-
-
-def default_scene_path() -> Path:
-    """The embedded satellite scene (rendered and cached on first use)."""
-    return Path(in_child("from studio.data.default_scene import default_scene; print(default_scene())"))
+    """The machine line of :mod:`common`, from a child process (this process must not load torch)."""
+    return common.machine_text(common.machine())
 
 
 def timed_run(data: Path, out: Path, iterations: int, holdout: int, pixel_offset: float, preset: str, sets: list[str]) -> tuple[float, str]:
@@ -64,19 +50,19 @@ def timed_run(data: Path, out: Path, iterations: int, holdout: int, pixel_offset
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--scenes", nargs="+", default=["satellite", "dtu65"])
+    ap = common.parser(__doc__)
+    ap.add_argument("--scenes", nargs="+", default=["satellite", "dtu65"], choices=sorted(SCENES))
     ap.add_argument("--preset", default="default")
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE")
     args = ap.parse_args()
 
-    # This process must not load torch (see in_child).
-    sys.path.insert(0, str(ROOT))
+    # This process must not load torch (see common.in_child).
     import studio
 
     os.environ["OMP_WAIT_POLICY"] = studio.spin_if_idle()  # the children inherit it, as a user's shell would pass it
-    print(f"machine: {machine_line()}")
+    machine = common.machine()
+    print(common.machine_text(machine))
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.scenes:
@@ -96,10 +82,17 @@ def main() -> None:
                 rates.append(200 / (t230 - t30))
                 print(f"{name} repeat {r}: t(30) {t30:.1f} s, t(230) {t230:.1f} s, rate {rates[-1]:.2f} it/s", flush=True)
             m = re.search(r"precision \w+", first)
-            rows.append((name, statistics.median(t30s), statistics.median(t230s), statistics.median(rates), m.group(0) if m else "?"))
-    print(f"\n{'scene':>10} {'preset':>10} {'t(30) s':>8} {'t(230) s':>9} {'it/s':>6}  shader")
-    for name, t30, t230, rate, prec in rows:
-        print(f"{name:>10} {args.preset:>10} {t30:>8.1f} {t230:>9.1f} {rate:>6.2f}  {prec}")
+            rate = common.spread(rates)
+            rows.append({"scene": name, "preset": args.preset, "t30_s": common.spread(t30s)["median"],
+                         "t230_s": common.spread(t230s)["median"], "rate": rate["median"], "rate_min": rate["min"],
+                         "rate_max": rate["max"], "repeats": rate["n"], "shader": m.group(0) if m else "?"})
+    common.print_table(rows, ["scene", "preset", "t30_s", "t230_s", "rate", "rate_min", "rate_max", "shader"],
+                       ["scene", "preset", "t(30) s", "t(230) s", "it/s (median)", "min", "max", "shader"], digits=2)
+    summary = [common.case(f"rate, {r['scene']} (`--preset {r['preset']}`, t(230) - t(30))",
+                           f"{r['rate']:.2f} it/s" + (f" ({r['rate_min']:.2f}-{r['rate_max']:.2f}, {r['repeats']} runs)" if r["repeats"] > 1 else ""),
+                           GOALS.get(r["scene"], "") if r["preset"] == "default" and not args.set else "")
+               for r in rows]
+    common.write_result("rate", rows, machine, summary, args=args)
 
 
 if __name__ == "__main__":

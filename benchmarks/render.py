@@ -14,20 +14,12 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads OpenMP; see studio/__init__.py
-import sys  # noqa: E402
+import common  # noqa: E402  (the repository root on sys.path)
+import torch  # noqa: E402
+import trimesh  # noqa: E402
 
-# the package, not benchmarks/studio.py, must answer `import studio`
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-import argparse
-import statistics
-import time
-
-import torch
-import trimesh
-
-from studio.cameras import Cameras, intrinsics_from_fov
-from studio.render import antialias, face_neighbors, interpolate_packed, rasterize
+from studio.cameras import Cameras, intrinsics_from_fov  # noqa: E402
+from studio.render import antialias, face_neighbors, interpolate_packed, rasterize  # noqa: E402
 
 
 def sphere(faces: int):
@@ -51,16 +43,16 @@ def run_once(V, F, nbrs, cams, res, target):
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = common.parser(__doc__)
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--device", default="cpu")
     args = ap.parse_args()
     dev = torch.device(args.device)
-    from studio.precision import cpu_description
-
-    print(f"machine: {cpu_description()}; device {dev}")
-    print(f"{'faces':>7} {'res':>8} {'covered px':>11} {'fwd+bwd s (median)':>19} {'min s':>7} {'target s':>9}")
+    machine = common.machine()
+    print(f"{common.machine_text(machine)}; device {dev}")
     targets = {(2112, 256): 0.05, (81920, 512): 0.25}
+    sync = torch.cuda.synchronize if dev.type == "cuda" else None
+    rows = []
     for nf in (2112, 81920):
         V, F = sphere(nf)
         V, F = V.to(dev), F.to(dev)
@@ -70,22 +62,18 @@ def main() -> None:
             cams = Cameras.look_at(torch.tensor([[0.3, -2.6, 0.8]]), torch.zeros(3), torch.tensor([0, 0, 1.0]), K, r, r).to(dev)
             target = torch.zeros(1, r, r, device=dev)
             target[:, r // 4 : 3 * r // 4, r // 4 : 3 * r // 4] = 1
-            run_once(V, F, nbrs, cams, (r, r), target)  # warm-up
-            ts = []
-            for _ in range(args.repeats):
-                if dev.type == "cuda":
-                    torch.cuda.synchronize()
-                t0 = time.perf_counter()
-                frags = run_once(V, F, nbrs, cams, (r, r), target)
-                if dev.type == "cuda":
-                    torch.cuda.synchronize()
-                ts.append(time.perf_counter() - t0)
-            tgt = targets.get((F.shape[0], r))
-            print(
-                f"{F.shape[0]:>7} {r:>4}x{r:<3} {int(frags.mask.sum()):>11} {statistics.median(ts):>19.4f} "
-                f"{min(ts):>7.4f} {'' if tgt is None else f'{tgt:.2f}':>9}"
-            )
-
+            frags = run_once(V, F, nbrs, cams, (r, r), target)
+            t = common.spread(common.repeat(lambda: run_once(V, F, nbrs, cams, (r, r), target), args.repeats, warmup=0, sync=sync))  # warmed up by the call above
+            rows.append({"faces": int(F.shape[0]), "resolution": f"{r}x{r}", "covered_px": int(frags.mask.sum()),
+                         "median_s": t["median"], "min_s": t["min"], "max_s": t["max"], "target_s": targets.get((F.shape[0], r)),
+                         "device": str(dev), "wait_policy": os.environ.get("OMP_WAIT_POLICY")})
+            print(f"{F.shape[0]} faces {r}x{r}: {t['median']:.4f} s median", flush=True)
+    common.print_table(rows, ["faces", "resolution", "covered_px", "median_s", "min_s", "max_s", "target_s"],
+                       ["faces", "resolution", "covered px", "fwd+bwd s (median)", "min s", "max s", "target s"], digits=4)
+    summary = [common.case(f"rasterize + interpolate + antialias, forward + backward, {r['faces']:,} faces at {r['resolution']}"
+                           f" ({r['wait_policy']})", f"{r['median_s']:.3f} s (median of {args.repeats})",
+                           f"<= {r['target_s']} s" if r["target_s"] else "") for r in rows]
+    common.write_result("render", rows, machine, summary, args=args)
 
 if __name__ == "__main__":
     main()

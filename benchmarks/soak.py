@@ -35,18 +35,16 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 
-# the package, not benchmarks/studio.py, must answer `import studio`
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import common  # the repository root on sys.path
 
 
 # ----------------------------------------------------------------------------- the clients
 def look_at_wxyz(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> tuple[float, float, float, float]:
     """Quaternion (w, x, y, z) of R_world_camera for an OpenCV camera at ``eye`` looking at
-    ``target`` with image-up ``up``: the project's own look-at (as benchmarks/studio.py)."""
+    ``target`` with image-up ``up``: the project's own look-at."""
     from studio.cameras import Cameras, intrinsics_from_fov, rotmat_to_wxyz
 
     K = intrinsics_from_fov(30.0, 64, 64)
@@ -181,9 +179,8 @@ def server_main(args) -> int:
         f"{torch.get_num_threads()}, {args.clients} clients x {args.seconds:.0f} s; {s.precision_choice}",
         flush=True,
     )
-    from studio.precision import cpu_description
-
-    print(f"machine: {cpu_description()}", flush=True)
+    machine = common.machine()
+    print(common.machine_text(machine), flush=True)
     for _ in range(3):
         studio.runner.step_once()
 
@@ -278,11 +275,18 @@ def server_main(args) -> int:
         print(f"{a:<{w0}}  {b:<{w1}}  {c:<18} {'yes' if ok else 'NO'}")
     for e in errors[:10]:
         print("error:", e.splitlines()[0])
-    return 0 if all(r[3] for r in rows) else 1
+    ok = all(r[3] for r in rows)
+    summary = [common.case(f"{args.clients} websocket clients for {args.seconds:.0f} s, {len(s.faces):,} faces: exceptions, "
+                           "views per client, RSS growth, training rate",
+                           f"{len(errors)}, {min(images)}-{max(images)}, {growth:.0f} MB, {100 * soak_rate / solo_rate:.0f} % of solo",
+                           f"0, >= 1, <= {args.rss_slack:.0f} MB, >= 50 %")]
+    common.write_result("soak", [{"measure": a, "value": b, "goal": c, "ok": ok_} for a, b, c, ok_ in rows], machine, summary,
+                        args=args, errors=errors[:10], all_ok=ok)
+    return 0 if ok else 1
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = common.parser(__doc__)
     ap.add_argument("--clients", type=int, default=8)
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--solo", type=float, default=15.0, help="seconds of solo training before and after")

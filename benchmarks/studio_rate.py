@@ -22,18 +22,15 @@ Prints both rates and their ratio, and what each process ran on.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
 import subprocess
 import sys
 import time
-from pathlib import Path
 
-from rate import default_scene_path  # benchmarks/rate.py, this script's folder
-
-ROOT = Path(__file__).resolve().parents[1]
+import common
+from common import ROOT
 
 CHILD = r'''
 import json, sys, time
@@ -44,7 +41,8 @@ if mode == "cli":
     studio.spin_if_idle()
 import os
 from studio.data import load_dataset
-from studio.precision import cpu_description
+sys.path.insert(0, {bench!r})
+import common
 ds = load_dataset(data, holdout=8)
 if method == "nerf":
     from studio.nerf import NerfSession
@@ -64,7 +62,7 @@ else:
     while s.iteration < iterations:
         s.step()
     s.config.remesh.iterations = ()
-out = {{"machine": cpu_description(), "faces": int(s.faces.shape[0]) if method == "mesh" else 0, "policy": os.environ.get("OMP_WAIT_POLICY")}}
+out = {{"machine": common.machine(), "faces": int(s.faces.shape[0]) if method == "mesh" else 0, "policy": os.environ.get("OMP_WAIT_POLICY")}}
 if mode == "cli":
     for _ in range(5):
         s.step()
@@ -108,7 +106,7 @@ def child(mode: str, data: str, iterations: int, seconds: float, client: str, en
           options: list[str] | None = None, method: str = "mesh") -> dict:
     import os
 
-    code = CHILD.format(root=str(ROOT), args=(mode, data, iterations, seconds, client, list(options or ()), method))
+    code = CHILD.format(root=str(ROOT), bench=str(common.BENCH), args=(mode, data, iterations, seconds, client, list(options or ()), method))
     p = subprocess.run([sys.executable, "-c", code], cwd=ROOT / "tests", capture_output=True, text=True, env={**os.environ, **(env or {})})
     line = next((l for l in p.stdout.splitlines() if l.startswith("RESULT ")), None)
     if line is None:
@@ -119,8 +117,6 @@ def child(mode: str, data: str, iterations: int, seconds: float, client: str, en
 def wait_for_idle(timeout: float = 60.0) -> None:
     """Wait until under a quarter of a core is busy (a browser of the last studio run may still
     be closing): ``spin_if_idle`` would otherwise leave the CLI side's threads sleeping."""
-    if str(ROOT) not in sys.path:
-        sys.path.insert(0, str(ROOT))
     import studio  # no torch; but it sets OMP_WAIT_POLICY=PASSIVE here, which the children must not inherit
 
     if studio.USER_WAIT_POLICY is None:
@@ -131,7 +127,7 @@ def wait_for_idle(timeout: float = 60.0) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = common.parser(__doc__)
     ap.add_argument("--data", default=None, help="dataset (default: the embedded satellite)")
     ap.add_argument("--method", choices=["mesh", "nerf"], default="mesh", help="the method both sides train")
     ap.add_argument("--iterations", type=int, default=300, help="steps before the rates are measured")
@@ -143,7 +139,7 @@ def main() -> None:
                     help="StudioOptions fields of the studio process, e.g. mesh_hz=2 render.refresh_duty=0.05")
     ap.add_argument("--repeats", type=int, default=3, help="CLI / studio pairs, alternated (medians reported)")
     args = ap.parse_args()
-    data = args.data or str(default_scene_path())
+    data = args.data or str(common.default_scene_path())
     env = dict(a.split("=", 1) for a in args.studio_env)
     pairs = []
     for _ in range(max(1, args.repeats)):
@@ -152,7 +148,7 @@ def main() -> None:
         st = child("studio", data, args.iterations, args.seconds, args.client, env, args.options, method=args.method)
         pairs.append((cli, st))
     cli, st = pairs[0]
-    print(f"machine: {cli['machine']}")
+    print(common.machine_text(cli["machine"]))
     what = f"{cli['faces']} faces" if args.method == "mesh" else "radiance field"
     print(f"{data}: {args.method} method, {what} after {args.iterations} iterations")
     extra = f"client {args.client}" + ("; " + " ".join(args.options) if args.options else "") \
@@ -168,6 +164,17 @@ def main() -> None:
         print(f"{'med.':>5} {med([c['rate'] for c, _ in pairs]):>9.2f} {'':>11} {med([t['rate'] for _, t in pairs]):>12.2f} "
               f"{med([t['status_rate'] for _, t in pairs]):>12.2f} {100 * med(ratios):>10.0f}%")
     print(f"studio / CLI = {100 * statistics.median(ratios):.0f}%  (goal >= 80%)")
+    rows = [{"pair": k, "cli_rate": c["rate"], "cli_policy": c["policy"], "studio_rate": t["rate"],
+             "status_rate": t["status_rate"], "ratio": t["rate"] / c["rate"]} for k, (c, t) in enumerate(pairs)]
+    r = common.spread(ratios)
+    cli_s, st_s = common.spread([c["rate"] for c, _ in pairs]), common.spread([t["rate"] for _, t in pairs])
+    summary = [common.case(f"studio rate / CLI rate, {args.method}" + (f" at {cli['faces']} faces" if args.method == "mesh" else "")
+                           + f", client {args.client}" + (f" ({extra})" if args.options or args.studio_env else ""),
+                           f"{100 * r['median']:.0f} % (median of {r['n']}, {100 * r['min']:.0f}-{100 * r['max']:.0f} %: "
+                           f"CLI {cli_s['min']:.2f}-{cli_s['max']:.2f} it/s, studio {st_s['min']:.2f}-{st_s['max']:.2f})",
+                           ">= 80 %")]
+    name = "studio_rate" + ("" if args.method == "mesh" else f"_{args.method}") + ("" if args.client == "browser" else f"_{args.client}")
+    common.write_result(name, rows, cli["machine"], summary, args=args)
 
 
 if __name__ == "__main__":
