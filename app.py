@@ -37,7 +37,15 @@ class AppArgs:
     port: int = 8080
     """Port of the web server (the next free one if it is taken)."""
     host: str = "127.0.0.1"
-    """Interface to listen on (0.0.0.0 to serve other machines)."""
+    """Interface to listen on (0.0.0.0 to serve other machines: then with an access token, see
+    --token and docs/remote.md; an SSH tunnel to the default needs none)."""
+    token: str | None = None
+    """Access token every page and websocket must carry when --host is not loopback (given, on
+    loopback too); default: $NDS_STUDIO_TOKEN, else a random one. Printed once in the URL to
+    open (http://HOST:PORT/?token=...); a cookie carries it after the first visit."""
+    no_token: bool = False
+    """Serve beyond loopback without a token: anyone who reaches the port can pause, reset and
+    steer the training, upload, save and resume run folders and download the results."""
     method: Literal["mesh", "nerf"] = "mesh"
     """mesh: Neural Deferred Shading; nerf: the volumetric baseline (a hash-grid radiance field,
     studio/nerf), its marching-cubes mesh shown every --mesh-every iterations."""
@@ -91,8 +99,20 @@ def default_data() -> Path:
     return default_scene()
 
 
-def serve(studio) -> int:
-    print(f"studio running at {studio.url}  (Ctrl+C to stop)", flush=True)
+def open_front(args: AppArgs):
+    """viser's server on --host/--port; off loopback behind the access-token proxy
+    (studio/ui/auth.py). ValueError (an empty --token) or OSError (cannot listen)."""
+    from studio.ui.auth import configure_access_log, open_front as open_
+
+    configure_access_log(None)  # the console; the run folder's access.log once the studio has one
+    return open_(args.host, args.port, args.token, args.no_token)
+
+
+def serve(studio, front) -> int:
+    from studio.ui.auth import configure_access_log
+
+    configure_access_log(studio.run_dir)
+    print(f"studio running at {front.url}  (Ctrl+C to stop)", flush=True)
     try:
         while True:
             time.sleep(1.0)
@@ -100,6 +120,7 @@ def serve(studio) -> int:
         pass
     finally:
         studio.stop()
+        front.stop()
     return 0
 
 
@@ -128,14 +149,19 @@ def inspect(args: AppArgs) -> int:
         for w in compare.warnings:
             print(f"warning: {w}", file=sys.stderr, flush=True)
     opts = StudioOptions(autostart=False, eval_every=0)
+    try:
+        front = open_front(args)
+    except (ValueError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     studio = Studio(session, ds, host=args.host, port=args.port, options=opts, info=info, run_dir=args.data,
-                    training=False, method=method, compare=compare).start()
+                    training=False, method=method, compare=compare).start(front.server)
     if ds.heldout is not None and compare is None:  # score the held-out views once, in the background
         # (the "Compare" panel scores both runs itself)
         import threading
 
         threading.Thread(target=studio.runner.evaluate_heldout, name="studio-eval-once", daemon=True).start()
-    return serve(studio)
+    return serve(studio, front)
 
 
 def make_session(args: AppArgs, ds):
@@ -143,7 +169,7 @@ def make_session(args: AppArgs, ds):
     the session's own error (an empty visual hull, ...) with a message for the user."""
     log = lambda m: print(m, flush=True)  # noqa: E731
     if args.method == "nerf":
-        from studio.trainer import build_nerf_config
+        from studio.recipe import build_nerf_config
         from studio.nerf import NerfSession
 
         cfg = build_nerf_config(args.preset, args.iterations, args.set)
@@ -180,7 +206,7 @@ def main(args: AppArgs) -> int:
     if data is None:
         print("no dataset given: using the embedded satellite scene (rendered on first use) ...", flush=True)
         data = default_data()
-    server = None
+    front = None
     try:
         ds = load_dataset(data, downscale=args.downscale, holdout=args.holdout, pixel_offset=args.pixel_offset)
     except DatasetError as e:
@@ -191,12 +217,15 @@ def main(args: AppArgs) -> int:
             print(f"error: {e}", file=sys.stderr)
             return 2
         # images and masks but no cameras: recover them first, live in the browser
-        import viser
-
-        server = viser.ViserServer(host=args.host, port=args.port, verbose=False)
+        try:
+            front = open_front(args)
+        except (ValueError, OSError) as e2:
+            print(f"error: {e2}", file=sys.stderr)
+            return 2
+        server = front.server
         out = (args.run_dir / "poses") if args.run_dir else Path("runs") / f"{Path(data).name}-poses-{time.strftime('%Y%m%d-%H%M%S')}"
         print(f"{data}: no cameras ({' '.join(str(e).split())})\nrecovering them from the silhouettes into {out}; "
-              f"watch at http://{args.host}:{server.get_port()}", flush=True)
+              f"watch at {front.url}", flush=True)
         stage = PoseStage(server, data, out, args.fov, args.poses_preset, seq=seq).start()
         try:
             data = stage.wait()
@@ -204,6 +233,7 @@ def main(args: AppArgs) -> int:
         except (RuntimeError, DatasetError, ValueError) as e2:
             print(f"error: {e2}", file=sys.stderr)
             server.stop()
+            front.stop()
             return 2
         stage.clear()
     except (ValueError, FileNotFoundError) as e:
@@ -220,12 +250,17 @@ def main(args: AppArgs) -> int:
                    args.pixel_offset, args.device, " ".join(sys.argv))
     opts = StudioOptions(autostart=not args.paused, eval_every=args.eval_every, eval_duty=args.eval_duty,
                          mesh_every=max(0, args.mesh_every), train_threads=max(0, args.train_threads))
+    try:
+        front = front or open_front(args)
+    except (ValueError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     studio = Studio(session, ds, host=args.host, port=args.port, options=opts, info=info, run_dir=args.run_dir,
-                    autosave=True).start(server)
+                    autosave=True).start(front.server)
     when = "after each remesh" if args.method == "mesh" else "at the mesh extractions"
     print(f"checkpointing the {args.method} run into {studio.run_dir} (every {opts.checkpoint_seconds:.0f} s, {when}; "
           f"reopen it with `python app.py {studio.run_dir}`)", flush=True)
-    return serve(studio)
+    return serve(studio, front)
 
 
 if __name__ == "__main__":

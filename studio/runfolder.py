@@ -21,6 +21,8 @@ Layout of a run folder ``DIR`` (either method; a file only the other method writ
     profile.json    the timing table (``reconstruct --profile``)
     metrics.json    held-out scores (``evaluate``), heldout.png: true | rendered | error
     task.json       a batch task's process, host, status and time (``studio batch``)
+    access.log      the studio's client connections and control actions (appended by the
+                    ``studio.access`` logger's handler, ``studio.ui.auth``)
 
 Every file is written atomically (a temporary file in the same folder, then a rename), so a
 run killed at any moment leaves the previous complete version of each file.
@@ -149,6 +151,7 @@ class RunFolder:
     METRICS = "metrics.json"
     HELDOUT = "heldout.png"
     TASK = "task.json"
+    ACCESS_LOG = "access.log"
 
     def __init__(self, root: str | os.PathLike) -> None:
         self.root = Path(root)

@@ -43,6 +43,7 @@ from studio.data import Dataset
 from studio.data.images import shrink_views
 from studio.metrics import mask_iou, psnr
 from studio.runfolder import RunInfo
+from studio.ui.auth import log_action
 from studio.ui.methods import Method
 from studio.ui.panels.compare import ComparePanel
 from studio.ui.panels.data import DataPanel
@@ -304,6 +305,7 @@ class Studio:
 
     # ================================================================== clients
     def _on_client_connect(self, client) -> None:
+        log_action(SimpleNamespace(client=client), "connected")
         cams = self.dataset.cameras
         sc = self.scene
         V = self.runner.published.vertices
@@ -323,6 +325,7 @@ class Studio:
         self.renderers[client.client_id] = r.start()
 
     def _on_client_disconnect(self, client) -> None:
+        log_action(SimpleNamespace(client=client), "disconnected")
         r = self.renderers.pop(client.client_id, None)
         if r is not None:
             r.stop(timeout=0)

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+from studio.ui.auth import log_action
 from studio.ui.upload import UploadError
 
 
@@ -15,6 +16,7 @@ class DataPanel:
         @self.upload.on_upload
         def _(event) -> None:
             f = self.upload.value
+            log_action(event, f"upload {f.name!r} ({len(f.content) / 1e6:.1f} MB)")
             try:
                 out = view.accept_upload(f.name, f.content)
             except (UploadError, ValueError) as e:

@@ -6,6 +6,7 @@ field's mesh download is the mesh the view shows (its last extraction); its run 
 from __future__ import annotations
 
 from studio.runfolder import RunError, mesh_bytes, shader_bytes
+from studio.ui.auth import log_action
 from studio.ui.upload import UploadError, resolve_inside
 
 
@@ -21,6 +22,7 @@ class ExportPanel:
 
         def download(fmt: str):
             def on_click(event) -> None:
+                log_action(event, f"download mesh ({fmt})")
                 if method.live_mesh:
                     V, F, it = *s.mesh_world(), s.iteration
                 else:  # no marching cubes in a GUI callback: the extracted mesh the view shows
@@ -33,13 +35,15 @@ class ExportPanel:
         for fmt, h in self.downloads.items():
             h.on_click(download(fmt))
         if self.download_shader is not None:
-            self.download_shader.on_click(lambda event: view.send(event.client, "shader.pt", shader_bytes(s, view.runner.info)))
+            self.download_shader.on_click(lambda event: (log_action(event, "download shader"),
+                                                         view.send(event.client, "shader.pt", shader_bytes(s, view.runner.info))))
 
         @self.save.on_click
         def _(event) -> None:
+            log_action(event, f"save run {self.run_dir.value!r}")
             try:  # the browser writes only inside runs_root
                 out = view.save_run(resolve_inside(view.runs_root, self.run_dir.value.strip() or view.run_dir.name))
-            except UploadError as e:
+            except (UploadError, ValueError, OSError) as e:  # ValueError: a NUL in the name
                 view.notify(event.client, "Run not saved", str(e), color="red")
                 view.save_errors.append(str(e))
                 return
@@ -47,9 +51,10 @@ class ExportPanel:
 
         @self.resume.on_click
         def _(event) -> None:
+            log_action(event, f"resume from {self.run_dir.value!r}")
             try:
                 it = view.resume_from(self.run_dir.value.strip() or view.run_dir.name)
-            except (UploadError, RunError, ValueError, KeyError, RuntimeError) as e:
+            except (UploadError, RunError, ValueError, KeyError, RuntimeError, OSError) as e:
                 view.notify(event.client, "Not resumed", " ".join(str(e).split()), color="red")
                 return
             view.notify(event.client, "Resumed", f"continuing at iteration {it}")

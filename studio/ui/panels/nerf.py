@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import math
 
+from studio.ui.auth import check_number, log_action
+
 
 class NerfPanel:
     def __init__(self, view) -> None:
@@ -23,6 +25,9 @@ class NerfPanel:
 
         def rate(key: str, handle):
             def on_update(_e) -> None:
+                if not check_number(view, _e, handle, 0.0, 1e3, self._shown[key]):
+                    return
+                log_action(_e, f"{key} = {handle.value}")
                 v = float(handle.value)
                 self._shown[key] = v
                 runner.set_lr(**{key: v})
@@ -31,8 +36,13 @@ class NerfPanel:
 
         self.lr.on_update(rate("lr", self.lr))
         self.lr_final.on_update(rate("lr_final", self.lr_final))
-        self.mesh_every.on_update(lambda _e: runner.set_mesh_every(int(self.mesh_every.value)))
-        self.mesh_now.on_click(lambda _e: runner.request_mesh())
+        @self.mesh_every.on_update
+        def _(_e) -> None:
+            if check_number(view, _e, self.mesh_every, 0, 10**9, runner.options.mesh_every):
+                log_action(_e, f"mesh every = {self.mesh_every.value}")
+                runner.set_mesh_every(int(self.mesh_every.value))
+
+        self.mesh_now.on_click(lambda _e: (log_action(_e, "extract mesh now"), runner.request_mesh()))
 
     def refresh(self) -> None:
         s, pub = self.view.session, self.view.runner.published

@@ -6,6 +6,8 @@ from __future__ import annotations
 import math
 import numpy as np
 
+from studio.ui.auth import check_number, log_action
+
 LOSS_STROKES = ("#e8e8e8", "#4dabf7", "#ff922b", "#69db7c", "#da77f2", "#ffd43b")
 
 
@@ -62,7 +64,12 @@ class PlotsPanel:
                 aspect=1.6,
             )
             self.eval_every = gui.add_number("Evaluate every", view.runner.options.eval_every, min=0, step=10)
-        self.eval_every.on_update(lambda _e: view.runner.set_eval_every(int(self.eval_every.value)))
+        @self.eval_every.on_update
+        def _(_e) -> None:
+            if check_number(view, _e, self.eval_every, 0, 10**9, view.runner.options.eval_every):
+                log_action(_e, f"evaluate every = {self.eval_every.value}")
+                view.runner.set_eval_every(int(self.eval_every.value))
+
         with gui.add_folder("Timings", expand_by_default=False):
             self.timings = gui.add_markdown("*no iterations yet*")
 

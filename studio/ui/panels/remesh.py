@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from studio.ui.auth import check_number, log_action
+
 
 def parse_schedule(text: str) -> tuple[int, ...]:
     """"500, 1000 1500" -> (500, 1000, 1500); raises ValueError naming the bad entry."""
@@ -35,12 +37,18 @@ class RemeshPanel:
                 view.notify(event.client, "Invalid remesh schedule", str(e), color="red")
                 self.schedule.value = ", ".join(str(i) for i in s.config.remesh.iterations)
                 return
+            log_action(event, f"remesh schedule = {its}")
             runner.set_remesh(schedule=its)
 
-        self.edge_factor.on_update(lambda _e: runner.set_remesh(edge_length_factor=float(self.edge_factor.value)))
+        @self.edge_factor.on_update
+        def _(event) -> None:
+            if check_number(view, event, self.edge_factor, 0.1, 1.0, float(s.config.remesh.edge_length_factor)):
+                log_action(event, f"edge-length factor = {self.edge_factor.value}")
+                runner.set_remesh(edge_length_factor=float(self.edge_factor.value))
 
         @self.button.on_click
         def _(event) -> None:
+            log_action(event, "remesh now")
             ok = runner.remesh_now()
             view.notify(event.client, "Remeshed" if ok else "Remeshing refused", s.messages[-1] if s.messages else "")
 

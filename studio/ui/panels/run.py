@@ -3,6 +3,8 @@ the "Log" folder."""
 
 from __future__ import annotations
 
+from studio.ui.auth import check_number, log_action
+
 
 class RunPanel:
     """With ``view.training`` False (a finished run, inspected) only the status and the log."""
@@ -27,19 +29,24 @@ class RunPanel:
         self.refresh_button()
 
         def toggle(_e) -> None:
+            log_action(_e, "pause" if runner.state == "training" else "start / resume")
             runner.toggle()
             self.refresh_button()
 
         def reset(_e) -> None:
+            log_action(_e, "reset")
             runner.reset()
             self.refresh_button()
 
         def set_iterations(_e) -> None:
+            if not check_number(self.view, _e, self.iterations, 1, 10**9, s.config.optim.iterations):
+                return
+            log_action(_e, f"iterations = {self.iterations.value}")
             runner.set_iterations(int(self.iterations.value))
             self.refresh_button()
 
         self.button.on_click(toggle)
-        self.step.on_click(lambda _e: runner.step_once())
+        self.step.on_click(lambda _e: (log_action(_e, "step once"), runner.step_once()))
         self.reset.on_click(reset)
         self.iterations.on_update(set_iterations)
 

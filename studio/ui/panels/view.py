@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 import numpy as np
 
+from studio.ui.auth import check_choice, check_number
 from studio.ui.render_thread import RENDER_MODES
 
 
@@ -47,9 +48,13 @@ class ViewPanel:
             self.compare_text = gui.add_markdown("Click a camera to compare its photo with the neural rendering.")
             self.compare = gui.add_image(np.zeros((8, 24, 3), np.uint8), visible=False)
         self.style_mesh()
+        self._mode = self.mode.value  # the last valid render mode
 
         @self.mode.on_update
         def _(_e) -> None:
+            if not check_choice(view, _e, self.mode, self._mode):
+                return
+            self._mode = self.mode.value
             self.style_mesh()
             view.notify_renderers()
 
@@ -71,11 +76,23 @@ class ViewPanel:
 
         @self.resolution.on_update
         def _(_e) -> None:
+            if not check_number(view, _e, self.resolution, 128, 1024, view.options.render.still_resolution):
+                return
             view.options.render.still_resolution = int(self.resolution.value)
             view.invalidate_renderers()
 
-        for h in self.sun or ():
-            h.on_update(lambda _e: view.invalidate_renderers())
+        def sun_moved(handle, limit: float):
+            last = [float(handle.value)]
+
+            def on_update(_e) -> None:
+                if check_number(view, _e, handle, -limit, limit, last[0]):
+                    last[0] = float(handle.value)
+                    view.invalidate_renderers()
+
+            return on_update
+
+        for h, limit in zip(self.sun or (), (180.0, 90.0)):
+            h.on_update(sun_moved(h, limit))
 
     def mesh_visible(self) -> bool:
         """Whether to draw the mesh node: always in "mesh only"; in the neural modes the rendered

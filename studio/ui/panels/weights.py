@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import math
 
+from studio.ui.auth import check_number, log_action
+
 class WeightsPanel:
     def __init__(self, view) -> None:
         gui, runner, s = view.server.gui, view.runner, view.session
@@ -28,6 +30,10 @@ class WeightsPanel:
 
         def weight_handler(key: str):
             def on_update(_e) -> None:
+                lo, hi = (0.01, 1.0) if key == "shading_fraction" else (0.0, 1e6)
+                if not check_number(view, _e, self.weights[key], lo, hi, float(getattr(s.weights, key))):
+                    return
+                log_action(_e, f"weight {key} = {self.weights[key].value}")
                 v = float(self.weights[key].value)
                 self._shown[f"w.{key}"] = v
                 runner.set_weight(key, v)
@@ -39,12 +45,18 @@ class WeightsPanel:
 
         @self.lr_vertices.on_update
         def _(_e) -> None:
+            if not check_number(view, _e, self.lr_vertices, 0.0, 1e3, float(s.lr_vertices)):
+                return
+            log_action(_e, f"learning rate vertices = {self.lr_vertices.value}")
             v = float(self.lr_vertices.value)
             self._shown["lr.vertices"] = v
             runner.set_lr(vertices=v)
 
         @self.lr_shader.on_update
         def _(_e) -> None:
+            if not check_number(view, _e, self.lr_shader, 0.0, 1e3, float(s.lr_shader)):
+                return
+            log_action(_e, f"learning rate shader = {self.lr_shader.value}")
             v = float(self.lr_shader.value)
             self._shown["lr.shader"] = v
             runner.set_lr(shader=v)
