@@ -20,14 +20,12 @@ from typing import Literal
 
 import tyro
 
-from studio.nds.config import PRESETS
-
-PresetName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
+from studio.recipe import RunArgs
 
 
-@dataclasses.dataclass
-class AppArgs:
-    """Serve the reconstruction studio in the browser."""
+@dataclasses.dataclass(kw_only=True)
+class AppArgs(RunArgs):
+    """Serve the reconstruction studio in the browser (the run settings are `reconstruct`'s)."""
 
     data: tyro.conf.Positional[Path | None] = None
     """Dataset folder (NDS, IDR/NeuS, NeRF-synthetic or COLMAP layout), or a run folder to inspect;
@@ -46,25 +44,6 @@ class AppArgs:
     no_token: bool = False
     """Serve beyond loopback without a token: anyone who reaches the port can pause, reset and
     steer the training, upload, save and resume run folders and download the results."""
-    method: Literal["mesh", "nerf"] = "mesh"
-    """mesh: Neural Deferred Shading; nerf: the volumetric baseline (a hash-grid radiance field,
-    studio/nerf), its marching-cubes mesh shown every --mesh-every iterations."""
-    preset: PresetName = "default"
-    """Reconstruction preset (see studio.nds.config.PRESETS; with --method nerf: default or fast)."""
-    iterations: int | None = None
-    """Total iterations (default: the preset's)."""
-    holdout: int = 8
-    """Hold out every k-th view for the held-out IoU/PSNR plot (0: none)."""
-    downscale: float = 1.0
-    """Divide the image size by this factor when loading."""
-    pixel_offset: float = 0.0
-    """Where the cameras put the centre of the top-left pixel (0.375 for ../shared/data's DTU at
-    400x300; see studio/data/loaders.py)."""
-    device: str = "cpu"
-    """Where to optimize: cpu or cuda."""
-    precision: Literal["auto", "bf16", "fp32"] = "auto"
-    """Shader arithmetic: auto picks bf16 only where the hardware computes it natively or a timed
-    probe finds it faster (studio/precision.py); bf16 / fp32 force one."""
     paused: bool = False
     """Wait for "Start" instead of training at once."""
     run_dir: Path | None = None
@@ -80,9 +59,6 @@ class AppArgs:
     mesh_every: int = 250
     """--method nerf: extract the field's mesh (marching cubes, seconds) for the 3-D view every
     this many iterations, besides at completion and on request (0: not by iteration)."""
-    set: tuple[str, ...] = ()
-    """Settings after the preset, section.field=value (as `studio reconstruct --set`), e.g.
-    weights.laplacian=20 or, with --method nerf, optim.rays=4096."""
     compare: Path | None = None
     """With a run folder as DATA: a second run folder of the same data, rendered in the right
     half of every novel view (DATA's run in the left half) with both runs' held-out scores."""
@@ -167,26 +143,9 @@ def inspect(args: AppArgs) -> int:
 def make_session(args: AppArgs, ds):
     """The session of ``--method`` on the training views: ValueError (a bad preset or --set) or
     the session's own error (an empty visual hull, ...) with a message for the user."""
-    log = lambda m: print(m, flush=True)  # noqa: E731
-    if args.method == "nerf":
-        from studio.recipe import build_nerf_config
-        from studio.nerf import NerfSession
+    from studio.recipe import make_session as session_of
 
-        cfg = build_nerf_config(args.preset, args.iterations, args.set)
-        return NerfSession.from_dataset(ds, cfg, device=args.device, log=log)
-    from studio.nds.config import preset, scale_iterations
-    from studio.overrides import apply_overrides
-    from studio.nds.session import ReconstructionSession
-
-    cfg = preset(args.preset)
-    cfg.optim.precision = args.precision
-    if args.iterations is not None:
-        scale_iterations(cfg, int(args.iterations))  # the remesh schedule scales along
-    try:
-        apply_overrides(cfg, list(args.set))
-    except ValueError as e:
-        raise ValueError(f"--set {e}") from None
-    return ReconstructionSession.from_dataset(ds, cfg, device=args.device, log=log)
+    return session_of(ds, args.method, args.config(), device=args.device, log=lambda m: print(m, flush=True))
 
 
 def main(args: AppArgs) -> int:
@@ -249,7 +208,8 @@ def main(args: AppArgs) -> int:
     info = RunInfo(str(Path(data).resolve()), args.holdout if ds.heldout is not None else 0, args.downscale,
                    args.pixel_offset, args.device, " ".join(sys.argv))
     opts = StudioOptions(autostart=not args.paused, eval_every=args.eval_every, eval_duty=args.eval_duty,
-                         mesh_every=max(0, args.mesh_every), train_threads=max(0, args.train_threads))
+                         mesh_every=max(0, args.mesh_every), train_threads=max(0, args.train_threads),
+                         checkpoint_seconds=args.checkpoint_seconds)
     try:
         front = front or open_front(args)
     except (ValueError, OSError) as e:

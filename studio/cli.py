@@ -8,7 +8,6 @@ traceback.
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import sys
 import time
@@ -22,7 +21,7 @@ import tyro
 from studio.batch.driver import Batch
 from studio.data.synth import SynthConfig
 from studio.poses import PosesConfig
-from studio.recipe import apply_settings, config_for, make_session, resume_config
+from studio.recipe import RunArgs, make_session, resume_config
 from studio.runfolder import RunError, RunFolder, RunInfo
 from studio.trainer import CheckpointPolicy, Trainer, TrainingInterrupted
 
@@ -41,91 +40,29 @@ class Info:
         return run_info(self.data)
 
 
-@dataclass
-class Reconstruct:
+@dataclass(kw_only=True)
+class Reconstruct(RunArgs):
     """Fit a mesh and a neural shader to a dataset (Neural Deferred Shading)."""
 
     data: tyro.conf.Positional[Path]
     """Dataset folder."""
     out: Path = Path("runs/latest")
     """Run folder to write (mesh.ply, shader.pt, config.json, losses.csv, snapshots/)."""
-    method: Literal["mesh", "nerf"] = "mesh"
-    """mesh: Neural Deferred Shading (a mesh and a neural shader); nerf: the volumetric baseline
-    (a hash-grid radiance field, studio/nerf/; presets default and fast), scored the same way."""
-    preset: Literal["default", "fast", "nds", "silhouette-only"] = "default"
-    """Hyperparameter preset: NDS made fast on CPUs plus the shader polish, a 3x shorter
-    schedule, NDS exactly as published, or LEO's silhouette-only baseline (--method nerf:
-    default or fast)."""
-    iterations: int | None = None
-    """Override the preset's iteration count (the remesh schedule scales with it)."""
-    holdout: int = 0
-    """Leave every k-th view out of training for evaluation (0: train on all)."""
-    downscale: float = 1.0
-    """Divide the image resolution by this factor."""
-    pixel_offset: float = 0.0
-    """Where the cameras put the centre of the top-left pixel (0 for calibrated originals; 0.375
-    for DTU images resized 1600 -> 400 px with only K scaled; see studio/data/loaders.py)."""
-    device: str = "cpu"
-    """Torch device: cpu or cuda."""
-    init: Literal["hull", "sphere", "mesh"] | None = None
-    """Initial mesh (default from the preset: the visual hull)."""
-    init_mesh: Path | None = None
-    """Mesh file for --init mesh (world units)."""
-    hull_resolution: int | None = None
-    """Visual hull grid resolution (16, 32, 64)."""
-    precision: Literal["auto", "bf16", "fp32"] | None = None
-    """Shader arithmetic (default auto: bf16 where the hardware computes it natively or a timed
-    probe finds it faster, else fp32; see studio/precision.py)."""
-    seed: int = 0
-    """Random seed."""
-    lighting: Literal["auto", "object"] = "auto"
-    """auto: when the dataset records each view's sun direction (poses.json from synth, or
-    light_dirs.txt), the shader takes it as an input; object: NDS's object-fixed lighting."""
     snapshot_every: int = 500
     """Write snapshots/mesh_NNNNN.ply and session.pt every N iterations (0: never)."""
-    checkpoint_seconds: float = CheckpointPolicy.seconds
-    """Also write the run folder and session.pt (atomically) after each remesh and whenever this
-    many seconds of wall time passed since the last write (0: by --snapshot-every only), so a
-    killed run loses at most about this much work, however slow the machine."""
     resume: bool = False
     """Continue from OUT/session.pt with the settings saved in OUT/config.json. Setting flags
     given with it (--iterations, --set, --seed, ...; not their defaults) change those settings,
     and each change is printed; --preset starts from that preset's settings instead."""
     profile: bool = False
     """Write profile.json and print the hierarchical timing table at the end."""
-    set: tuple[str, ...] = ()
-    """Override any setting of the preset, applied last, as section.field=value: e.g.
-    shader.encoding=gaussian weights.laplacian=20 optim.lr_shader=2e-3 (see config.json)."""
-
-    _SETTINGS = ("method", "preset", "iterations", "init", "init_mesh", "hull_resolution", "precision", "seed",
-                 "lighting", "set")
-
-    def config(self):
-        return config_for(self.method, self.preset, self.iterations, self.set, self.seed, self.lighting,
-                          kind=self.init, mesh=self.init_mesh, hull_resolution=self.hull_resolution,
-                          precision=self.precision)
-
-    def explicit_settings(self) -> list[str]:
-        """The setting flags given with other values than their defaults."""
-        defaults = {f.name: f.default for f in dataclasses.fields(Reconstruct) if f.name in self._SETTINGS}
-        return [k for k, v in defaults.items() if getattr(self, k) != v and k != "method"]
-
-    def _apply_explicit(self, cfg):
-        """``cfg`` with the setting flags given explicitly (--resume: on the saved settings)."""
-        given = self.explicit_settings()
-        if "preset" in given:
-            return self.config()
-        pick = {k: getattr(self, k) if k in given else None for k in ("iterations", "seed", "lighting", "precision")}
-        return apply_settings(cfg, self.method, pick["iterations"], self.set, pick["seed"], pick["lighting"],
-                              kind=self.init, mesh=self.init_mesh, hull_resolution=self.hull_resolution,
-                              precision=pick["precision"])
 
     def _session(self, ds, folder: RunFolder, log):
         """The session to train: a new one, or with --resume the saved one and its settings."""
         cfg = self.config()
         if self.resume:
             state = folder.load_state(self.device)  # "nothing to resume from" first
-            cfg = resume_config(folder, self.method, self._apply_explicit if self.explicit_settings() else None, log)
+            cfg = resume_config(folder, self.method, self.apply_explicit if self.explicit_settings() else None, log)
         session = make_session(ds, self.method, cfg, device=self.device, log=log, profile=self.profile)
         if self.resume:
             state.pop("config", None)  # the session was made with the resumed settings: keep them

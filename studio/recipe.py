@@ -11,7 +11,7 @@ import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Literal
 
 from studio.nds.config import ReconConfig, config_from_dict, preset, scale_iterations
 from studio.overrides import apply_overrides, config_to_dict
@@ -153,6 +153,79 @@ def resume_config(folder: RunFolder, method: str, settings: Callable | None = No
     if diffs and log is not None:
         log("resuming with changed settings: " + ", ".join(f"{k} {a!r} -> {b!r}" for k, a, b in diffs))
     return given
+
+
+PresetName = Literal["default", "fast", "nds", "silhouette-only"]
+
+
+@dataclass
+class RunArgs:
+    """The settings of a run as ``reconstruct`` and ``app.py`` take them (one set of flags, one
+    set of defaults for both)."""
+
+    method: Literal["mesh", "nerf"] = "mesh"
+    """mesh: Neural Deferred Shading (a mesh and a neural shader); nerf: the volumetric baseline
+    (a hash-grid radiance field, studio/nerf/; presets default and fast), scored the same way."""
+    preset: PresetName = "default"
+    """Hyperparameter preset: NDS made fast on CPUs plus the shader polish, a 3x shorter
+    schedule, NDS exactly as published, or LEO's silhouette-only baseline (--method nerf:
+    default or fast)."""
+    iterations: int | None = None
+    """Override the preset's iteration count (the remesh schedule scales with it)."""
+    holdout: int = 8
+    """Leave every k-th view (0, k, 2k, ... in file order) out of training, for the held-out
+    scores of `evaluate` and the studio's plot (0: train on all)."""
+    downscale: float = 1.0
+    """Divide the image resolution by this factor."""
+    pixel_offset: float = 0.0
+    """Where the cameras put the centre of the top-left pixel (0 for calibrated originals; 0.375
+    for DTU images resized 1600 -> 400 px with only K scaled; see studio/data/loaders.py)."""
+    device: str = "cpu"
+    """Torch device: cpu or cuda."""
+    init: Literal["hull", "sphere", "mesh"] | None = None
+    """Initial mesh (default from the preset: the visual hull)."""
+    init_mesh: Path | None = None
+    """Mesh file for --init mesh (world units)."""
+    hull_resolution: int | None = None
+    """Visual hull grid resolution (16, 32, 64)."""
+    precision: Literal["auto", "bf16", "fp32"] | None = None
+    """Shader arithmetic (default auto: bf16 where the hardware computes it natively or a timed
+    probe finds it faster, else fp32; see studio/precision.py)."""
+    seed: int = 0
+    """Random seed."""
+    lighting: Literal["auto", "object"] = "auto"
+    """auto: when the dataset records each view's sun direction (poses.json from synth, or
+    light_dirs.txt), the shader takes it as an input; object: NDS's object-fixed lighting."""
+    checkpoint_seconds: float = CheckpointPolicy.seconds
+    """Write the run folder and session.pt (atomically) after each remesh and whenever this
+    many seconds of wall time passed since the last write (0: not by time), so a killed run
+    loses at most about this much work, however slow the machine."""
+    set: tuple[str, ...] = ()
+    """Override any setting of the preset, applied last, as section.field=value: e.g.
+    shader.encoding=gaussian weights.laplacian=20 optim.lr_shader=2e-3 (see config.json)."""
+
+    _SETTINGS = ("preset", "iterations", "init", "init_mesh", "hull_resolution", "precision", "seed", "lighting", "set")
+
+    def config(self):
+        """The method's configuration these settings make (ValueError naming a bad one)."""
+        return config_for(self.method, self.preset, self.iterations, self.set, self.seed, self.lighting,
+                          kind=self.init, mesh=self.init_mesh, hull_resolution=self.hull_resolution,
+                          precision=self.precision)
+
+    def explicit_settings(self) -> list[str]:
+        """The setting flags given with other values than their defaults."""
+        defaults = {f.name: f.default for f in dataclasses.fields(RunArgs) if f.name in self._SETTINGS}
+        return [k for k, v in defaults.items() if getattr(self, k) != v]
+
+    def apply_explicit(self, cfg):
+        """``cfg`` with only the settings given explicitly (--resume applies them to the saved ones)."""
+        given = self.explicit_settings()
+        if "preset" in given:
+            return self.config()
+        pick = {k: getattr(self, k) if k in given else None for k in ("iterations", "seed", "lighting", "precision")}
+        return apply_settings(cfg, self.method, pick["iterations"], self.set, pick["seed"], pick["lighting"],
+                              kind=self.init, mesh=self.init_mesh, hull_resolution=self.hull_resolution,
+                              precision=pick["precision"])
 
 
 @dataclass

@@ -8,6 +8,8 @@ import os
 import sys
 import threading
 
+from studio.trainer import CheckpointPolicy
+
 
 @dataclasses.dataclass
 class RunnerOptions:
@@ -40,7 +42,7 @@ class RunnerOptions:
     """Intra-op threads of the training thread on a CPU (0: all but one of the threads torch
     would use, at least one). The core left over serves the view: on 2 cores with one browser
     connected one training thread trained faster than two (README, "Performance")."""
-    checkpoint_seconds: float = 60.0
+    checkpoint_seconds: float = CheckpointPolicy.seconds
     """With an autosave folder: write the run folder (``studio.runfolder``, atomically) after each
     remesh, when training completes, and whenever this many seconds of training passed since
     the last write (0: not by time; a radiance field waits for its next mesh extraction)."""
