@@ -92,7 +92,7 @@ class Reconstruct(RunArgs):
 
         def log(msg: str) -> None:
             logs.append(msg)
-            bar = bars.get("polish") or bars.get("train")
+            bar = bars.get("texture") or bars.get("polish") or bars.get("train")
             (bar.write if bar is not None else print)(msg)
 
         folder = RunFolder(self.out)
@@ -137,15 +137,27 @@ class Reconstruct(RunArgs):
             bar.update(1)
             bar.set_postfix_str(f"{cfg.polish.loss.upper()} {loss:.4f}", refresh=False)
 
+        def on_texture(done: int, total: int) -> None:
+            if "texture" not in bars:
+                for k in ("train", "polish"):
+                    if k in bars:
+                        bars.pop(k).close()
+                bars["texture"] = tqdm(total=total, unit="step", desc="texture", dynamic_ncols=True, file=sys.stdout)
+            bars["texture"].update(1)
+
         # a field's mesh is a marching-cubes pass: no snapshots of it
         policy = CheckpointPolicy(self.snapshot_every if self.method == "mesh" else 0, self.checkpoint_seconds)
+        trainer = Trainer(session, folder, info, policy, on_step=on_step, on_polish=on_polish)
+        trainer.on_texture = on_texture
         try:
-            Trainer(session, folder, info, policy, on_step=on_step, on_polish=on_polish).run()
+            trainer.run()
         except TrainingInterrupted as e:
             for bar in bars.values():
                 bar.close()
             if e.phase == "training":
                 print(f"interrupted at iteration {session.iteration}; saved to {folder.root} (resume with --resume)")
+            elif e.phase == "texture":
+                print(f"texture interrupted; {folder.root} holds the polished run without its texture")
             else:
                 print(f"polish interrupted; {folder.root} holds the shader of iteration {session.iteration} before it")
             return 130
@@ -155,7 +167,8 @@ class Reconstruct(RunArgs):
         elapsed = time.perf_counter() - t0
         out = folder.root
         print(f"done: {session.iteration} iterations in {elapsed:.1f} s; mesh {session.faces.shape[0]} faces -> {out}/mesh.ply"
-              + (f", {out}/field.pt" if self.method == "nerf" else ""))
+              + (f", {out}/field.pt" if self.method == "nerf" else "")
+              + (f", textured {out}/{RunFolder.GLB}" if trainer.textured and trainer.textured[0] is not None else ""))
         if self.profile:
             from studio.precision import cpu_description
 

@@ -57,6 +57,17 @@ def scored_views(snap: RenderSnapshot, views) -> Iterator[tuple[dict, dict]]:
         yield pred, view_metrics(pred, views.images[i].numpy(), views.masks[i].numpy())
 
 
+def mean_metrics(per_view: list[dict], keys=METRIC_KEYS) -> dict[str, float]:
+    """The mean of each score over views, leaving out a view's NaN (a view whose true mask is
+    empty has no PSNR inside it); NaN when no view has one. ``evaluate`` and the studio's
+    held-out plot both average with this."""
+    out = {}
+    for k in keys:
+        vals = [float(v[k]) for v in per_view if k in v and math.isfinite(float(v[k]))]
+        out[k] = float(np.mean(vals)) if vals else float("nan")
+    return out
+
+
 def error_panel(true: np.ndarray, pred: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """[H, 3W, 3] uint8: true | rendered | |error| (x4, inside the true mask)."""
     err = np.abs(pred - true).mean(-1, keepdims=True) * 4 * (mask[..., None] > 0.5)
@@ -109,7 +120,7 @@ def evaluate_run(
         if len(panels) < 8:
             img, m = views.images[i].numpy(), views.masks[i].numpy()
             panels.append(error_panel(img * (m[..., None] > 0.5), pred["image"], m))
-    metrics: dict = {k: float(np.mean([v[k] for v in per_view])) for k in METRIC_KEYS}
+    metrics: dict = mean_metrics(per_view)
     if not isinstance(snap, RenderSnapshot):  # a NeRF run: its mesh.ply's silhouettes as well
         metrics["mesh_iou"] = mesh_iou(run.vertices, run.faces, run.norm, views, device)
     metrics["views"] = len(views)

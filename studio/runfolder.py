@@ -12,7 +12,7 @@ Layout of a run folder ``DIR`` (either method; a file only the other method writ
     shader.pt       mesh method: self-describing shader checkpoint, extra = {"normalization", ...}
     field.pt        nerf: self-describing radiance-field checkpoint (studio.nerf.load_field)
     mesh.glb        the textured mesh: glTF 2.0, base-colour texture embedded   (texture stage)
-    mesh.obj, mesh.mtl, texture.png   the same as OBJ + MTL + PNG              (texture stage)
+    mesh.obj, mesh.mtl, mesh.png   the same as OBJ + MTL + PNG                 (texture stage)
     appearance.pt   the texture's view-dependent part, self-describing         (texture stage)
     losses.csv      per-iteration loss terms
     snapshots/      mesh_NNNNN.ply every N iterations (``reconstruct --snapshot-every``)
@@ -141,7 +141,7 @@ class RunFolder:
     GLB = "mesh.glb"
     OBJ = "mesh.obj"
     MTL = "mesh.mtl"
-    TEXTURE = "texture.png"
+    TEXTURE = "mesh.png"
     APPEARANCE = "appearance.pt"
     LOSSES = "losses.csv"
     SNAPSHOTS = "snapshots"
@@ -207,6 +207,16 @@ class RunFolder:
         import imageio.v3 as iio
 
         return self.write_bytes(name, iio.imwrite("<bytes>", np.asarray(image), extension=".png"))
+
+    def write_textured(self, files: dict[str, bytes]) -> list[Path]:
+        """The textured mesh's files (``studio.texture.export.textured_files``: mesh.glb,
+        mesh.obj, mesh.mtl, mesh.png, appearance.pt); returns their paths."""
+        known = {self.GLB, self.OBJ, self.MTL, self.TEXTURE, self.APPEARANCE}
+        if set(files) - known:
+            raise ValueError(f"not files of a textured mesh: {sorted(set(files) - known)}")
+        # the PNG and the MTL before the OBJ and the GLB: a reader never finds one without its texture
+        order = [n for n in (self.TEXTURE, self.MTL, self.APPEARANCE, self.OBJ, self.GLB) if n in files]
+        return [self.write_bytes(n, files[n]) for n in order]
 
     def write_mesh_run(self, session: "ReconstructionSession", info: RunInfo | None = None, state: bool = True) -> Path:
         """The mesh method's files: mesh.ply, shader.pt, config.json, losses.csv (and session.pt),

@@ -3,8 +3,10 @@ benchmarks all drive a session through a :class:`Trainer`.
 
 A run goes through phases: **training** (``session.step()`` up to
 ``config.optim.iterations``, remeshing inside the session's schedule), the **polish** (the
-mesh method's shader fitted on the frozen final mesh, ``session.polish_step()``), then
-**done**, when the final run folder is written. :meth:`Trainer.advance` does one unit of work
+mesh method's shader fitted on the frozen final mesh, ``session.polish_step()``), the
+**texture** (``config.texture``: the final mesh's UV atlas and base-colour texture, baked and
+fitted to the training views, :class:`~studio.texture.stage.TextureStage`; written as
+``mesh.glb`` and ``mesh.obj``), then **done**, when the final run folder is written. :meth:`Trainer.advance` does one unit of work
 (a step, a polish step, or the final write) so that a thread can interleave other work
 between units (the studio publishes meshes and snapshots); :meth:`Trainer.run` loops it.
 
@@ -21,9 +23,11 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Literal
 
+import torch
+
 from studio.runfolder import RunFolder, RunInfo
 
-Phase = Literal["training", "polish", "done"]
+Phase = Literal["training", "polish", "texture", "done"]
 
 
 class TrainingInterrupted(Exception):
@@ -90,6 +94,12 @@ class Trainer:
         self._polish_saved_at: int | None = None  # the iteration whose unpolished result was written
         self._final_at: tuple | None = None  # (iteration, polished_at) of the last final write
         self.writes = 0
+        self.texture = None  # the TextureStage of the current state, once started
+        self._texture_key: tuple | None = None
+        self.textured: tuple | None = None
+        """(TexturedMesh, Appearance) of the current state once the texture stage finished."""
+        self.on_texture: Callable[[int, int], None] | None = None
+        """Called with (units done, units in all) after each unit of the texture stage."""
 
     # ------------------------------------------------------------------ state
     @property
@@ -100,7 +110,13 @@ class Trainer:
             return "training"
         if s.polish_pending:
             return "polish"
+        if self._texture_wanted() and (self.textured is None or self._texture_key != self._done_key()):
+            return "texture"
         return "done"
+
+    def _texture_wanted(self) -> bool:
+        tc = getattr(self.session.config, "texture", None)
+        return bool(tc is not None and tc.enabled and getattr(self.session, "method", "mesh") == "mesh")
 
     @property
     def finished(self) -> bool:
@@ -135,13 +151,60 @@ class Trainer:
             self.write(checkpoint=True)
 
     # ------------------------------------------------------------------ driving
-    def advance(self) -> Phase:
-        """One unit of work under the session lock: a training step (and the checkpoint it is
-        due), a polish step (the first one after writing the unpolished result), or, when both
-        are done, the final write (once per state). Returns the phase whose work it did."""
+    def _texture_unit(self) -> None:
+        """One unit of the texture stage. The stage is made under the session lock (it copies
+        the final mesh); its units run without it (they read only that copy)."""
+        from studio.texture.stage import TextureStage
+
         s = self.session
+        key = self._done_key()
+        if self.texture is None or self._texture_key != key:
+            with s.lock:
+                self.write(checkpoint=True)  # the polished result is safe before the texture starts
+                V, F = s.mesh_world()
+                light = getattr(s, "light_dirs", None)
+                dev = s.images.device  # the session's device: the stage runs where the training ran
+                self.texture = TextureStage(s.config.texture, torch.as_tensor(V, device=dev), torch.as_tensor(F, device=dev).long(),
+                                            s.images, s.masks, s.cameras_world, light, seed=s.config.seed)
+                self._texture_key, self.textured = key, None
+                s.log(f"texturing the final mesh ({len(F):,} faces): atlas, bake, then {s.config.texture.steps} fit steps")
+        stage = self.texture
+        try:
+            stage.step()
+        except Exception as e:  # noqa: BLE001 - a failed texture loses the texture only
+            s.log(f"texture stage failed: {type(e).__name__}: {e}; the run keeps its neural appearance only")
+            self.textured = (None, None)
+            return
+        if self.on_texture is not None:
+            self.on_texture(stage.done, stage.total)
+        if stage.finished:
+            self.textured = stage.result()
+            took = ", ".join(f"{k} {v:.1f} s" for k, v in stage.seconds.items())
+            s.log(f"texture: {stage.info.get('size')}^2 texels, {stage.info.get('charts')} charts ({took})")
+            self.write_textured()
+
+    def write_textured(self, folder: RunFolder | None = None) -> None:
+        """The textured mesh's files into ``folder`` (default: the run's), when there is one."""
+        folder = folder if folder is not None else self.folder
+        if folder is None or self.textured is None or self.textured[0] is None:
+            return
+        from studio.texture.export import textured_files
+
+        folder.write_textured(textured_files(*self.textured))
+
+    def advance(self) -> Phase:
+        """One unit of work: under the session lock a training step (and the checkpoint it is
+        due), a polish step (the first one after writing the unpolished result), or, when all
+        are done, the final write (once per state); a unit of the texture stage (which takes
+        the lock only to copy the mesh). Returns the phase whose work it did."""
+        s = self.session
+        if self.phase == "texture":
+            self._texture_unit()
+            return "texture"
         with s.lock:
             phase = self.phase
+            if phase == "texture":
+                return phase  # became due meanwhile: the next call runs it
             if phase == "training":
                 r = s.step()
                 if self.on_step is not None:
@@ -175,4 +238,4 @@ class Trainer:
             phase = self.phase
             if phase == "training":
                 self.write(checkpoint=True)  # resumable at once (a field's mesh would take seconds more)
-            raise TrainingInterrupted("polish" if phase == "polish" else "training", s.iteration) from None
+            raise TrainingInterrupted(phase if phase in ("polish", "texture") else "training", s.iteration) from None

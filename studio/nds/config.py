@@ -15,6 +15,7 @@ from typing import Callable, Literal
 from studio.nds.losses import LossWeights
 from studio.nds.polish import PolishConfig
 from studio.nds.shader import ShaderConfig
+from studio.texture.stage import TextureConfig
 
 
 @dataclass
@@ -90,6 +91,8 @@ class ReconConfig:
     weights: LossWeights = field(default_factory=LossWeights)
     shader: ShaderConfig = field(default_factory=ShaderConfig)
     polish: PolishConfig = field(default_factory=PolishConfig)
+    texture: TextureConfig = field(default_factory=TextureConfig)
+    """The texture stage after the polish (studio.texture): mesh.glb / mesh.obj with a texture."""
     lighting: Literal["auto", "object"] = "auto"
     """"auto": when the dataset records each view's light direction (a sunlit satellite from
     ``studio synth``, or a ``light_dirs.txt``), the shader takes it as an input
@@ -104,6 +107,7 @@ def _preset_nds() -> ReconConfig:
     # covered pixels shaded every iteration), without this project's shader polish.
     c = ReconConfig(preset="nds")
     c.polish.steps = 0
+    c.texture.enabled = False  # NDS has no texture: its appearance is the shader alone
     return c
 
 
@@ -136,6 +140,7 @@ def _preset_fast() -> ReconConfig:
     c.remesh.iterations = (160, 320, 480)
     c.polish.epochs *= 640 / 2000  # the same share of the schedule as default's over 2000 iterations
     c.remesh.max_faces = 60_000
+    c.texture.steps = 150
     return c
 
 
@@ -149,6 +154,7 @@ def _preset_silhouette_only() -> ReconConfig:
     c.weights.shading = 0.0
     c.weights.edge = 1.0
     c.remesh.iterations = ()
+    c.texture.enabled = False  # a silhouette fit: no appearance to bake
     return c
 
 
@@ -183,7 +189,7 @@ def scale_iterations(cfg: ReconConfig, iterations: int) -> ReconConfig:
 def config_from_dict(d: dict) -> ReconConfig:
     cfg = ReconConfig()
     for section, cls in (("init", InitConfig), ("optim", OptimConfig), ("remesh", RemeshConfig), ("weights", LossWeights), ("shader", ShaderConfig),
-                         ("polish", PolishConfig)):
+                         ("polish", PolishConfig), ("texture", TextureConfig)):
         vals = dict(d.get(section, {}))
         known = {f.name for f in dataclasses.fields(cls)}
         vals = {k: v for k, v in vals.items() if k in known}
