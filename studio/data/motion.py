@@ -1,5 +1,10 @@
-"""Satellite-like motion for ``studio synth``: constant-rate trajectories of an observer relative to
-an object (tumble, orbit, flyby), as cameras in the object's own coordinates, and the sun."""
+"""Satellite-like motion for ``studio synth``: trajectories of an observer relative to an object
+(tumble, torque-free, orbit, flyby), as cameras in the object's own coordinates, and the sun.
+
+``torque-free`` is the physical motion of an uncontrolled rigid body: Euler's equations
+``I w' = (I w) x w`` in the principal frame with the attitude integrated as a unit quaternion
+(:func:`torque_free_rotation`, RK4); the angular momentum is fixed in inertial space and the body
+precesses about it. The others move at constant rates."""
 
 from __future__ import annotations
 
@@ -9,7 +14,7 @@ from typing import Literal
 
 import numpy as np
 
-Trajectory = Literal["tumble", "orbit", "flyby"]
+Trajectory = Literal["tumble", "torque-free", "orbit", "flyby"]
 
 
 def axis_angle(axis, angle: float) -> np.ndarray:
@@ -37,6 +42,113 @@ def _random_frame(rng: np.random.Generator) -> np.ndarray:
     if np.linalg.det(q) < 0:
         q[:, 2] = -q[:, 2]
     return q
+
+
+# ------------------------------------------------------------------ torque-free rigid body
+def _quat_mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Hamilton product of [..., 4] quaternions (w, x, y, z)."""
+    pw, pv, qw, qv = p[..., :1], p[..., 1:], q[..., :1], q[..., 1:]
+    return np.concatenate([pw * qw - (pv * qv).sum(-1, keepdims=True), pw * qv + qw * pv + np.cross(pv, qv)], -1)
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """[..., 4] unit quaternions (w, x, y, z) -> [..., 3, 3] rotation matrices."""
+    w, x, y, z = (q[..., i] for i in range(4))
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def matrix_to_quat(R: np.ndarray) -> np.ndarray:
+    """[..., 3, 3] rotations -> [..., 4] unit quaternions (w, x, y, z), w >= 0."""
+    from scipy.spatial.transform import Rotation
+
+    R = np.asarray(R, dtype=np.float64)
+    xyzw = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat()
+    q = np.concatenate([xyzw[:, 3:], xyzw[:, :3]], -1)
+    q = np.where(q[:, :1] < 0, -q, q)
+    return q.reshape(*R.shape[:-2], 4)
+
+
+def torque_free_rhs(state: np.ndarray, inertia: np.ndarray) -> np.ndarray:
+    """Time derivative of ``state = [q (w, x, y, z), w_body (3)]`` ([..., 7]) of a free rigid body.
+
+    Euler's equations in the principal frame, ``I w' = (I w) x w`` (no torque), and the attitude
+    kinematics ``q' = q (0, w) / 2`` (``q`` maps body to inertial directions).
+    """
+    q, w = state[..., :4], state[..., 4:]
+    dw = np.cross(inertia * w, w) / inertia
+    dq = 0.5 * _quat_mul(q, np.concatenate([np.zeros_like(w[..., :1]), w], -1))
+    return np.concatenate([dq, dw], -1)
+
+
+def torque_free_rotation(
+    inertia: np.ndarray, w_body: np.ndarray, times: np.ndarray, R0: np.ndarray | None = None, substeps: int = 32
+) -> tuple[np.ndarray, np.ndarray]:
+    """Attitude of torque-free rigid bodies at ``times``, integrated by RK4 (quaternion renormalized).
+
+    Batched over leading dimensions ``...`` (one body per entry).
+
+    Args:
+        inertia: [..., 3] principal moments (any units: only their ratios matter for the path).
+        w_body: [..., 3] angular velocity at ``times[0]`` in the principal (body) frame, rad per
+            unit time.
+        times: [N] sample times, monotonic (decreasing integrates backwards).
+        R0: [..., 3, 3] R_inertial_body at ``times[0]`` (identity when None).
+        substeps: RK4 steps between consecutive samples (32 per 6-degree frame: 1e-10 rad drift).
+
+    Returns:
+        R_inertial_body [..., N, 3, 3] and the body angular velocity [..., N, 3] at every sample.
+    """
+    inertia = np.asarray(inertia, dtype=np.float64)
+    w_body = np.asarray(w_body, dtype=np.float64)
+    times = np.asarray(times, dtype=np.float64)
+    batch = np.broadcast_shapes(inertia.shape[:-1], w_body.shape[:-1], () if R0 is None else np.shape(R0)[:-2])
+    R0 = np.broadcast_to(np.eye(3) if R0 is None else np.asarray(R0, dtype=np.float64), batch + (3, 3))
+    inertia = np.broadcast_to(inertia, batch + (3,))
+    x = np.concatenate([matrix_to_quat(R0), np.broadcast_to(w_body, batch + (3,))], -1)
+    out = [x.copy()]
+    for k in range(1, len(times)):
+        h = (times[k] - times[k - 1]) / substeps
+        for _ in range(substeps):
+            k1 = torque_free_rhs(x, inertia)
+            k2 = torque_free_rhs(x + 0.5 * h * k1, inertia)
+            k3 = torque_free_rhs(x + 0.5 * h * k2, inertia)
+            k4 = torque_free_rhs(x + h * k3, inertia)
+            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            x = np.concatenate([x[..., :4] / np.linalg.norm(x[..., :4], axis=-1, keepdims=True), x[..., 4:]], -1)
+        out.append(x.copy())
+    X = np.stack(out, -2)  # [..., N, 7]
+    return quat_to_matrix(X[..., :4]), X[..., 4:]
+
+
+def mesh_inertia(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:
+    """Centre of mass [3] and inertia tensor [3, 3] (about it, mesh axes) of a solid of unit density.
+
+    The mesh itself when it is watertight, else its convex hull (a scene of open sheets and
+    overlapping parts has no volume of its own; the hull keeps its extent and mass distribution
+    roughly, which is what the tumble's precession depends on). Returns which one was used.
+    """
+    import trimesh
+
+    m = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces), process=True)
+    used = "mesh"
+    if not (m.is_watertight and m.is_volume):
+        m, used = m.convex_hull, "convex hull"
+    return np.asarray(m.center_mass, dtype=np.float64), np.asarray(m.moment_inertia, dtype=np.float64), used
+
+
+def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """A rotation taking unit vector ``a`` to unit vector ``b``."""
+    v, c = np.cross(a, b), float(a @ b)
+    if np.linalg.norm(v) < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        perp = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
+        return axis_angle(perp, math.pi)
+    return axis_angle(v, math.atan2(np.linalg.norm(v), c))
 
 
 @dataclasses.dataclass
@@ -79,13 +191,20 @@ def trajectory(
     tumble_turns: float = 1.0,
     observer_arc_deg: float = 20.0,
     flyby_half_angle_deg: float = 50.0,
+    inertia: np.ndarray | None = None,
 ) -> Motion:
-    """Poses of an observer relative to an object, all motions at constant rates.
+    """Poses of an observer relative to an object.
 
     - ``tumble``: the object spins about a fixed inertial axis at a constant rate (``tumble_turns``
       over the sequence) from a random attitude; the observer moves slowly on a great circle
       (``observer_arc_deg`` in all). The spin axis makes a random 45-90 deg angle with the mean
       line of sight, so the spin shows many sides.
+    - ``torque-free``: the object tumbles freely (``inertia`` [3, 3], about ``center``, mesh axes;
+      see :func:`mesh_inertia`): its initial angular velocity is ``tumble_turns`` turns per
+      sequence at a random 15-30 deg nutation from the major or the minor principal axis (the
+      two stable spins), the angular momentum fixed in inertial space at 45-90 deg from the line
+      of sight; Euler's equations integrated by :func:`torque_free_rotation`. The observer moves
+      as in ``tumble``.
     - ``orbit``: the object is still; the observer circles it once on a random great circle.
     - ``flyby``: the object is still; the observer moves on a straight line at constant
       velocity, ``distance`` away at closest approach (the middle frame), the line of sight
@@ -134,8 +253,39 @@ def trajectory(
             closest_approach=(distance * e1).tolist(), velocity=(e2 * (2 * half / max(n - 1, 1))).tolist(),
             closest_approach_time_s=float((n - 1) / 2), observer_plane_normal=e3.tolist(),
         )
+    elif kind == "torque-free":
+        if inertia is None:
+            raise ValueError("the torque-free trajectory needs the object's inertia tensor")
+        arc = math.radians(observer_arc_deg)
+        phi = (i / max(n - 1, 1) - 0.5) * arc
+        observer = distance * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2)
+        beta, gamma = math.radians(rng.uniform(45, 90)), rng.uniform(0, 2 * math.pi)
+        L_axis = math.cos(beta) * e1 + math.sin(beta) * (math.cos(gamma) * e2 + math.sin(gamma) * e3)
+        moments, P = np.linalg.eigh(np.asarray(inertia, dtype=np.float64))  # ascending; columns: principal axes
+        if np.linalg.det(P) < 0:
+            P[:, 2] = -P[:, 2]
+        Ip = moments / moments.mean()
+        k = int(rng.choice([0, 2]))  # minor or major axis
+        j, l = [a for a in range(3) if a != k]
+        nut, psi = math.radians(rng.uniform(15, 30)), rng.uniform(0, 2 * math.pi)
+        w_dir = np.zeros(3)
+        w_dir[k], w_dir[j], w_dir[l] = math.cos(nut), math.sin(nut) * math.cos(psi), math.sin(nut) * math.sin(psi)
+        w_body = w_dir * 2 * math.pi * tumble_turns / n
+        h = Ip * w_body
+        h_hat = h / np.linalg.norm(h)
+        R_ip0 = _rotation_between(h_hat, L_axis) @ axis_angle(h_hat, rng.uniform(0, 2 * math.pi))
+        R_ip, _ = torque_free_rotation(Ip, w_body, times, R_ip0)
+        R_obj = R_ip @ P.T  # object (mesh) axes -> inertial
+        mean_dir = e1
+        params.update(
+            principal_moments=moments.tolist(), principal_axes=P.tolist(), spin_about=["minor", "", "major"][k],
+            nutation_deg=math.degrees(nut), initial_angular_velocity_body=w_body.tolist(),
+            angular_momentum_axis_inertial=L_axis.tolist(), angular_momentum_to_line_of_sight_deg=math.degrees(beta),
+            kinetic_energy=float(0.5 * w_body @ (Ip * w_body)), initial_attitude=(R_ip0 @ P.T).tolist(),
+            observer_rate_deg_per_s=math.degrees(arc / max(n - 1, 1)), observer_plane_normal=e3.tolist(),
+        )
     else:
-        raise ValueError(f"unknown trajectory {kind!r}; choose tumble, orbit or flyby")
+        raise ValueError(f"unknown trajectory {kind!r}; choose tumble, torque-free, orbit or flyby")
 
     R_ci = _look_at(observer, up)  # [N, 3, 3] camera <- inertial
     t_ci = -np.einsum("nij,nj->ni", R_ci, observer)

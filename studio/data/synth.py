@@ -24,8 +24,9 @@ brushed-metal parts black), and the exponent ``s`` comes from the glTF roughness
 (``2 / r^4 - 2``, the Blinn-Phong equivalent of a GGX lobe, clipped to [4, 128]) unless
 ``shininess`` is given. Colours are used as stored (no colour management, no gamma).
 
-Motion (all at constant rates: no acceleration, see :func:`studio.data.motion.trajectory`): the
-object's centre (the centre of its bounding box) stays fixed in an inertial frame; the cameras
+Motion (see :func:`studio.data.motion.trajectory`; at constant rates except ``torque-free``, a free
+rigid body's tumble): the object's centre (the centre of its bounding box; for ``torque-free``
+its centre of mass) stays fixed in an inertial frame; the cameras
 written are the observer's camera expressed in the object's own (mesh) coordinates, in the mesh's
 own units.
 
@@ -61,7 +62,7 @@ import trimesh
 import tyro
 
 from studio.cameras import Cameras, intrinsics_from_fov
-from studio.data.motion import Trajectory, camera_distance, trajectory
+from studio.data.motion import Trajectory, camera_distance, mesh_inertia, trajectory
 from studio.data.procedural import procedural_scene
 from studio.data.scene_parts import Part, SynthError, load_parts, merge_parts
 from studio.data.truth_render import Shading, render
@@ -82,7 +83,7 @@ class SynthConfig:
     resolution: int = 256
     """Image width and height in pixels."""
     trajectory: Trajectory = "tumble"
-    """tumble: the object spins about a fixed axis, the observer drifts; orbit: the observer circles; flyby: it passes on a line."""
+    """tumble: the object spins about a fixed axis, the observer drifts; torque-free: it tumbles freely (Euler's equations, the mesh's inertia, precessing), the observer drifts; orbit: the observer circles; flyby: it passes on a line."""
     seed: int = 0
     """Seed of the random axes, phases and sun azimuth (and of procedural textures)."""
     fov: float = 25.0
@@ -104,7 +105,7 @@ class SynthConfig:
     ambient: float = 0.03
     """Ambient light (earth-shine), as a fraction of the albedo."""
     tumble_turns: float = 1.0
-    """tumble: turns the object makes over the whole sequence."""
+    """tumble, torque-free: turns the object makes over the whole sequence (torque-free: its initial rate)."""
     observer_arc: float = 20.0
     """tumble: degrees the observer moves around the object over the sequence."""
     flyby_half_angle: float = 50.0
@@ -131,7 +132,7 @@ def _validate(cfg: SynthConfig) -> None:
         (0 < cfg.fov < 170, f"fov must be in (0, 170) degrees, got {cfg.fov}"),
         (0 < cfg.fill <= 1, f"fill must be in (0, 1], got {cfg.fill}"),
         (cfg.batch >= 1, f"batch must be >= 1, got {cfg.batch}"),
-        (cfg.trajectory in ("tumble", "orbit", "flyby"), f"unknown trajectory {cfg.trajectory!r}"),
+        (cfg.trajectory in ("tumble", "torque-free", "orbit", "flyby"), f"unknown trajectory {cfg.trajectory!r}"),
         (0 <= cfg.flyby_half_angle < 89, f"flyby_half_angle must be in [0, 89), got {cfg.flyby_half_angle}"),
     ]
     for ok, msg in checks:
@@ -160,6 +161,9 @@ def synthesize(cfg: SynthConfig) -> Path:
     V64 = np.concatenate([p.vertices for p in parts])
     lo, hi = V64.min(0), V64.max(0)
     center = (lo + hi) / 2
+    inertia = None
+    if cfg.trajectory == "torque-free":  # a free body turns about its centre of mass
+        center, inertia, _ = mesh_inertia(V64, np.concatenate(_offset_faces(parts)))
     radius = float(np.linalg.norm(V64 - center, axis=1).max())
     if not np.isfinite(radius) or radius <= 0:
         raise SynthError(f"{source}: the mesh is degenerate (zero or non-finite extent)")
@@ -170,7 +174,7 @@ def synthesize(cfg: SynthConfig) -> Path:
     mesh = merge_parts(parts, cfg.shininess, max_edge=_MAX_EDGE_PX * (dist - radius) / (K[1, 1] * cfg.supersample))
     motion = trajectory(
         cfg.trajectory, cfg.views, center, dist, cfg.seed, cfg.sun_phase, cfg.light_frame,
-        cfg.tumble_turns, cfg.observer_arc, cfg.flyby_half_angle,
+        cfg.tumble_turns, cfg.observer_arc, cfg.flyby_half_angle, inertia,
     )
     cams = Cameras(np.broadcast_to(K, (cfg.views, 3, 3)).copy(), motion.R, motion.t, res, res)
     rgb, cov = render(

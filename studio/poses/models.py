@@ -220,13 +220,12 @@ def soft_visual_hull(
             vols = np.array([abs(p.volume) for p in parts])
         mesh = trimesh.util.concatenate([p for p, v in zip(parts, vols) if v >= 0.01 * vols.sum()])
     if len(mesh.faces) > max_faces:
-        import pymeshlab
+        # fast_simplification's quadric collapse (studio.geometry.decimate): pymeshlab's, called
+        # from the studio's pose thread, corrupted the heap (an abort at interpreter exit)
+        from studio.geometry import decimate
 
-        ms = pymeshlab.MeshSet()
-        ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(mesh.vertices), face_matrix=np.asarray(mesh.faces, dtype=np.int32)))
-        ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(max_faces), preservenormal=True, preservetopology=True)
-        cm = ms.current_mesh()
-        mesh = trimesh.Trimesh(cm.vertex_matrix(), cm.face_matrix(), process=True)
+        Vd, Fd = decimate(np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.int64), int(max_faces))
+        mesh = trimesh.Trimesh(Vd, Fd, process=True)
     if mesh.volume < 0:
         mesh.invert()
     return torch.tensor(np.asarray(mesh.vertices), dtype=torch.float32), torch.tensor(np.asarray(mesh.faces), dtype=torch.int64)

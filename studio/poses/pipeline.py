@@ -1,10 +1,15 @@
 """The pipeline: :func:`recover_poses` from silhouettes to cameras, its evaluation and output.
 
-Model (given, or measured from the silhouettes: :mod:`studio.poses.models`), coarse search
-(:mod:`studio.poses.search`), smooth selection (:mod:`studio.poses.selection`), joint
-refinement of every hypothesis (:mod:`studio.poses.refine`), then the alternation of model
-refits (tolerant visual hulls) and refinements, whose first round is a tournament of the best
-hypotheses and their depth-reversed twins. :func:`evaluate_poses` measures the result against
+Two recoveries of the first cameras, without a model of the user's: the motion searched by
+silhouette coherence (:mod:`studio.poses.coherence`: a spin or a torque-free tumble, the model its
+visual hull), and the per-view candidates of a model measured from the silhouettes
+(:mod:`studio.poses.models`, coarse search :mod:`studio.poses.search`, smooth selection
+:mod:`studio.poses.selection`), each refined jointly (:mod:`studio.poses.refine`). The one whose
+hull better predicts held-out silhouettes from their neighbours' cameras
+(:func:`~studio.poses.coherence.heldout_coherence`; a low Dice loss is no evidence: a wrong
+model fits wrong cameras well) goes on to the alternation of model refits (tolerant visual
+hulls) and refinements, whose first round is a tournament of the best hypotheses and their
+depth-reversed twins. :func:`evaluate_poses` measures the result against
 known cameras after the gauge alignment; :func:`write_dataset` writes it as an NDS dataset.
 """
 
@@ -24,6 +29,7 @@ from torch import Tensor
 
 from studio.data.images import read_image, rgb
 from studio.data.loaders import camera_lights
+from studio.poses.coherence import MotionSearchConfig, heldout_coherence, search_motion
 from studio.poses.config import PoseFitConfig, RefineConfig
 from studio.poses.models import initial_model, parts_from_silhouettes, soft_visual_hull
 from studio.poses.refine import refine_poses
@@ -60,6 +66,10 @@ class PoseResult:
             agreed with it) or, for the Viterbi selection, from their neighbours' interpolation.
         mirrored: whether the depth-reversed solution won the Necker check (the model, and the
             frame of the cameras, are then the mirror image of the initial model's).
+        evidence: the held-out coherence of each recovery tried (``"motion"``, ``"candidates"``),
+            which one was kept (``"chosen"``) and of the final cameras (``"final"``): the mean
+            Dice of silhouettes predicted from their neighbours' cameras by the hull of the
+            other views (see :func:`~studio.poses.coherence.heldout_coherence`).
     """
 
     R: np.ndarray
@@ -72,6 +82,7 @@ class PoseResult:
     stages: list[dict] = field(default_factory=list)
     replaced_views: list[int] = field(default_factory=list)
     mirrored: bool = False
+    evidence: dict = field(default_factory=dict)
 
 
 def _stage_resolutions(cfg: RefineConfig, height: int) -> list[int]:
@@ -87,6 +98,7 @@ def recover_poses(
     init_cameras: tuple[Tensor, Tensor] | None = None,
     log: Callable[[str], None] = print,
     progress: Callable[[np.ndarray, np.ndarray, str], None] | None = None,
+    motion: MotionSearchConfig | None = None,
 ) -> PoseResult:
     """Cameras of every view from silhouettes alone (see the module docstring).
 
@@ -99,10 +111,12 @@ def recover_poses(
         progress: ``progress(R [N, 3, 3], t [N, 3], stage)``, the current estimate in the output
             frame, called after the search and a few times per refinement stage (the studio
             shows the frusta converging with it).
+        motion: the model-free motion search and which recoveries run (default: both, when
+            neither ``init_mesh`` nor ``init_cameras`` is given and the views are a sequence).
 
     Returns:
-        PoseResult in the frame of ``init_mesh`` (its units), or of the fitted box (bounding
-        radius 1, centred at 0) when none is given.
+        PoseResult in the frame of ``init_mesh`` (its units), or of the fitted box or the
+        searched motion's hull (bounding radius ~1, centred at 0) when none is given.
     """
     cfg = cfg or PoseFitConfig()
     masks = masks.float()
@@ -119,6 +133,10 @@ def recover_poses(
         d.update(kw)
         stages.append(d)
 
+    mcfg = motion or MotionSearchConfig()
+    run_motion = init_mesh is None and init_cameras is None and cfg.smooth.enabled and N >= 8 and mcfg.paths != "candidates"
+    run_candidates = not run_motion or mcfg.paths != "motion"
+    evidence: dict = {}
     # model in the normalized frame (bounding radius 1 about the origin)
     if init_mesh is not None:
         V0, F0 = (torch.as_tensor(init_mesh[0], dtype=torch.float32), torch.as_tensor(init_mesh[1], dtype=torch.int64))
@@ -126,6 +144,10 @@ def recover_poses(
         scale = float((V0 - center).norm(dim=-1).max())
         Vn, Fm = (V0 - center) / scale, F0
         kind, fit_box = "mesh", False
+    elif not run_candidates:
+        center, scale = torch.zeros(3), 1.0
+        Vn, Fm, _ = initial_model(masks, K, "box")  # unused: the motion's hull is the model
+        kind, fit_box = "visual hull of the searched motion", False
     else:
         shape = cfg.model.init_shape
         parts = parts_from_silhouettes(masks, K) if shape in ("auto", "parts") else None
@@ -158,43 +180,83 @@ def recover_poses(
         return hook
 
     first = res_all[: max(1, len(res_all) - 1)] if cfg.model.rounds > 0 else res_all
-    if init_cameras is not None:
-        R = torch.as_tensor(init_cameras[0], dtype=torch.float32)
-        t = torch.as_tensor(init_cameras[1], dtype=torch.float32)
-        t = (torch.einsum("nij,j->ni", R, center) + t) / scale  # the cameras seeing the normalized model
-        hyps = [Hypothesis(R, t, "given cameras", [])]
-    else:
-        t0 = time.perf_counter()
-        cands = coarse_search(renderer, masks, K, cfg.search, log, cfg.seed)
-        hyps = trajectory_hypotheses(renderer, masks, K, cands, cfg, log)
-        stage("coarse search + selection", t0, None, hypotheses=[h.label for h in hyps])
-        if progress is not None:
-            emit(f"coarse search: {hyps[0].label}")(hyps[0].R, hyps[0].t)
+    mc = cfg.model
+    live: list[Hypothesis] = []
+    if run_candidates:
+        if init_cameras is not None:
+            R = torch.as_tensor(init_cameras[0], dtype=torch.float32)
+            t = torch.as_tensor(init_cameras[1], dtype=torch.float32)
+            t = (torch.einsum("nij,j->ni", R, center) + t) / scale  # the cameras seeing the normalized model
+            hyps = [Hypothesis(R, t, "given cameras", [])]
+        else:
+            t0 = time.perf_counter()
+            cands = coarse_search(renderer, masks, K, cfg.search, log, cfg.seed)
+            hyps = trajectory_hypotheses(renderer, masks, K, cands, cfg, log)
+            stage("coarse search + selection", t0, None, hypotheses=[h.label for h in hyps])
+            if progress is not None:
+                emit(f"coarse search: {hyps[0].label}")(hyps[0].R, hyps[0].t)
 
-    # refine the hypotheses on the initial model (a box's three side lengths too), stage by
-    # stage, dropping those whose loss is more than 20 % above the best
-    t0 = time.perf_counter()
-    live = hyps
-    for res in first:
-        done = []
-        for h in live:
-            if len(live) > 1:
-                log(f"hypothesis {h.label}:")
-            r_h = renderer if h.vertices is None else SilhouetteRenderer(h.vertices, Fm)
-            Rh, th, dh, Vn_ = refine_poses(r_h, masks, K, h.R, h.t, cfg.refine, cfg.smooth, [res],
-                                           "scale" if fit_box else "fixed", seed=cfg.seed, log=log,
-                                           progress=emit(f"refining {h.label} at {res} px"))
-            done.append(dataclasses.replace(h, R=Rh, t=th, dice=dh, vertices=Vn_ if Vn_ is not None else h.vertices))
-        best_loss = min(float(d.dice.mean()) for d in done)
-        live = sorted((d for d in done if float(d.dice.mean()) <= 1.2 * best_loss), key=lambda d: float(d.dice.mean()))
+        # refine the hypotheses on the initial model (a box's three side lengths too), stage by
+        # stage, dropping those whose loss is more than 20 % above the best
+        t0 = time.perf_counter()
+        live = hyps
+        for res in first:
+            done = []
+            for h in live:
+                if len(live) > 1:
+                    log(f"hypothesis {h.label}:")
+                r_h = renderer if h.vertices is None else SilhouetteRenderer(h.vertices, Fm)
+                Rh, th, dh, Vn_ = refine_poses(r_h, masks, K, h.R, h.t, cfg.refine, cfg.smooth, [res],
+                                               "scale" if fit_box else "fixed", seed=cfg.seed, log=log,
+                                               progress=emit(f"refining {h.label} at {res} px"))
+                done.append(dataclasses.replace(h, R=Rh, t=th, dice=dh, vertices=Vn_ if Vn_ is not None else h.vertices))
+            best_loss = min(float(d.dice.mean()) for d in done)
+            live = sorted((d for d in done if float(d.dice.mean()) <= 1.2 * best_loss), key=lambda d: float(d.dice.mean()))
+        stage(f"refine on the {kind.split(' ')[0]}", t0, live[0].dice, chosen=live[0].label, kept=[d.label for d in live])
+        if live[0].vertices is not None:
+            renderer = SilhouetteRenderer(live[0].vertices, Fm)
+    if run_motion:
+        # the motion searched by silhouette coherence; its model is the hull of its cameras
+        t0 = time.perf_counter()
+        found = search_motion(masks, K, mcfg, log)
+        m_live: list[Hypothesis] = []
+        m_renderers: list[SilhouetteRenderer] = []
+        for k, mh in enumerate(found):
+            label = f"motion {k + 1} ({mh.model})"
+            R_m, t_m = torch.tensor(mh.R, dtype=torch.float32), torch.tensor(mh.t, dtype=torch.float32)
+            Vh, Fh = soft_visual_hull(R_m, t_m, K, masks, 1.4, mc.hull_resolution, mc.hull_dilation_px[0],
+                                      mc.hull_outlier_views[0], mc.max_faces)
+            r_h = SilhouetteRenderer(Vh, Fh)
+            log(f"{label}: refining on its hull ({len(Fh)} faces):")
+            Rh, th, dh, _ = refine_poses(r_h, masks, K, R_m, t_m, cfg.refine, cfg.smooth, first[:1], "fixed", seed=cfg.seed,
+                                         log=log, progress=emit(f"refining {label}"))
+            m_live.append(Hypothesis(Rh, th, label, [], dice=dh, vertices=r_h.V))
+            m_renderers.append(r_h)
+        stage("motion search + refine on its hull", t0, m_live[0].dice if m_live else None,
+              motions=[dict(model=mh.model, coherence=round(mh.score, 4), heldout=round(mh.heldout, 4), params=mh.params)
+                       for mh in found])
+        use_motion = bool(m_live)
+        if m_live and live:
+            t0 = time.perf_counter()
+            ev = {}
+            for name, h in (("motion", m_live[0]), ("candidates", live[0])):
+                ev[name] = heldout_coherence(masks, K, h.R, h.t, mcfg.evidence_resolution, mcfg.evidence_grid, mcfg.heldout_every)["heldout"]
+            use_motion = ev["motion"] >= ev["candidates"]
+            evidence.update(ev)
+            log(f"evidence (held-out coherence): motion search {ev['motion']:.4f}, per-view candidates {ev['candidates']:.4f}: "
+                f"keeping the {'motion search' if use_motion else 'per-view candidates'}")
+            stage("evidence", t0, None, **{k: round(v, 4) for k, v in ev.items()})
+        if use_motion:
+            live, renderer = m_live, m_renderers[0]
+            kind, fit_box = "visual hull of the searched motion", False
+        evidence["chosen"] = "motion" if use_motion else "candidates"
+    else:
+        evidence["chosen"] = "candidates"
     best = live[0]
     R, t, dice, selection, replaced = best.R, best.t, best.dice, best.label, best.replaced
-    stage(f"refine on the {kind.split(' ')[0]}", t0, dice, chosen=selection, kept=[d.label for d in live])
-    if best.vertices is not None:
-        renderer = SilhouetteRenderer(best.vertices, Fm)
 
     mirrored = False
-    mc, rc = cfg.model, cfg.refine
+    rc = cfg.refine
     shape = "deform" if mc.deform else "fixed"
     M = torch.diag(torch.tensor([1.0, 1.0, -1.0]))
     for rnd in range(mc.rounds):
@@ -249,12 +311,16 @@ def recover_poses(
     Rn = R.double().numpy()
     tn = scale * t.double().numpy() - np.einsum("nij,j->ni", Rn, center.double().numpy())
     Vout = (renderer.V.double() * scale + center.double()).numpy()
-    log(f"recovered {N} cameras in {time.perf_counter() - t_start:.1f} s; final Dice loss {float(dice.mean()):.4f}")
+    if N >= 2 * mcfg.heldout_every:  # a confidence that wrong cameras cannot earn (held-out silhouettes)
+        evidence["final"] = heldout_coherence(masks, K, R, t, mcfg.evidence_resolution, mcfg.evidence_grid,
+                                              mcfg.heldout_every)["heldout"]
+    log(f"recovered {N} cameras in {time.perf_counter() - t_start:.1f} s; final Dice loss {float(dice.mean()):.4f}"
+        + (f", held-out coherence {evidence['final']:.4f}" if "final" in evidence else ""))
     if progress is not None:
         progress(Rn, tn, "done")
     kind_out = kind if cfg.model.rounds == 0 else f"visual hull refit ({cfg.model.rounds} rounds) from {kind}"
     return PoseResult(Rn, tn, K.double().numpy(), dice.double().numpy(), Vout, renderer.F.numpy(), kind_out,
-                      stages, replaced, mirrored)
+                      stages, replaced, mirrored, evidence)
 
 
 # ================================================================================== evaluation
