@@ -210,8 +210,9 @@ class Render:
     """Dataset whose cameras to render (default for a run: its training data)."""
     out: Path = Path("renders")
     """Output folder."""
-    mode: Literal["mask", "normals", "depth", "shaded"] = "mask"
-    """mask: 0/255 grayscale; normals; depth; shaded: the run's neural shader."""
+    mode: Literal["mask", "normals", "depth", "shaded", "textured"] = "mask"
+    """mask: 0/255 grayscale; normals; depth; shaded: the run's neural shader; textured: the
+    run's textured mesh (mesh.glb with appearance.pt), no shader."""
     orbit: int = 0
     """Render N views on a circle around the object and write orbit.mp4 instead."""
     downscale: float = 1.0

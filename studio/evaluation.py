@@ -102,10 +102,45 @@ def run_and_snapshot(run_dir: Path, device: str = "cpu", need_model: bool = True
     return run, snapshot_of(run, device)
 
 
+def textured_of(run_dir: Path, device: str = "cpu"):
+    """The run folder's textured mesh (``mesh.glb``) with its full appearance (``appearance.pt``:
+    the view term and the sun's shading), or None when the run has no texture."""
+    from studio.texture.export import load_appearance, load_textured_mesh
+
+    folder = RunFolder(run_dir)
+    glb = folder.path(RunFolder.GLB)
+    if not glb.is_file():
+        return None
+    try:
+        mesh, app = load_textured_mesh(glb, device)
+        if folder.path(RunFolder.APPEARANCE).is_file():
+            app = load_appearance(folder.path(RunFolder.APPEARANCE), device)
+    except (ValueError, OSError) as e:
+        raise RunError(str(e).splitlines()[0]) from None
+    return mesh, app
+
+
+def textured_render(textured, camera: Cameras, light_dir: torch.Tensor | None = None) -> dict[str, np.ndarray]:
+    """One view of a textured mesh in ``RenderSnapshot.render``'s contract: {"image" [H, W, 3]
+    over black, "mask" [H, W] bool (pixel-centre coverage), "coverage" [H, W]}; ``light_dir``:
+    towards the sun, world axes (a lit appearance; None: its albedo unshaded)."""
+    from studio.texture.fit import render_textured
+
+    mesh, app = textured
+    light = None if light_dir is None or app.lighting is None else light_dir.reshape(1, 3).to(mesh.vertices)
+    img, cov = render_textured(mesh, app, camera, light)
+    _, hard = render_textured(mesh, app, camera, light, antialiased=False)
+    return {"image": img[0].cpu().numpy(), "mask": hard[0].cpu().numpy() > 0.5, "coverage": cov[0].cpu().numpy()}
+
+
 def evaluate_run(
     run_dir: Path, data: Path | None = None, gt_mesh: Path | None = None, samples: int = 100_000, device: str = "cpu"
 ) -> dict:
-    """Write ``metrics.json`` and ``heldout.png`` into the run folder and return the metrics."""
+    """Write ``metrics.json`` and ``heldout.png`` into the run folder and return the metrics.
+
+    A run with a texture (``mesh.glb``) is scored twice, neurally and textured: the keys
+    ``psnr``, ``ssim``, ... and ``psnr_textured``, ``ssim_textured``, ...; ``heldout.png``'s
+    rows are then true | neural | error | textured."""
     from studio.data import load_dataset
 
     run, snap = run_and_snapshot(run_dir, device)
@@ -114,13 +149,23 @@ def evaluate_run(
         raise RunError(f"{Path(run_dir) / 'config.json'}: no dataset recorded; pass --data")
     ds = load_dataset(data, downscale=run.downscale, holdout=run.holdout, pixel_offset=run.pixel_offset)
     views = ds.heldout if ds.heldout is not None else ds
-    per_view, panels = [], []
+    textured = textured_of(run_dir, device)
+    per_view, per_tex, panels = [], [], []
     for i, (pred, view_scores) in enumerate(scored_views(snap, views)):
         per_view.append(view_scores)
+        img, m = views.images[i].numpy(), views.masks[i].numpy()
+        tex = None
+        if textured is not None:  # the textured mesh, scored the same way
+            tex = textured_render(textured, views.cameras[i], views.light_dir(i))
+            per_tex.append(view_metrics(tex, img, m))
         if len(panels) < 8:
-            img, m = views.images[i].numpy(), views.masks[i].numpy()
-            panels.append(error_panel(img * (m[..., None] > 0.5), pred["image"], m))
+            panel = error_panel(img * (m[..., None] > 0.5), pred["image"], m)
+            if tex is not None:
+                panel = np.concatenate([panel, _to_u8(tex["image"])], 1)
+            panels.append(panel)
     metrics: dict = mean_metrics(per_view)
+    if per_tex:
+        metrics.update({f"{k}_textured": v for k, v in mean_metrics(per_tex).items()})
     if not isinstance(snap, RenderSnapshot):  # a NeRF run: its mesh.ply's silhouettes as well
         metrics["mesh_iou"] = mesh_iou(run.vertices, run.faces, run.norm, views, device)
     metrics["views"] = len(views)
@@ -132,7 +177,9 @@ def evaluate_run(
 
         g = trimesh.load(gt, force="mesh", process=False)
         metrics.update(surface_metrics(run.vertices, run.faces, np.asarray(g.vertices), np.asarray(g.faces), samples))
-    metrics["per_view"] = [{"name": views.names[i], **per_view[i]} for i in range(len(views))]
+    metrics["per_view"] = [{"name": views.names[i], **per_view[i],
+                            **({f"{k}_textured": v for k, v in per_tex[i].items()} if per_tex else {})}
+                           for i in range(len(views))]
     folder = RunFolder(run_dir)
     folder.write_metrics(metrics)
     if panels:
@@ -165,6 +212,8 @@ def render_command(args) -> int:
 
     src = Path(args.source)
     snap = None
+    if args.mode == "textured":
+        return _render_textured(args, src)
     if src.is_dir():
         run, snap = run_and_snapshot(src, args.device, need_model=args.mode == "shaded")
         data = args.data or (Path(run.data) if run.data else None)
@@ -212,6 +261,30 @@ def render_command(args) -> int:
         else:
             iio.imwrite(out / f"{name}.png", _to_u8(r["image"]))
     print(f"wrote {len(ds)} {args.mode} images to {out}")
+    return 0
+
+
+def _render_textured(args, src: Path) -> int:
+    """``render RUN --mode textured``: the run's textured mesh (mesh.glb + appearance.pt), no shader."""
+    from studio.data import load_dataset
+
+    if not src.is_dir():
+        raise RunError(f"{src}: --mode textured needs a run folder with mesh.glb")
+    textured = textured_of(src, args.device)
+    if textured is None:
+        raise RunError(f"{src / RunFolder.GLB}: missing (the run has no texture; see config texture.enabled)")
+    run = load_run(src, need_shader=False)
+    data = args.data or (Path(run.data) if run.data else None)
+    if data is None:
+        raise RunError("render: pass --data DATA (whose cameras to render)")
+    offset = run.pixel_offset if args.pixel_offset is None else args.pixel_offset
+    ds = load_dataset(data, downscale=args.downscale, pixel_offset=offset)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for i in range(len(ds)):
+        r = textured_render(textured, ds.cameras[i], ds.light_dir(i))
+        iio.imwrite(out / f"{ds.names[i]}.png", _to_u8(r["image"]))
+    print(f"wrote {len(ds)} textured images to {out}")
     return 0
 
 
