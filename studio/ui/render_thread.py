@@ -29,8 +29,9 @@ __all__ = ["RENDER_MODES", "ClientRenderer", "RenderBudget", "RenderOptions", "b
 # viser packs background depth as 24-bit fixed point with 1e-5 steps (``set_background_image``).
 VISER_MAX_DEPTH = (2**24 - 1) / 100_000  # 167.77 scene units
 
-RENDER_MODES = {"neural shading": "shaded", "normals": "normals", "mask": "mask", "mesh only": None}
-"""GUI label -> ``RenderSnapshot.render`` mode (None: no background image, the mesh only)."""
+RENDER_MODES = {"neural shading": "shaded", "textured mesh": None, "normals": "normals", "mask": "mask", "mesh only": None}
+"""GUI label -> ``RenderSnapshot.render`` mode (None: no background image: the browser draws the
+mesh, or the textured mesh, itself at its own frame rate)."""
 
 
 @dataclasses.dataclass
@@ -116,14 +117,19 @@ class RenderBudget:
     together take at most ``duty`` of the time plus one burst, and clients are served first
     come, first served, so none starves (a waiting client that stops asking for ``patience``
     seconds loses its place).
+
+    ``clock`` (seconds, ``time.monotonic``) decides when tokens accrue and patience runs out; a
+    test passes a fake one to check the decisions without waiting.
     """
 
-    def __init__(self, duty: float = 0.3, burst: float = 0.6, patience: float = 0.6) -> None:
+    def __init__(self, duty: float = 0.3, burst: float = 0.6, patience: float = 0.6,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         if not (0 < duty <= 1) or burst <= 0:
             raise ValueError(f"RenderBudget needs 0 < duty <= 1 and burst > 0, got {duty}, {burst}")
         self.duty, self.burst, self.patience = float(duty), float(burst), float(patience)
+        self.clock = clock
         self._tokens = self.burst
-        self._t = time.monotonic()
+        self._t = clock()
         self._lock = threading.Lock()
         self._queue: dict[object, float] = {}  # waiting client -> last time it asked (insertion order = turn)
         self.spent = 0.0  # render seconds charged so far (statistics)
@@ -135,7 +141,7 @@ class RenderBudget:
     def acquire(self, estimate: float, who: object = None) -> float:
         """0.0 (and ``estimate`` reserved) if ``who`` may render now; else seconds to wait."""
         with self._lock:
-            now = time.monotonic()
+            now = self.clock()
             self._refill(now)
             for k in [k for k, t in self._queue.items() if now - t > self.patience]:
                 del self._queue[k]  # gave up waiting (camera went still and its view was shown)
@@ -152,7 +158,7 @@ class RenderBudget:
     def settle(self, estimate: float, actual: float) -> None:
         """Charge the render's real cost instead of its reservation."""
         with self._lock:
-            self._refill(time.monotonic())
+            self._refill(self.clock())
             self._tokens -= actual - estimate
             self.spent += actual
 
@@ -171,6 +177,10 @@ class ClientRenderer:
         options: resolutions and delays.
         budget: the :class:`RenderBudget` shared with the other clients' renderers (None: this
             renderer is bounded by its own ``max_moving_duty`` only).
+        clock: seconds (``time.perf_counter``): when the camera moved, how long it has been
+            still, when a view was shown and what a render cost, so every decision on time
+            (still delay, frame rate, duty cycles) reads it; a test passes a fake one. The
+            thread's own waits stay real: they are only how often it looks again.
     """
 
     def __init__(
@@ -181,8 +191,10 @@ class ClientRenderer:
         model_version_fn: Callable[[], object] = lambda: 0,
         options: RenderOptions | None = None,
         budget: RenderBudget | None = None,
+        clock: Callable[[], float] = time.perf_counter,
     ) -> None:
         self.client = client
+        self.clock = clock
         self.budget = budget
         self.render_fn = render_fn
         self.mode_fn = mode_fn
@@ -215,6 +227,8 @@ class ClientRenderer:
         self.render_seconds: list[float] = []
         self.log: list[tuple[float, int, int, bool]] = []  # (time, width, height, full) of the last renders
         self.errors: list[str] = []
+        self.ticks = 0
+        """Times the thread looked at what to show (woken, or its wait ran out)."""
         self.budget_waits = 0
         """Times a render was put off because the shared budget was empty."""
         self._last_cost = 0.0
@@ -225,7 +239,7 @@ class ClientRenderer:
     # ------------------------------------------------------------------ signalling only
     def _on_camera_update(self, _camera) -> None:
         self._cam_version += 1
-        self._last_move = time.monotonic()
+        self._last_move = self.clock()
         self._wake.set()
 
     def notify(self) -> None:
@@ -251,6 +265,21 @@ class ClientRenderer:
     def alive(self) -> bool:
         return self._thread.is_alive()
 
+    def tick(self) -> float:
+        """Look once at what to show and render it if due, as the thread does each time it wakes
+        (for a caller that drives an unstarted renderer on a fake ``clock``); returns the seconds
+        after which the thread would look again."""
+        out = self._tick(self.options)
+        self.ticks += 1
+        return out
+
+    @property
+    def settled(self) -> bool:
+        """The full-resolution view of the current camera, render mode and model is shown: the
+        thread has nothing left to render until one of them changes."""
+        return (self._shown_full_cam == self._cam_version and self._shown_mode == self.mode_fn()
+                and self._shown_model == self.model_version_fn())
+
     # ------------------------------------------------------------------ the loop
     def _run(self) -> None:
         opt = self.options
@@ -269,6 +298,7 @@ class ClientRenderer:
             except Exception as e:  # noqa: BLE001 - a render error must not kill the thread
                 self.errors.append(f"{type(e).__name__}: {e}")
                 timeout = 0.5
+            self.ticks += 1
 
     def _tick(self, opt: RenderOptions) -> float:
         """Render if needed; returns the seconds after which to look again without a wake-up."""
@@ -284,7 +314,7 @@ class ClientRenderer:
             self.client.camera.wxyz  # noqa: B018 - raises until the client sent its camera
         except AssertionError:
             return 0.1
-        now = time.monotonic()
+        now = self.clock()
         cam = self._cam_version
         still_for = now - self._last_move
         if still_for < opt.still_delay:
@@ -296,7 +326,7 @@ class ClientRenderer:
                     return min(wait, max(0.01, opt.still_delay - still_for))
                 if not self._show(opt.moving_resolution, label, mode, full=False):
                     return min(self._budget_wait, 0.25)
-            return max(0.01, opt.still_delay - (time.monotonic() - self._last_move))
+            return max(0.01, opt.still_delay - (self.clock() - self._last_move))
         model = self.model_version_fn()
         stale_model = model != self._shown_model and now - self._shown_time >= self._refresh_gap()
         if cam != self._shown_full_cam or label != self._shown_mode or stale_model:
@@ -304,7 +334,7 @@ class ClientRenderer:
             if not self._show(opt.still_resolution, label, mode, full=True, priority=cam != self._shown_full_cam):
                 return min(self._budget_wait, 0.25)
         if self.model_version_fn() != self._shown_model:
-            return max(0.01, self._refresh_gap() - (time.monotonic() - self._shown_time))
+            return max(0.01, self._refresh_gap() - (self.clock() - self._shown_time))
         return 0.25
 
     def _refresh_gap(self) -> float:
@@ -337,17 +367,17 @@ class ClientRenderer:
         camera_state = self.client.camera
         cam = camera_from_viser(camera_state.wxyz, camera_state.position, camera_state.fov, camera_state.aspect, long_side)
         model = self.model_version_fn()
-        t0 = time.perf_counter()
+        t0 = self.clock()
         try:
             out = self.render_fn(cam, mode, priority=True) if priority and self._takes_priority else self.render_fn(cam, mode)
         finally:
-            self._last_cost = time.perf_counter() - t0
+            self._last_cost = self.clock() - t0
         img = (np.clip(out["image"], 0, 1) * 255).astype(np.uint8)
         depth = background_depth(out["depth"], out["mask"])
         if self._stop.is_set():  # the client left while we rendered
             return
         self.client.scene.set_background_image(img, format="jpeg", jpeg_quality=self.options.jpeg_quality, depth=depth)
-        dt = time.perf_counter() - t0
+        dt = self.clock() - t0
         self._background_set = True
         self.rendered += 1
         self.last_render_seconds = dt
@@ -358,7 +388,7 @@ class ClientRenderer:
         self._shown_cam = cam_version
         self._shown_mode = label
         self._shown_model = model
-        self._shown_time = time.monotonic()
+        self._shown_time = self.clock()
         self.log.append((self._shown_time, cam.width, cam.height, full))
         del self.log[:-100]
         if full:

@@ -29,8 +29,9 @@ Shared state and who guards it:
 Lock order: ``session.lock`` before ``_cv`` and before ``_snap_lock``; a thread holding
 ``_cv`` never waits for ``session.lock``.
 
-Threads: *train* (steps while the state is "training", then the shader polish a few steps a
-turn, then "completed"; while paused it extracts a requested mesh), *eval* (scores the held-out views every ``eval_every`` iterations
+Threads: *train* (steps while the state is "training", then the shader polish and the texture
+stage (``studio.trainer.Trainer``: one unit a turn; the texture's units without the session
+lock), then "completed"; while paused it extracts a requested mesh), *eval* (scores the held-out views every ``eval_every`` iterations
 from a snapshot). Callers (GUI callbacks on viser's thread pool, tests) use the public
 methods from any thread. Notices for people ("training stopped: ...") go to ``on_notice``.
 """
@@ -51,7 +52,7 @@ import torch
 
 from studio.cameras import Cameras
 from studio.data import Dataset
-from studio.runfolder import RunInfo, load_session_state
+from studio.runfolder import RunFolder, RunInfo, load_session_state
 from studio.trainer import CheckpointPolicy, Trainer
 from studio.ui.methods import Method, method_for
 from studio.ui.runner_options import RunnerOptions, lower_priority, training_threads
@@ -112,7 +113,7 @@ class Runner:
         self.on_notice = on_notice
         self.autosave_dir = Path(autosave_dir) if autosave_dir is not None else None
         # the one training loop (studio.trainer), stepped a unit at a time by the train thread
-        self.trainer = Trainer(session, None, self.info,
+        self.trainer = Trainer(session, RunFolder(self.autosave_dir) if self.autosave_dir is not None else None, self.info,
                                CheckpointPolicy(snapshot_every=0, seconds=self.options.checkpoint_seconds),
                                writer=self._autosave if self.autosave_dir is not None else None,
                                checkpoint_ready=self.method.mesh_current)
@@ -302,7 +303,9 @@ class Runner:
     # ------------------------------------------------------------------ run folders
     def save_run(self, out_dir: str | Path) -> Path:
         """Write the current state as a run folder (the writer ``reconstruct`` uses)."""
-        return self.method.save(out_dir, self.info)
+        out = self.method.save(out_dir, self.info)
+        self.trainer.write_textured(RunFolder(out_dir))  # the textured mesh, when the run has one
+        return out
 
     def resume_from(self, folder: str | Path) -> int:
         """Load ``session.pt`` of a run folder into the session; returns its iteration."""
@@ -334,6 +337,14 @@ class Runner:
                         self._publish(time.perf_counter())
             with self._priority_cv:  # a person waits for a still view: let it have the CPU
                 self._priority_cv.wait_for(lambda: self._priority_renders == 0, timeout=self.options.priority_wait)
+            if self.trainer.phase == "texture":  # its units take the session lock only to copy the mesh
+                try:
+                    self.trainer.advance()
+                except Exception as e:  # noqa: BLE001 - show the error, keep the studio alive
+                    self._set_state("paused")
+                    self.errors.append(f"texture: {type(e).__name__}: {e}")
+                    self._notice("Texture stopped", f"{type(e).__name__}: {e}", "red")
+                continue
             with s.lock:
                 if self._state != "training":  # paused while we waited for the lock
                     continue
@@ -351,7 +362,7 @@ class Runner:
                     self._after_step()
                 elif phase == "polish":
                     self._after_polish_step()
-                else:
+                elif phase == "done":
                     self._complete()
             # Let GUI callbacks, snapshots and the eval thread take the lock between steps: a lock
             # released and re-acquired at once by the same thread is rarely handed over. Only when

@@ -154,6 +154,7 @@ class SceneNodes:
         self.wireframe = False
         self.mesh_visible = True
         self.mesh = self._add_mesh(V, F)
+        self.textured = None  # the textured mesh node, once there is a texture (set_textured)
         self.gt = None
         if dataset.gt_mesh is not None and Path(dataset.gt_mesh).is_file():
             try:
@@ -203,6 +204,18 @@ class SceneNodes:
         else:
             with self.server.atomic():
                 self.mesh = self._add_mesh(V, F)
+
+    def set_textured(self, glb: bytes, visible: bool) -> None:
+        """The textured mesh (a GLB in world units, base-colour texture embedded): drawn by the
+        browser itself, so it orbits at the browser's frame rate."""
+        with self.server.atomic():
+            if self.textured is not None:
+                self.textured.remove()
+            self.textured = self.server.scene.add_glb("/recon/textured", glb, scale=1.0 / self.scale, visible=visible)
+
+    def show_textured(self, visible: bool) -> None:
+        if self.textured is not None:
+            self.textured.visible = visible
 
     def style_mesh(self, visible: bool, wireframe: bool) -> None:
         self.mesh_visible, self.wireframe = visible, wireframe

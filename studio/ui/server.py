@@ -42,7 +42,7 @@ from studio.cameras import Cameras
 from studio.data import Dataset
 from studio.data.images import shrink_views
 from studio.metrics import mask_iou, psnr
-from studio.runfolder import RunInfo
+from studio.runfolder import RunFolder, RunInfo
 from studio.ui.auth import log_action
 from studio.ui.methods import Method
 from studio.ui.panels.compare import ComparePanel
@@ -178,6 +178,7 @@ class Studio:
         self._pushed: tuple[int, int] = (0, -1)  # (publication version, topology) in the browsers
         self._seen = 0  # the newest publication version the ui thread has handled
         self._push_lock = threading.Lock()
+        self._textured: tuple[object, bytes] | None = None  # (key, GLB) the browsers have
 
     # ================================================================== life cycle
     @property
@@ -408,6 +409,7 @@ class Studio:
                 if now >= next_gui:
                     next_gui = now + 1.0 / self.options.gui_hz
                     self._refresh("refresh")
+                    self._push_textured()
                 if now >= next_plot:
                     next_plot = now + self.options.plot_seconds
                     self._refresh("refresh_slow")
@@ -430,6 +432,43 @@ class Studio:
         if visible:
             self._push_mesh(self.runner.published, hidden_too=True)
         self.scene.style_mesh(visible, wireframe)
+
+    def textured_glb(self) -> tuple[object, bytes] | None:
+        """(key, GLB bytes) of the textured mesh to show: the live run's once its texture stage
+        has finished, or an inspected run folder's ``mesh.glb``; None before there is one. The
+        key changes when the texture does."""
+        t = self.runner.trainer.textured
+        if t is not None and t[0] is not None:
+            key = ("live", id(t[0]), id(t[1]))
+            if self._textured is not None and self._textured[0] == key:
+                return self._textured
+            from studio.texture.export import textured_files
+
+            return key, textured_files(*t)[RunFolder.GLB]
+        if not self.training:
+            glb = RunFolder(self.run_dir).path(RunFolder.GLB)
+            if glb.is_file():
+                key = ("file", str(glb), glb.stat().st_mtime_ns)
+                if self._textured is not None and self._textured[0] == key:
+                    return self._textured
+                return key, glb.read_bytes()
+        return None
+
+    def _push_textured(self) -> None:
+        """Send the textured mesh to the browsers when it is new (at the GUI refresh rate)."""
+        t = self.textured_glb()
+        if t is None or (self._textured is not None and self._textured[0] == t[0]):
+            return
+        self._textured = t
+        self.scene.set_textured(t[1], visible=self.panels.view.textured())
+
+    def show_textured(self, visible: bool) -> None:
+        """The "textured mesh" view mode: the textured node shown (sent first when new)."""
+        if self.scene is None:
+            return
+        if visible:
+            self._push_textured()
+        self.scene.show_textured(visible)
 
     def _push_mesh(self, pub, hidden_too: bool = False) -> bool:
         """Send the published mesh unless the browsers have it; True when sent. New vertices

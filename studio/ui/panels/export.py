@@ -16,6 +16,8 @@ class ExportPanel:
         with gui.add_folder("Export", expand_by_default=False):
             self.downloads = {fmt: gui.add_button(f"Download mesh ({fmt.upper()})") for fmt in ("ply", "obj", "glb")}
             self.download_shader = gui.add_button("Download shader") if method.name == "mesh" else None
+            self.download_textured = gui.add_button("Download textured mesh (GLB)", hint="made after the polish (mesh.glb)") \
+                if method.name == "mesh" else None
             self.run_dir = gui.add_text("Run folder", view.run_dir.name, hint=f"inside {view.runs_root}")
             self.save = gui.add_button("Save run")
             self.resume = gui.add_button("Resume from run folder")
@@ -37,6 +39,17 @@ class ExportPanel:
         if self.download_shader is not None:
             self.download_shader.on_click(lambda event: (log_action(event, "download shader"),
                                                          view.send(event.client, "shader.pt", shader_bytes(s, view.runner.info))))
+
+        if self.download_textured is not None:
+            @self.download_textured.on_click
+            def _(event) -> None:
+                log_action(event, "download textured mesh")
+                t = view.textured_glb()
+                if t is None:
+                    view.notify(event.client, "No texture yet", "The textured mesh is made after the last iteration and "
+                                "the shader polish (texture.enabled in the run's settings).")
+                    return
+                view.send(event.client, "mesh.glb", t[1])
 
         @self.save.on_click
         def _(event) -> None:

@@ -96,12 +96,17 @@ class ViewPanel:
 
     def mesh_visible(self) -> bool:
         """Whether to draw the mesh node: always in "mesh only"; in the neural modes the rendered
-        image shows the surface (a solid mesh at the same depth would z-fight with it), so only
-        the wireframe, when on, is drawn over the image."""
+        image shows the surface (a solid mesh at the same depth would z-fight with it), and in
+        "textured mesh" the textured node does, so only the wireframe, when on, is drawn."""
         return self.mode.value == "mesh only" or bool(self.wireframe.value)
+
+    def textured(self) -> bool:
+        """Whether the textured mesh node is the view ("textured mesh" mode)."""
+        return self.mode.value == "textured mesh"
 
     def style_mesh(self) -> None:
         self.view.style_mesh(self.mesh_visible(), bool(self.wireframe.value))
+        self.view.show_textured(self.textured())
 
     def sun_camera(self) -> np.ndarray | None:
         """[3] the sliders' sun in camera axes, or None without sliders."""
