@@ -1,13 +1,13 @@
 """The precision chooser (studio/precision.py): bfloat16 only where it is fast.
 
-The capability checks are patched both ways, so every branch runs on every machine; one test
-checks the real decision against a measurement made here, independently of the chooser.
+The capability checks are patched both ways and the probe's timings injected, so every branch
+runs on every machine and no result depends on its speed; one test checks that the real,
+unpatched decision follows the hardware check and the timings its own probe measured.
 """
 
 from __future__ import annotations
 
 import os
-import time
 
 import pytest
 import torch
@@ -111,29 +111,48 @@ def test_cuda_bf16_by_compute_capability(monkeypatch, capability, expected):
     assert c.precision == expected and "Test GPU" in c.reason
 
 
-def test_real_decision_agrees_with_a_measurement_made_here(monkeypatch):
-    """Independent of the chooser: time a 512-row, 256-wide matmul chain in both precisions;
-    where bfloat16 is more than 3x slower (emulated), "auto" must not choose it. The chooser
-    sees the ISA limits the process started with (on an AMX machine run with
-    ``ONEDNN_MAX_CPU_ISA=AVX2``, CPUID still says AMX while bfloat16 is emulated)."""
+@pytest.mark.parametrize("t32,t16,expected", [
+    (0.012, 0.0099, "bf16"),  # 21 % faster: chosen
+    (0.012, 0.0101, "fp32"),  # 19 % faster: within the margin, not a reason
+    (0.010, 0.010, "fp32"),
+    (0.002, 0.035, "fp32"),  # emulated (the AVX2 machine's figures): 17x slower
+    (0.010, float("inf"), "fp32"),  # bfloat16 autocast does not run at all
+])
+def test_probe_decision_by_its_timings(monkeypatch, t32, t16, expected):
+    """The probe's rule on injected timings: bfloat16 only when it beats float32 by the margin."""
+    calls = _cpu(monkeypatch, False, False, probe=(t32, t16))
+    c = resolve_precision("auto", "cpu")
+    assert c.precision == expected and len(calls) == 1, c
+    assert f"float32 {t32 * 1e3:.1f} ms, bfloat16 {t16 * 1e3:.1f} ms" in c.reason  # the timings it decided on
+
+
+def test_real_decision_follows_the_hardware_check_and_the_probe_it_ran(monkeypatch):
+    """On this machine, unpatched, with the ISA limits the process started with (oneDNN and ATen
+    read them at load: on an AMX machine run with ``ONEDNN_MAX_CPU_ISA=AVX2`` CPUID still says
+    AMX while bfloat16 is emulated): a CPU that computes bfloat16 natively gets it without a
+    probe; any other takes what the rule says of the probe's own timings, which are recorded
+    here, so the check is exact whatever this machine's speed."""
     for var, value in _STARTED_WITH.items():
         monkeypatch.setenv(var, value)
-    a = torch.randn(512, 256)
-    w = torch.randn(256, 256)
+    seen: list[tuple[float, float]] = []
+    real_probe = P.bf16_probe
 
-    def t(dtype) -> float:
-        x, m = a.to(dtype), w.to(dtype)
-        (x @ m) @ m
-        t0 = time.perf_counter()
-        for _ in range(3):
-            (x @ m) @ m
-        return time.perf_counter() - t0
+    def recorded(*args, **kwargs):
+        seen.append(real_probe(*args, **kwargs))
+        return seen[-1]
 
-    t32, t16 = t(torch.float32), t(torch.bfloat16)
+    monkeypatch.setattr(P, "bf16_probe", recorded)
+    native, why = P.cpu_bf16_native()
     c = resolve_precision("auto", "cpu")
-    if t16 > 3 * t32:
-        assert c.precision == "fp32", (c, t32, t16)
-    assert c.precision in ("fp32", "bf16")
+    assert why in c.reason, c
+    if native:
+        assert c.precision == "bf16" and seen == [], (c, seen)
+    else:
+        assert len(seen) == 1, seen
+        t32, t16 = seen[0]
+        assert 0 < t32 < float("inf") and t16 > 0, seen[0]  # float32 always runs
+        assert c.precision == ("bf16" if t16 * P._PROBE_MARGIN < t32 else "fp32"), (c, seen)
+        assert f"float32 {t32 * 1e3:.1f} ms, bfloat16 {t16 * 1e3:.1f} ms" in c.reason
 
 
 def test_session_and_run_folder_record_the_request_the_choice_and_the_reason(tmp_path, monkeypatch):
@@ -142,7 +161,7 @@ def test_session_and_run_folder_record_the_request_the_choice_and_the_reason(tmp
     from studio.data import load_dataset
     from studio.nds.config import preset, scale_iterations
     from studio.nds.session import ReconstructionSession
-    from studio.runfolder import RunInfo, load_run, save_run
+    from studio.runfolder import RunFolder, RunInfo, load_run
     from scene_utils import make_scene
 
     _cpu(monkeypatch, False, False, probe=(0.002, 0.035))
@@ -153,7 +172,7 @@ def test_session_and_run_folder_record_the_request_the_choice_and_the_reason(tmp
     assert s.precision == "fp32" and s.precision_choice.requested == "auto"
     assert any(m.startswith("precision fp32 (requested auto") for m in logs)
     s.step()
-    save_run(s, tmp_path / "run", RunInfo("x"), state=False)
+    RunFolder(tmp_path / "run").write_mesh_run(s, RunInfo("x"), state=False)
     rec = json.loads((tmp_path / "run" / "config.json").read_text())
     assert rec["precision"]["requested"] == "auto" and rec["precision"]["precision"] == "fp32"
     assert "probe" in rec["precision"]["reason"]

@@ -6,6 +6,7 @@ import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from studio.metrics import surface_metrics
 from studio.nds.config import PRESETS, config_from_dict, preset
 from studio.overrides import apply_overrides, config_to_dict
 from studio.nds.session import ReconstructionSession
+from studio.trainer import Trainer
 
 
 def _session(tmp_path, iterations=300, **kw):
@@ -42,7 +44,7 @@ def _chamfer(session, gt):
 def test_optimization_reduces_surface_distance_from_the_visual_hull(tmp_path):
     s, gt, logs = _session(tmp_path)
     before = _chamfer(s, gt)
-    s.run()
+    Trainer(s).run()
     after = _chamfer(s, gt)
     assert s.iteration == 300
     assert s.remesh_count == 2, logs
@@ -160,32 +162,75 @@ def test_cli_reconstruct_evaluate_render(tmp_path):
     assert r.returncode == 2 and r.stderr.startswith("error:") and "Traceback" not in r.stderr
 
 
-def test_kill_9_mid_run_then_resume_matches_an_uninterrupted_run(tmp_path):
-    """Checkpoints are atomic: a hard kill loses at most --snapshot-every iterations and resume is exact."""
+# ``python -m studio ARGS`` with ReconstructionSession.step wrapped: each step is followed by
+# ``pad`` seconds of sleep, and once the session reached ``hold_at`` iterations, or once the file
+# ``hold_when`` exists, the step does not return: it writes the file ``held`` (the iteration)
+# and waits for the test's kill -9. So the run can never finish before the test kills it,
+# however fast the machine; the resume runs the plain CLI.
+_GATED_CLI = r"""
+import os, runpy, sys, time
+pad, hold_at, hold_when, held = float(sys.argv[1]), int(sys.argv[2]), sys.argv[3], sys.argv[4]
+sys.argv = [sys.argv[0]] + sys.argv[5:]
+from studio.nds.session import ReconstructionSession
+step = ReconstructionSession.step
+def gated_step(self, *args, **kwargs):
+    r = step(self, *args, **kwargs)
+    time.sleep(pad)
+    if self.iteration >= hold_at or (hold_when and os.path.exists(hold_when)):
+        with open(held + ".tmp", "w") as f:
+            f.write(str(self.iteration))
+        os.replace(held + ".tmp", held)
+        time.sleep(600)  # killed long before
+        os._exit(3)
+    return r
+ReconstructionSession.step = gated_step
+runpy.run_module("studio", run_name="__main__", alter_sys=True)
+"""
+
+
+def _gated_reconstruct(args: list[str], held, pad: float = 0.0, hold_at: int = 10**9, hold_when="") -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-c", _GATED_CLI, str(pad), str(hold_at), str(hold_when), str(held), *args],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def _kill_when(p: subprocess.Popen, ready, what: str, timeout: float = 600) -> None:
+    """Poll ``ready()`` until it holds (the gated run cannot end first), then kill -9 ``p``."""
     import os
     import signal
     import time
 
+    end = time.monotonic() + timeout
+    try:
+        while not ready():
+            assert p.poll() is None, f"the run ended (exit {p.returncode}) before {what}"
+            assert time.monotonic() < end, f"no {what} in {timeout} s"
+            time.sleep(0.05)
+    finally:
+        if p.poll() is None:
+            os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+
+
+def test_kill_9_mid_run_then_resume_matches_an_uninterrupted_run(tmp_path):
+    """Checkpoints are atomic: a hard kill loses at most --snapshot-every iterations and resume is exact."""
     root, _ = make_scene(tmp_path / "scene", n_views=8, size=48)
-    base = [sys.executable, "-m", "studio", "reconstruct", str(root), "--iterations", "30", "--hull-resolution", "16",
+    args = ["reconstruct", str(root), "--iterations", "30", "--hull-resolution", "16",
             "--precision", "fp32", "--snapshot-every", "10"]
+    base = [sys.executable, "-m", "studio"] + args
     ref = tmp_path / "ref"
     r = subprocess.run(base + ["--out", str(ref)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
 
     out = tmp_path / "killed"
-    p = subprocess.Popen(base + ["--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    t0 = time.time()
-    while not (out / "snapshots" / "mesh_00020.ply").exists():
-        assert p.poll() is None and time.time() - t0 < 240, "run ended before the kill"
-        time.sleep(0.05)
-    os.kill(p.pid, signal.SIGKILL)
-    p.wait()
+    # killed at some moment between the snapshot of iteration 20 and iteration 25 (where the gate holds)
+    p = _gated_reconstruct(args + ["--out", str(out)], tmp_path / "held", hold_at=25)
+    _kill_when(p, lambda: (out / "snapshots" / "mesh_00020.ply").exists(), "the snapshot of iteration 20")
     state = torch.load(out / "session.pt", weights_only=False)  # never half-written
-    assert state["iteration"] >= 10  # at most --snapshot-every iterations lost
+    assert 10 <= state["iteration"] <= 25  # at most --snapshot-every iterations lost
     killed_rows = np.loadtxt(out / "losses.csv", delimiter=",", skiprows=1, ndmin=2)
     r = subprocess.run(base + ["--out", str(out), "--resume"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
+    assert f"at iteration {state['iteration']}" in r.stdout, r.stdout[-2000:]
     a = np.loadtxt(ref / "losses.csv", delimiter=",", skiprows=1)
     b = np.loadtxt(out / "losses.csv", delimiter=",", skiprows=1)
     assert a.shape == b.shape == (30, 7)  # iteration + total + 5 terms
@@ -212,21 +257,70 @@ def test_nds_preset_is_nds_as_published_and_default_differs_only_by_the_measured
     assert nds.init.kind == "hull" and nds.init.hull_resolution == 32
     d = preset("default")
     changed = {k for k, v in config_to_dict(d).items() if config_to_dict(nds)[k] != v}
-    assert changed <= {"preset", "shader", "weights", "remesh", "polish"}, changed
+    # ... and by the texture stage after the polish, which NDS does not have (its appearance is the shader)
+    assert changed <= {"preset", "shader", "weights", "remesh", "polish", "texture"}, changed
+    assert not nds.texture.enabled and d.texture.enabled
     for cfg in (d, nds):  # the CLI and the studio take every preset by name
         assert cfg.preset in PRESETS
 
 
-def test_a_256_wide_shader_checkpoint_of_an_older_default_still_loads(tmp_path):
-    from studio.nds.shader import NeuralShader, ShaderConfig, load_shader, save_shader
+FIXTURE_5E9E8B3 = Path(__file__).resolve().parent / "fixtures" / "run_5e9e8b3"
 
-    old = NeuralShader(ShaderConfig(hidden_features=256))
-    save_shader(old, tmp_path / "shader.pt")
-    new = load_shader(tmp_path / "shader.pt")
-    assert new.config.hidden_features == 256
-    x = torch.rand(5, 3)
-    n = torch.nn.functional.normalize(torch.randn(5, 3), dim=-1)
-    torch.testing.assert_close(new(x, n, n), old.eval()(x, n, n))
+
+def test_a_run_folder_written_by_release_5e9e8b3_still_loads(tmp_path):
+    """A run folder committed as written by release 5e9e8b3 (tests/fixtures/run_5e9e8b3/README.txt:
+    8 iterations, one remesh 320 -> 1280 faces, a 32-wide shader, not today's default width):
+    today's readers load every file, the files agree with each other, and today's session
+    renders and shades it as the release itself did (expected.json, computed by the release)."""
+    from studio.nds.shader import load_shader, read_shader_checkpoint
+    from studio.runfolder import load_run, load_session_state
+
+    expected = json.loads((FIXTURE_5E9E8B3 / "expected.json").read_text())
+    run = load_run(FIXTURE_5E9E8B3)
+    assert run.config["iteration"] == 8 and run.holdout == 3 and run.precision == "fp32"
+    assert run.faces.shape == (1280, 3) and run.vertices.shape[1] == 3
+    assert run.norm.scale == pytest.approx(0.85) and run.shader is not None
+    state = load_session_state(FIXTURE_5E9E8B3)
+    assert (state["iteration"], state["remesh_count"], state["polished_at"]) == (8, 1, 8)
+    np.testing.assert_array_equal(state["faces"].numpy(), run.faces)  # session.pt and mesh.ply: one mesh
+
+    # today's session, made from the run's own recipe on the same scene, takes the state
+    cfg = config_from_dict(run.config["recon"])
+    assert cfg.shader.hidden_features == 32 and cfg.remesh.iterations == (4,)
+    root, _ = make_scene(tmp_path / "scene", n_views=6, size=32)
+    ds = load_dataset(root, holdout=run.holdout)
+    s = ReconstructionSession.from_dataset(ds, cfg)
+    assert s.faces.shape[0] == 320 and s.norm.scale == pytest.approx(run.norm.scale)
+    s.load_state_dict(state)
+    assert s.iteration == 8 and s.faces.shape == (1280, 3) and s.remesh_count == 1 and s.polished_at == 8
+    assert s.history["iteration"] == list(range(1, 9))
+    V, F = s.mesh_world()
+    np.testing.assert_allclose(V, run.vertices, atol=1e-5)
+    np.testing.assert_array_equal(F, run.faces)
+
+    # shader.pt: today's loader rebuilds the release's shader; it is session.pt's and shades as the release did
+    shader = load_shader(FIXTURE_5E9E8B3 / "shader.pt")
+    assert shader.config.hidden_features == 32 and shader.config.head_features == 16
+    assert read_shader_checkpoint(FIXTURE_5E9E8B3 / "shader.pt")["extra"]["normalization"]["scale"] == pytest.approx(0.85)
+    for (name, a), b in zip(shader.state_dict().items(), state["shader"].values()):
+        torch.testing.assert_close(a, b, msg=name)
+    e = expected["shader"]
+    x, n, v = (torch.tensor(e[k]) for k in ("x", "n", "view_dir"))
+    with torch.no_grad():
+        torch.testing.assert_close(shader(x, n, v), torch.tensor(e["rgb"]), atol=1e-5, rtol=1e-4)
+        torch.testing.assert_close(s.shader.eval()(x, n, v), torch.tensor(e["rgb"]), atol=1e-5, rtol=1e-4)
+
+    # it renders: the mask of training view 0 is the release's (not empty, not the whole image)
+    out = s.render(ds.cameras[0], "shaded")
+    mask = np.asarray(out["mask"], bool)
+    want = np.array([[c == "1" for c in row] for row in expected["view0"]["mask_rows"]])
+    assert mask.shape == want.shape == (32, 32)
+    assert 0.2 < want.mean() < 0.9 and (mask != want).sum() <= 3, (mask != want).sum()
+    np.testing.assert_allclose(np.asarray(out["image"])[mask].mean(0), expected["view0"]["image_mean_in_mask"], atol=0.01)
+
+    # and training goes on from it: its optimizer states are usable
+    r = s.step()
+    assert s.iteration == 9 and math.isfinite(r.losses["total"]) and torch.isfinite(s.vertices).all()
 
 
 def test_remesh_never_goes_below_the_pixel_floor(tmp_path):
@@ -245,25 +339,24 @@ def test_remesh_never_goes_below_the_pixel_floor(tmp_path):
 
 
 def test_cli_checkpoints_by_wall_time_so_an_early_kill_can_be_resumed(tmp_path):
-    """Before any --snapshot-every iteration: session.pt appears by wall time, and --resume finishes the run."""
-    import os
-    import signal
-    import time
-
+    """Before any --snapshot-every iteration or remesh: session.pt appears by wall time, and
+    --resume finishes the run. Each step of the killed run is padded to >= 20 ms, so one second
+    passes before iteration 50 on any machine (the first remesh is at 100, the end at 400), and
+    the run holds once session.pt exists, so the kill always comes mid-run."""
     root, _ = make_scene(tmp_path / "scene", n_views=8, size=48)
-    base = [sys.executable, "-m", "studio", "reconstruct", str(root), "--iterations", "400", "--hull-resolution", "16",
+    args = ["reconstruct", str(root), "--iterations", "400", "--hull-resolution", "16",
             "--precision", "fp32", "--snapshot-every", "500", "--checkpoint-seconds", "1", "--set", "polish.steps=0"]
     out = tmp_path / "run"
-    p = subprocess.Popen(base + ["--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    t0 = time.time()
-    while not (out / "session.pt").exists():
-        assert p.poll() is None and time.time() - t0 < 240, "run ended before any checkpoint"
-        time.sleep(0.05)
-    os.kill(p.pid, signal.SIGKILL)
-    p.wait()
+    held = tmp_path / "held"
+    p = _gated_reconstruct(args + ["--out", str(out)], held, pad=0.02, hold_when=out / "session.pt")
+    _kill_when(p, held.exists, "checkpoint")  # held: the step after the first checkpoint, nothing written since
     it = torch.load(out / "session.pt", weights_only=False)["iteration"]
-    assert 0 < it < 400
-    r = subprocess.run(base + ["--out", str(out), "--resume"], capture_output=True, text=True, timeout=600)
+    assert 0 < it < 100 and int(held.read_text()) == it + 1, (it, held.read_text())  # by wall time: not the remesh at 100
+    assert json.loads((out / "config.json").read_text())["iteration"] == it
+    rows = np.loadtxt(out / "losses.csv", delimiter=",", skiprows=1, ndmin=2)
+    assert rows[-1, 0] == it  # the whole run folder is of that iteration
+    r = subprocess.run([sys.executable, "-m", "studio"] + args + ["--out", str(out), "--resume"],
+                       capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     assert f"resumed from {out / 'session.pt'} at iteration {it}" in r.stdout
     assert json.loads((out / "config.json").read_text())["iteration"] == 400

@@ -17,7 +17,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from net_utils import free_port, wait_until
+from conftest import FakeClock, wait_until
+from net_utils import free_port
 from studio.nds.config import preset
 from studio.nds.session import ReconstructionSession
 from studio.runfolder import RunInfo
@@ -223,37 +224,119 @@ def test_the_runner_checkpoints_the_run_while_it_trains(dataset, tmp_path):
         runner.stop()
 
 
+class _TimeOn:
+    """The ``time`` module with ``monotonic`` read from ``clock`` (everything else the real one)."""
+
+    def __init__(self, clock) -> None:
+        self.monotonic = clock
+
+    def __getattr__(self, name):
+        return getattr(time, name)
+
+
 def test_held_out_evaluations_take_at_most_their_share_of_the_time(dataset, monkeypatch):
     """``eval_duty``: after an evaluation of ``d`` seconds the next starts ``d / eval_duty`` after
     it began at the earliest, however small ``eval_every``; the score at the last iteration
-    still comes."""
+    still comes. On a fake clock that moves 10 ms a step and 50 ms an evaluation (standing still
+    for the steps that run beside it), so how many evaluations the duty allows does not depend
+    on the machine's speed."""
     import studio.ui.runner as runner_module
+    from studio.ui.runstats import DutyCycle
 
+    clock = FakeClock(start=0.0)
     spans: list[tuple[float, float]] = []
     scores = runner_module.mean_scores
+    evaluating = threading.Event()
 
     def timed_scores(snap, views):
-        t0 = time.monotonic()
-        time.sleep(0.05)  # a measurable duration whatever the machine
+        evaluating.set()
+        t0 = clock()
+        clock.advance(0.05)  # what an evaluation costs
         out = scores(snap, views)
-        spans.append((t0, time.monotonic()))
+        spans.append((t0, clock()))
+        evaluating.clear()
         return out
 
     monkeypatch.setattr(runner_module, "mean_scores", timed_scores)
+    # the runner times its evaluations with time.monotonic and asks its DutyCycle when the next may start
+    monkeypatch.setattr(runner_module, "time", _TimeOn(clock))
     session = make_session(dataset, iterations=80)
+    step = session.step
+
+    def timed_step():
+        if not evaluating.is_set():
+            clock.advance(0.01)  # what a step costs
+        return step()
+
+    session.step = timed_step
     duty = 0.1
-    runner = Runner(session, dataset, RunnerOptions(autostart=True, eval_every=1, eval_duty=duty, eval_resolution=32)).start()
+    runner = Runner(session, dataset, RunnerOptions(autostart=True, eval_every=1, eval_duty=duty, eval_resolution=32))
+    runner._eval_pace = DutyCycle(clock=clock)
+    runner.start()
     try:
         assert wait_until(lambda: runner.state == "completed" and 80 in runner.eval_history["iteration"], timeout=120)
         its = runner.eval_history["iteration"]
         assert len(its) == len(spans) and its == sorted(its)
         for (a0, a1), (b0, _), it in zip(spans, spans[1:], its[1:]):
             if it < 80:  # the last iteration's score is owed whatever the duty
-                assert b0 - a0 >= (a1 - a0) / duty - 0.01, (a0, a1, b0, it)
-        assert len(its) < 40  # by eval_every alone there would be ~80
+                assert b0 - a0 >= (a1 - a0) / duty - 1e-9, (a0, a1, b0, it)
+        # 80 steps and the evaluations took clock() seconds; after the first, each evaluation
+        # before the last iteration needs 0.05 / duty = 0.5 of them: at most 3 (eval_every alone: 79)
+        early = [it for it in its if it < 80]
+        print(f"measured: evaluations at iterations {its}, {clock():.2f} s of the fake clock")
+        assert 1 <= len(early) <= 1 + clock() / (0.05 / duty) <= 3, (its, clock())
         assert runner.errors == []
     finally:
         runner.stop()
+
+
+def test_duty_cycle_timing_window_and_step_rate_decide_on_their_clock():
+    """The runner's time-based decisions, on a fake clock: exact on every machine."""
+    from studio.ui.runstats import DutyCycle, StepRate, TimingWindow
+
+    clock = FakeClock(start=100.0)
+    d = DutyCycle(clock=clock)
+    assert d.ready()
+    d.record(100.0, 100.5, 0.25)  # 0.5 s of work at a 25 % duty: the next from 102.0
+    assert not d.ready()
+    clock.set(101.999)
+    assert not d.ready()
+    clock.set(102.0)
+    assert d.ready()
+    d.record(102.0, 103.0, 0.1)
+    clock.set(111.9)
+    assert not d.ready()
+    d.reset()  # after a reset: at once
+    assert d.ready()
+    for full in (1.0, 0.0):  # a duty of 1 or none: any time
+        d.record(120.0, 130.0, full)
+        assert d.ready()
+
+    w = TimingWindow(clock=clock)
+    def rows(total, count):
+        return [{"stage": "iteration", "total_s": total, "count": count, "mean_ms": 1e3 * total / count}]
+    clock.set(0.0)
+    assert w.rows(rows(1.0, 10), 5.0)[0]["window_count"] == 0  # nothing in the window yet: the overall mean
+    clock.set(3.0)
+    r = w.rows(rows(2.0, 20), 5.0)[0]
+    assert (r["window_count"], r["window_ms"]) == (10, pytest.approx(100.0))
+    clock.set(6.0)
+    r = w.rows(rows(2.5, 30), 5.0)[0]  # the window reaches back to t=0 until a later sample is 5 s old
+    assert (r["window_count"], r["window_ms"]) == (20, pytest.approx(75.0))
+    clock.set(9.0)
+    r = w.rows(rows(2.6, 40), 5.0)[0]  # from t=3 on: 20 steps in 0.6 s
+    assert (r["window_count"], r["window_ms"]) == (20, pytest.approx(30.0))
+
+    rate = StepRate(clock=clock)
+    assert rate.per_second() == 0.0
+    for i in range(11):
+        rate.tick(50.0 + 0.1 * i)
+    clock.set(51.0)
+    assert rate.per_second(window=5.0) == pytest.approx(10.0)
+    clock.set(55.95)  # only the last tick in the window: the rate of the last two
+    assert rate.per_second(window=5.0) == pytest.approx(10.0)
+    clock.set(57.0)  # none: stopped
+    assert rate.per_second(window=5.0) == 0.0
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice values are Linux's")

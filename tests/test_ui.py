@@ -19,14 +19,15 @@ from studio.nds.config import config_from_dict, preset  # noqa: E402
 
 from studio.nds.session import ReconstructionSession
 from studio.nds.shader import load_shader, read_shader_checkpoint  # noqa: E402
-from studio.runfolder import RunInfo, mesh_bytes, save_run  # noqa: E402
+from studio.runfolder import RunFolder, RunInfo, mesh_bytes  # noqa: E402
 from studio.ui import RenderOptions, Studio, StudioOptions, camera_from_viser  # noqa: E402
 from studio.ui.panels.remesh import parse_schedule  # noqa: E402
 from studio.ui.demo import sphere_dataset  # noqa: E402
 from studio.ui.render_thread import VISER_MAX_DEPTH, ClientRenderer, background_depth  # noqa: E402
 
 
-from net_utils import free_port, wait_until  # noqa: E402
+from conftest import FakeClock, holds_for, wait_until  # noqa: E402
+from net_utils import free_port  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -106,7 +107,7 @@ def test_a_gui_edit_gets_the_session_lock_while_training_runs(studio):
     studio.runner.resume()
     assert wait_until(lambda: s.iteration >= 2)  # the training thread steps, taking the lock each step
     n = s.iteration
-    assert s.lock.acquire(timeout=10)  # handed over between two steps: the trainer yields to a waiter
+    assert s.lock.acquire(timeout=60)  # handed over between two steps: the trainer yields to a waiter
     try:
         at = s.iteration
         assert studio.runner.state == "training" and at >= n
@@ -150,10 +151,9 @@ def test_pause_stops_iterations_and_resume_goes_on(studio):
     assert studio.panels.run.button.label == "Pause"
     studio.panels.run.button.value = True
     assert studio.runner.state == "paused"
-    time.sleep(0.3)  # a step in flight may finish
-    it = s.iteration
-    time.sleep(0.5)
-    assert s.iteration == it
+    with s.lock:  # a step in flight has ended; the trainer looks at the state under this lock before each step
+        it = s.iteration
+    assert holds_for(lambda: s.iteration == it, 0.5), (it, s.iteration)  # so none starts while paused
     assert studio.panels.run.button.label == "Resume"
     studio.runner.resume()
     assert wait_until(lambda: s.iteration > it + 2)
@@ -253,7 +253,7 @@ def test_eval_thread_runs_every_n_iterations(dataset):
     opts = StudioOptions(autostart=True, eval_every=3)
     st = Studio(make_session(dataset), dataset, port=free_port(), options=opts).start()
     try:
-        assert wait_until(lambda: len(st.runner.eval_history["iteration"]) >= 2, timeout=20)
+        assert wait_until(lambda: len(st.runner.eval_history["iteration"]) >= 2)
     finally:
         st.stop()
     assert st.errors == []
@@ -283,9 +283,11 @@ class FakeScene:
         self.images: list[tuple] = []
         self.lock = threading.Lock()
 
+    clock = staticmethod(time.monotonic)  # the renderer's, where a test gives it a fake one
+
     def set_background_image(self, image, format="auto", jpeg_quality=None, depth=None):
         with self.lock:
-            self.images.append((None if image is None else image.shape, depth is not None, time.monotonic()))
+            self.images.append((None if image is None else image.shape, depth is not None, self.clock()))
 
 
 class FakeClient:
@@ -297,23 +299,35 @@ class FakeClient:
 
 
 def test_render_thread_low_res_while_moving_full_res_when_still(dataset):
+    """The thread's decisions read its clock: on a fake one that stands still the camera moves
+    for as long as the test says, however slowly the thread gets to it."""
     session = make_session(dataset)
     client = FakeClient(dataset.cameras.viser_poses()[0])
     mode = ["neural shading"]
+    clock = FakeClock()
     opts = RenderOptions(moving_resolution=32, still_resolution=96, still_delay=0.2, max_moving_fps=50)
-    r = ClientRenderer(client, session.render, lambda: mode[0], lambda: 0, opts).start()
+    r = ClientRenderer(client, session.render, lambda: mode[0], lambda: 0, opts, clock=clock)
     try:
-        for _ in range(5):
+        for _ in range(5):  # before the thread looks: it never sees the camera still before the moves
             client.camera.move(0.01)
-            time.sleep(0.05)
-        assert wait_until(lambda: r.rendered_full >= 1, timeout=10)
+            clock.advance(0.05)  # 50 ms between camera updates: moving
+        r.start()
+        assert wait_until(lambda: r.rendered_low >= 1)
+        assert r.rendered_full == 0  # no full view while the camera moves
+        clock.advance(opts.still_delay)  # no update for still_delay: the camera is still
+        r.notify()
+        assert wait_until(lambda: r.settled, what="the full-resolution view of the last camera")
         shapes = [im[0] for im in client.scene.images]
-        assert (32, 32, 3) in shapes
+        assert (32, 32, 3) in shapes and shapes.count((96, 96, 3)) == r.rendered_full >= 1
         assert shapes[-1] == (96, 96, 3)
         assert all(im[1] for im in client.scene.images)  # depth sent for compositing
         n = r.rendered
-        time.sleep(0.4)
-        assert r.rendered == n  # still camera, unchanged model: nothing more to render
+        for _ in range(3):  # still camera, unchanged model: nothing more to render, however long
+            clock.advance(10.0)
+            ticks = r.ticks
+            r.notify()
+            assert wait_until(lambda: r.ticks > ticks)
+        assert r.rendered == n and r.settled
         mode[0] = "mesh only"
         r.notify()
         assert wait_until(lambda: client.scene.images[-1][0] is None)
@@ -324,66 +338,111 @@ def test_render_thread_low_res_while_moving_full_res_when_still(dataset):
 
 def test_still_view_refreshes_keep_to_their_share_of_the_time(dataset):
     # A model that changes all the time (training) and a still camera: the live refreshes of
-    # the still view may take at most refresh_duty of the time, however slow a render is here.
+    # the still view may take at most refresh_duty of the time, however slow a render is. The
+    # renderer runs on a fake clock, driven here as its thread would be if woken every 5 ms
+    # (the worst case), and renders cost what the test says: the decisions are exact.
     client = FakeClient(dataset.cameras.viser_poses()[0])
+    clock = FakeClock(start=0.0)
+    client.scene.clock = clock
     version = [0]
+    costs = [0.05, 0.2, 0.01, 0.05, 0.3, 0.02, 0.05]
 
     def render(cam, mode):
-        t0 = time.perf_counter()
-        while time.perf_counter() - t0 < 0.05:  # a render that costs 50 ms of this thread
-            pass
+        clock.advance(costs[version[0] % len(costs)])  # what this render costs
         version[0] += 1  # training moved on meanwhile
         H, W = cam.height, cam.width
         return {"image": np.zeros((H, W, 3)), "depth": np.ones((H, W)), "mask": np.ones((H, W), bool)}
 
-    duty = 0.25
+    duty, dt = 0.25, 0.005
     opts = RenderOptions(still_resolution=16, still_delay=0.0, refresh_seconds=0.01, refresh_duty=duty)
-    r = ClientRenderer(client, render, lambda: "neural shading", lambda: version[0], opts).start()
-    try:
-        assert wait_until(lambda: r.rendered_full >= 6, timeout=60)
-    finally:
-        r.stop()
-    assert r.errors == []
+    r = ClientRenderer(client, render, lambda: "neural shading", lambda: version[0], opts, clock=clock)  # not started: driven here
+    while r.rendered_full < 12:
+        r.tick()
+        clock.advance(dt)
+    assert r.errors == [] and r.rendered == r.rendered_full == 12
     sent = [im[2] for im in client.scene.images]
     took = r.render_seconds
-    for i in range(1, min(len(sent), len(took))):
-        # between two sends: the wait after render i-1, then render i itself
-        assert sent[i] - sent[i - 1] >= 0.95 * (took[i - 1] * (1 / duty - 1) + took[i]), (i, sent, took)
+    assert took == pytest.approx([costs[i % len(costs)] for i in range(12)])
+    for i in range(1, len(sent)):
+        # between two sends: the wait after render i-1, then render i itself; and not later than
+        # the first look after that wait
+        gap = max(opts.refresh_seconds, took[i - 1] * (1 / duty - 1))
+        assert gap + took[i] - 1e-9 <= sent[i] - sent[i - 1] <= gap + took[i] + dt + 1e-9, (i, sent, took)
 
 
 def test_studio_snapshot_does_not_wait_for_training(studio):
+    s = studio.session
     with studio.runner.render_snapshot():
         pass
     studio.runner.resume()
-    assert wait_until(lambda: studio.session.iteration > 2)
-    with studio.session.lock:  # as if a long step were running
-        t0 = time.perf_counter()
+    assert wait_until(lambda: s.iteration > 2)
+    held, release = threading.Event(), threading.Event()
+
+    def long_step():  # another thread holds the session lock, as a long step would
+        with s.lock:
+            held.set()
+            release.wait(120)
+
+    got: list = []
+
+    def snapshot():
         with studio.runner.render_snapshot() as snap:
-            assert time.perf_counter() - t0 < 0.05
-    assert snap is not None
+            got.append(snap)
+
+    holder, taker = threading.Thread(target=long_step), threading.Thread(target=snapshot)
+    holder.start()
+    try:
+        assert held.wait(60)
+        taker.start()
+        # the snapshot comes while the lock is still held: it never waits for the step
+        assert wait_until(lambda: got, what="a render snapshot while a step holds the session lock")
+    finally:
+        release.set()
+        holder.join(60)
+        if taker.ident is not None:
+            taker.join(60)
+    assert got[0] is not None
     studio.runner.pause()
 
 
+class WatchedCondition(threading.Condition):
+    """A condition that says when a thread waits on it (``waiting``)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.waiting = threading.Event()
+
+    def wait(self, timeout=None):
+        self.waiting.set()
+        try:
+            return super().wait(timeout)
+        finally:
+            self.waiting.clear()
+
+
 def test_priority_render_holds_training_back(studio, dataset):
-    s = studio.session
-    studio.options.priority_wait = 5.0
-    studio.runner.resume()
+    s, runner = studio.session, studio.runner
+    studio.options.priority_wait = 60.0  # longer than the test looks: the hold is the render's, not a timeout's
+    runner._priority_cv = cv = WatchedCondition()  # the training thread waits on it before each step
+    runner.resume()
     assert wait_until(lambda: s.iteration > 1)
-    with studio.runner._priority_cv:
-        studio.runner._priority_renders += 1  # a still view is being rendered
-    time.sleep(0.3)  # the step in flight ends
-    it = s.iteration
-    time.sleep(0.4)
-    assert s.iteration == it
-    with studio.runner._priority_cv:
-        studio.runner._priority_renders -= 1
-        studio.runner._priority_cv.notify_all()
+    with cv:
+        runner._priority_renders += 1  # a still view is being rendered
+    try:
+        assert wait_until(cv.waiting.is_set, what="the training thread holding back for the still view")
+        with s.lock:  # (it holds no lock while it waits)
+            it = s.iteration
+        assert holds_for(lambda: s.iteration == it and cv.waiting.is_set(), 0.5), (it, s.iteration)
+    finally:
+        with cv:
+            runner._priority_renders -= 1
+            cv.notify_all()
     assert wait_until(lambda: s.iteration > it)
     pose = dataset.cameras.viser_poses()[0]
     cam = camera_from_viser(pose["wxyz"], pose["position"], pose["fov"], 1.0, 32)
     assert studio.render_view(cam, "shaded", priority=True)["image"].shape == (32, 32, 3)
-    assert studio.runner._priority_renders == 0
-    studio.runner.pause()
+    assert runner._priority_renders == 0
+    runner.pause()
 
 
 def test_snapshot_pool_never_overwrites_a_shader_in_use(studio):
@@ -423,7 +482,7 @@ def test_save_run_writes_a_loadable_run_folder(studio, tmp_path):
     import trimesh
 
     studio.runner.step_once()
-    out = save_run(studio.session, tmp_path / "run", RunInfo("/data/sphere", holdout=4))
+    out = RunFolder(tmp_path / "run").write_mesh_run(studio.session, RunInfo("/data/sphere", holdout=4))
     V, F = studio.session.mesh_world()
     m = trimesh.load(out / "mesh.ply", process=False)
     np.testing.assert_allclose(m.vertices, V, atol=1e-5)  # world units
@@ -543,39 +602,36 @@ def test_resume_button_restores_a_saved_session(studio, tmp_path):
 
 
 def test_render_budget_bounds_the_duty_of_all_threads():
-    """Four threads rendering as fast as the shared budget lets them spend at most duty x time
-    (plus one burst and one reservation each)."""
-    import threading as th
-    import time as tm
+    """Four clients rendering as fast as the shared budget lets them spend at most duty x time
+    (plus one burst and one reservation each), in turn. On a fake clock, the clients' threads
+    as events (a poll, or a render's end), so the schedule is the same on every machine."""
+    import heapq
 
     from studio.ui import RenderBudget
 
-    budget = RenderBudget(duty=0.25, burst=0.05)
-    stop = th.Event()
+    clock = FakeClock(start=0.0)
+    duty, burst, estimate = 0.25, 0.05, 0.01
+    budget = RenderBudget(duty=duty, burst=burst, clock=clock)
+    cost = [0.01, 0.01, 0.015, 0.008]  # what the renders really take: settle() charges that
     renders = [0] * 4
-
-    def worker(k):
-        while not stop.is_set():
-            wait = budget.acquire(0.01, k)
-            if wait > 0:
-                tm.sleep(min(wait, 0.02 * (k + 1)))  # the clients poll at different rates
-                continue
-            t0 = tm.perf_counter()
-            tm.sleep(0.01)  # "render"
-            budget.settle(0.01, tm.perf_counter() - t0)
+    events = [(0.0, k, "poll") for k in range(4)]
+    horizon = 20.0
+    while events[0][0] <= horizon:
+        t, k, what = heapq.heappop(events)
+        clock.set(t)
+        if what == "poll":
+            wait = budget.acquire(estimate, k)
+            if wait > 0:  # the clients poll at different rates
+                heapq.heappush(events, (t + min(wait, 0.02 * (k + 1)), k, "poll"))
+            else:
+                heapq.heappush(events, (t + cost[k], k, "done"))
+        else:
+            budget.settle(estimate, cost[k])
             renders[k] += 1
-
-    threads = [th.Thread(target=worker, args=(k,)) for k in range(4)]
-    t0 = tm.perf_counter()
-    for t in threads:
-        t.start()
-    tm.sleep(1.0)
-    stop.set()
-    for t in threads:
-        t.join()
-    elapsed = tm.perf_counter() - t0
-    assert budget.spent <= 0.25 * elapsed + 0.05 + 4 * 0.02, (budget.spent, elapsed)
-    assert budget.spent >= 0.1, budget.spent  # and it does let them render
+            heapq.heappush(events, (t, k, "poll"))
+            # at any moment: at most duty of the time so far, plus the burst and one render per client
+            assert budget.spent <= duty * t + burst + 4 * max(cost), (t, budget.spent)
+    assert budget.spent >= 0.95 * duty * horizon, budget.spent  # and it does let them render: the whole share
     assert min(renders) >= 0.6 * max(renders), renders  # in turn: the slow pollers are not starved
     with pytest.raises(ValueError):
         RenderBudget(duty=0.0)

@@ -8,6 +8,7 @@ import collections
 import dataclasses
 import math
 import time
+from typing import Callable
 
 import numpy as np
 
@@ -38,10 +39,15 @@ def mean_scores(snap, views: Dataset) -> dict[str, float]:
 
 
 class StepRate:
-    """Iterations per second from the end times of the last steps."""
+    """Iterations per second from the end times of the last steps.
 
-    def __init__(self, keep: int = 400) -> None:
+    ``clock``: the clock of the times given to :meth:`tick` (``time.perf_counter``, the runner's);
+    a test passes a fake one.
+    """
+
+    def __init__(self, keep: int = 400, clock: Callable[[], float] = time.perf_counter) -> None:
         self.times: collections.deque[float] = collections.deque(maxlen=keep)
+        self.clock = clock
 
     def tick(self, now: float) -> None:
         self.times.append(now)
@@ -50,7 +56,7 @@ class StepRate:
         t = list(self.times)
         if len(t) < 2:
             return 0.0
-        now = time.perf_counter()
+        now = self.clock()
         recent = [x for x in t if now - x <= window]
         if len(recent) < 2:
             return 0.0 if now - t[-1] > window else 1.0 / max(t[-1] - t[-2], 1e-9)
@@ -58,13 +64,15 @@ class StepRate:
 
 
 class TimingWindow:
-    """Profiler stages (``Profiler.rows()``) with their mean time over the last ``seconds``."""
+    """Profiler stages (``Profiler.rows()``) with their mean time over the last ``seconds``
+    (of ``clock``: ``time.monotonic``; a test passes a fake one)."""
 
-    def __init__(self) -> None:
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
         self._window: collections.deque = collections.deque()
+        self.clock = clock
 
     def rows(self, rows: list[dict], seconds: float) -> list[dict]:
-        now = time.monotonic()
+        now = self.clock()
         totals = {r["stage"]: (r["total_s"], r["count"]) for r in rows}
         self._window.append((now, totals))
         while len(self._window) > 1 and now - self._window[1][0] >= seconds:
@@ -81,13 +89,18 @@ class TimingWindow:
 
 class DutyCycle:
     """Paces background work to at most ``duty`` of the wall time: after a run of ``d`` seconds
-    begun at ``t0``, the next may begin at ``t0 + d / duty`` (``duty`` >= 1 or <= 0: at any time)."""
+    begun at ``t0``, the next may begin at ``t0 + d / duty`` (``duty`` >= 1 or <= 0: at any time).
 
-    def __init__(self) -> None:
-        self.next_time = 0.0  # time.monotonic()
+    ``clock``: what :meth:`ready` compares with; the times given to :meth:`record` are of the same
+    clock (``time.monotonic``, the runner's; a test passes a fake one).
+    """
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+        self.clock = clock
+        self.next_time = 0.0  # of clock()
 
     def ready(self) -> bool:
-        return time.monotonic() >= self.next_time
+        return self.clock() >= self.next_time
 
     def record(self, t0: float, t1: float, duty: float) -> None:
         self.next_time = t0 + (t1 - t0) / duty if 0 < duty < 1 else 0.0
