@@ -81,3 +81,14 @@ def make_scene(root: Path, n_views: int = 12, size: int = 64) -> tuple[Path, tri
     write_nds(root, img, mask, cams)
     mesh.export(Path(root) / "gt_mesh.ply")
     return Path(root), mesh
+
+
+def cli(*args: str) -> int:
+    """``python -m studio ARGS`` in this process; its exit code."""
+    import pytest
+
+    from studio.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(list(args))
+    return int(e.value.code)

@@ -179,3 +179,41 @@ def test_first_view_frames_the_object_on_dtu(tmp_path):
     finally:
         studio.stop()
     assert studio.errors == []
+
+
+def test_the_studio_through_the_token_url_in_headless_chromium(tmp_path):
+    """The access-token proxy (studio/ui/auth.py) with a real browser: the printed token URL
+    connects, a reload without the token still connects (the cookie), a page without the
+    token or the cookie gets 403."""
+    from studio.nds.config import preset
+    from studio.nds.session import ReconstructionSession
+    from studio.ui import Studio, StudioOptions
+    from studio.ui.auth import open_front
+    from studio.ui.browser import chromium, open_studio
+    from studio.ui.demo import sphere_dataset
+
+    ds = sphere_dataset(n_views=6, size=32, holdout=3, root=tmp_path / "sphere")
+    cfg = preset("fast")
+    cfg.init.kind, cfg.init.sphere_subdivisions, cfg.optim.iterations = "sphere", 1, 100_000
+    front = open_front("127.0.0.1", free_port(), token="browser-test-token")  # a given token applies on loopback too
+    assert front.proxy is not None and "token=browser-test-token" in front.url
+    studio = Studio(ReconstructionSession.from_dataset(ds, cfg), ds, port=front.server.get_port(),
+                    options=StudioOptions(autostart=False, initial_mode="mesh only", eval_every=0)).start(front.server)
+    try:
+        with chromium(800, 600) as (browser, page):
+            open_studio(page, front.url)
+            assert wait_until(lambda: len(studio.renderers) == 1, timeout=30)
+            plain = front.url.partition("?")[0]
+            page.goto(plain.rstrip("/") + "/?fixedDpr=1")  # no token in the URL: the cookie carries it
+            page.get_by_text("Connected").first.wait_for(timeout=45_000)
+            other = browser.new_page()  # a fresh context: neither token nor cookie
+            try:
+                r = other.goto(plain)
+                assert r is not None and r.status == 403
+            finally:
+                other.close()
+    finally:
+        studio.stop()
+        front.stop()
+    assert studio.errors == [], studio.errors
+

@@ -13,18 +13,11 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from scene_utils import make_scene
-from studio.cli import main
+from scene_utils import cli, make_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 # a field sized to a 32 x 32 scene (the presets are sized to 256-400 px captures)
 SMALL = ("optim.rays=1024", "optim.min_rays=256", "occupancy.resolution=48", "grid.levels=8", "grid.finest_resolution=128")
-
-
-def cli(*args: str) -> int:
-    with pytest.raises(SystemExit) as e:
-        main(list(args))
-    return int(e.value.code)
 
 
 @pytest.fixture(scope="module")

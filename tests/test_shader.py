@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch import nn
 
-from studio import shader as shader_mod
+from studio.nds import shader as shader_mod
 from studio.nds.shader import (
     GaussianFourierFeatures,
     NeuralShader,

@@ -12,14 +12,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from scene_utils import make_scene
+from scene_utils import cli, make_scene
 from studio.cli import main
-
-
-def cli(*args: str) -> int:
-    with pytest.raises(SystemExit) as e:
-        main(list(args))
-    return int(e.value.code)
 
 
 @pytest.fixture(scope="module")

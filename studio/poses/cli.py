@@ -123,7 +123,7 @@ class PosesConfig:
             torch.set_num_threads(int(self.threads))
         t_start = time.perf_counter()
         seq = load_views(self.data, self.truth) if seq is None else seq
-        N, H, W = len(seq), seq.height, seq.width
+        N = len(seq)
         out = Path(self.out)
         sfm, verdict, frame = self._try_sfm(seq, out)
         if frame is not None:

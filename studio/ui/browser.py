@@ -57,7 +57,8 @@ def chromium(width: int = 1400, height: int = 850):
 
 def open_studio(page, url: str, timeout_s: float = 45.0) -> None:
     """Load the studio (``?fixedDpr=1`` for stable canvas sizes) and wait for "Connected"."""
-    page.goto(url.rstrip("/") + "/?fixedDpr=1")
+    base, _, query = url.partition("?")  # a token URL keeps its query (studio.ui.auth)
+    page.goto(base.rstrip("/") + "/?fixedDpr=1" + (f"&{query}" if query else ""))
     page.get_by_text("Connected").first.wait_for(timeout=timeout_s * 1000)
 
 

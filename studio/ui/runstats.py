@@ -6,11 +6,9 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import math
 import time
 from typing import Callable
 
-import numpy as np
 
 from studio.data import Dataset
 from studio.data.images import shrink_views
@@ -28,14 +26,9 @@ def mean_scores(snap, views: Dataset) -> dict[str, float]:
     """Mean mask IoU, PSNR and SSIM (inside the true mask) of ``snap`` (``RenderSnapshot.render``'s
     contract) over ``views``, scored as ``evaluate`` scores (``studio.evaluation.scored_views``);
     NaN scores of single views are left out."""
-    from studio.evaluation import scored_views
+    from studio.evaluation import mean_metrics, scored_views
 
-    per = [m for _, m in scored_views(snap, views)]
-    out = {}
-    for k in SCORE_KEYS:
-        vals = [m[k] for m in per if math.isfinite(m[k])]
-        out[k] = float(np.mean(vals)) if vals else float("nan")
-    return out
+    return mean_metrics([m for _, m in scored_views(snap, views)], SCORE_KEYS)
 
 
 class StepRate:
