@@ -1,5 +1,5 @@
-"""The texture stage of a run: after the last remesh and the shader polish, the final mesh gets
-a UV atlas, a base-colour texture baked from the training photos and fitted through the
+"""The texture stage of a run: after the last remesh and the shader polish, the final mesh
+(decimated to ``max_faces``) gets a UV atlas, a base-colour texture baked from the training photos and fitted through the
 rasterizer, and a small view-dependent term; the run folder then holds it as ``mesh.glb`` and
 ``mesh.obj`` + ``.mtl`` + ``.png`` (``studio.texture.export``).
 
@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from studio.cameras import Cameras
+from studio.geometry import decimate
 from studio.texture.atlas import texture_size, uv_atlas
 from studio.texture.bake import bake_texture, texel_surface
 from studio.texture.fit import Appearance, TexturedMesh, TextureFit, prepare_views
@@ -29,9 +30,11 @@ class TextureConfig:
 
     enabled: bool = True
     """Texture the final mesh (mesh.glb, mesh.obj with its texture) after the polish."""
-    steps: int = 300
-    """Adam steps of the fit (0: the bake alone)."""
-    views_per_step: int = 2
+    steps: int = 100
+    """Adam steps of the fit (0: the bake alone). Sized to cost a small share of a default run
+    (docs/appearance.md: on DTU 65's default mesh 600 steps of 2 views reach 24.4 dB held out
+    against the shader's 25.1, in ~5 min on a busy 2-core CPU); raise it for a sharper texture."""
+    views_per_step: int = 1
     """Training views in each step."""
     lr: float = 0.01
     """Step size, decayed exponentially to ``lr_final``."""
@@ -44,6 +47,11 @@ class TextureConfig:
     """Texel density: texels per image pixel at the views' typical distance."""
     max_size: int = 2048
     """Largest texture side (a power of two)."""
+    max_faces: int = 30_000
+    """The textured mesh is the final mesh decimated to at most this many faces (quadric edge
+    collapse; 0: all): the atlas's time grows with the faces (xatlas: 62 s for 56k faces, 127 s
+    for 149k on a busy 2-core CPU), while the texture, not the triangles, carries the detail a
+    viewer sees."""
 
 
 class TextureStage:
@@ -85,6 +93,12 @@ class TextureStage:
     def _prepare(self) -> None:
         c = self.config
         t = time.perf_counter()
+        if c.max_faces and self.F.shape[0] > c.max_faces:
+            V, F = decimate(self.V.cpu().numpy(), self.F.cpu().numpy(), int(c.max_faces))
+            self.V = torch.as_tensor(V, dtype=torch.float32, device=self.V.device)
+            self.F = torch.as_tensor(F, dtype=torch.int64, device=self.F.device)
+            self.seconds["decimate"] = time.perf_counter() - t
+            t = time.perf_counter()
         size = texture_size(self.V, self.F, self.cameras, texels_per_pixel=c.texels_per_pixel, max_size=c.max_size)
         atlas = uv_atlas(self.V, self.F, size)
         self.seconds["atlas"] = time.perf_counter() - t
