@@ -140,7 +140,7 @@ def _preset_fast() -> ReconConfig:
     c.remesh.iterations = (160, 320, 480)
     c.polish.epochs *= 640 / 2000  # the same share of the schedule as default's over 2000 iterations
     c.remesh.max_faces = 60_000
-    c.texture.steps = 50
+    c.texture.steps = 100
     return c
 
 

@@ -30,11 +30,12 @@ class TextureConfig:
 
     enabled: bool = True
     """Texture the final mesh (mesh.glb, mesh.obj with its texture) after the polish."""
-    steps: int = 100
-    """Adam steps of the fit (0: the bake alone). Sized to cost a small share of a default run
-    (docs/appearance.md: on DTU 65's default mesh 600 steps of 2 views reach 24.4 dB held out
-    against the shader's 25.1, in ~5 min on a busy 2-core CPU); raise it for a sharper texture."""
-    views_per_step: int = 1
+    steps: int = 300
+    """Adam steps of the fit (0: the bake alone). Sized to cost a small share of a default run:
+    on DTU 65's default mesh (decimated to 30k faces, idle 2-core Zen 3) 100 steps of one view
+    took 11 s for 22.95 dB held out, 300 of two 24 s for 24.12, 600 of two 41 s for 24.46 (the
+    shader: 25.10); raise it for a sharper texture."""
+    views_per_step: int = 2
     """Training views in each step."""
     lr: float = 0.01
     """Step size, decayed exponentially to ``lr_final``."""
