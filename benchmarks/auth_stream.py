@@ -18,7 +18,8 @@ Side by side: in each of ``--rounds`` windows one direct and one proxied client 
 at once (who connects first alternates), so both see the same broadcast mesh and the same
 machine load (on a shared machine the load drifts more than the proxy could cost); per-client
 novel views share the studio's render budget between the two alike. The table gives the medians,
-the median of the rounds' proxied / direct ratios and the training rate meanwhile.
+the median of the rounds' proxied / direct ratios and the training rate meanwhile. Last, the
+training rate with one client alone (novel views streaming), direct and proxied in alternation.
 """
 
 from __future__ import annotations
@@ -177,6 +178,15 @@ def run(args) -> int:
                     results.setdefault((phase, name), []).append(r)
                     print(f"  {phase:<10} round {k} {name:<6} {r['fps']:7.2f} frames/s {r['Bps'] / 1e6:8.3f} MB/s "
                           f"(training {r['its']:.2f} it/s)", flush=True)
+        # the training rate with one client alone, direct or through the proxy, alternated
+        # (novel views streaming: the heavier traffic), pairs of adjacent windows compared
+        studio.panels.view.mode.value = "neural shading"
+        alone: dict[str, list[float]] = {"direct": [], "proxy": []}
+        for k in range(args.rounds):
+            for name in (("direct", "proxy") if k % 2 == 0 else ("proxy", "direct")):
+                r = asyncio.run(window({name: paths[name]}, "novel view", args.seconds, studio))[name]
+                alone[name].append(r["its"])
+                print(f"  training   round {k} {name:<6} alone: {r['its']:.2f} it/s ({r['fps']:.2f} frames/s)", flush=True)
     finally:
         studio.stop()
         front.stop()
@@ -191,6 +201,10 @@ def run(args) -> int:
                  for k in ("fps", "Bps")]
         print(f"{phase:<11} {'ratio':<7} {100 * ratio[0]:>8.1f}% {100 * ratio[1]:>7.1f}%   (proxy / direct, median of the "
               f"rounds; goal >= 95 %); training {med(phase, 'direct', 'its'):.2f} it/s meanwhile")
+    pair = [p / max(d, 1e-12) for p, d in zip(alone["proxy"], alone["direct"])]
+    print(f"{'training':<11} direct alone {statistics.median(alone['direct']):.2f} it/s, proxy alone "
+          f"{statistics.median(alone['proxy']):.2f} it/s: ratio {100 * statistics.median(pair):.1f}% (median of the "
+          f"rounds' proxy / direct; per round {', '.join(f'{100 * x:.0f}%' for x in pair)})")
     return 0
 
 
