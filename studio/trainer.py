@@ -96,6 +96,7 @@ class Trainer:
         self.writes = 0
         self.texture = None  # the TextureStage of the current state, once started
         self._texture_key: tuple | None = None
+        self._textured_files: tuple | None = None  # (the textured tuple, its encoded files)
         self.textured: tuple | None = None
         """(TexturedMesh, Appearance) of the current state once the texture stage finished."""
         self.on_texture: Callable[[int, int], None] | None = None
@@ -183,14 +184,23 @@ class Trainer:
             s.log(f"texture: {stage.info.get('size')}^2 texels, {stage.info.get('charts')} charts ({took})")
             self.write_textured()
 
+    def textured_files(self) -> dict[str, bytes] | None:
+        """The textured mesh's files (``studio.texture.export.textured_files``), encoded once per
+        texture (the run folder, "Save run" and the studio's view share them); None without one."""
+        if self.textured is None or self.textured[0] is None:
+            return None
+        if self._textured_files is None or self._textured_files[0] is not self.textured:
+            from studio.texture.export import textured_files
+
+            self._textured_files = (self.textured, textured_files(*self.textured))
+        return self._textured_files[1]
+
     def write_textured(self, folder: RunFolder | None = None) -> None:
         """The textured mesh's files into ``folder`` (default: the run's), when there is one."""
         folder = folder if folder is not None else self.folder
-        if folder is None or self.textured is None or self.textured[0] is None:
-            return
-        from studio.texture.export import textured_files
-
-        folder.write_textured(textured_files(*self.textured))
+        files = self.textured_files()
+        if folder is not None and files is not None:
+            folder.write_textured(files)
 
     def advance(self) -> Phase:
         """One unit of work: under the session lock a training step (and the checkpoint it is

@@ -437,14 +437,10 @@ class Studio:
         """(key, GLB bytes) of the textured mesh to show: the live run's once its texture stage
         has finished, or an inspected run folder's ``mesh.glb``; None before there is one. The
         key changes when the texture does."""
-        t = self.runner.trainer.textured
-        if t is not None and t[0] is not None:
-            key = ("live", id(t[0]), id(t[1]))
-            if self._textured is not None and self._textured[0] == key:
-                return self._textured
-            from studio.texture.export import textured_files
-
-            return key, textured_files(*t)[RunFolder.GLB]
+        trainer = self.runner.trainer
+        files = trainer.textured_files()
+        if files is not None:
+            return ("live", id(trainer.textured)), files[RunFolder.GLB]
         if not self.training:
             glb = RunFolder(self.run_dir).path(RunFolder.GLB)
             if glb.is_file():
