@@ -180,8 +180,35 @@ class Cameras:
             return torch.einsum("nij,vj->nvi", M, vh)
         return torch.einsum("nij,nvj->nvi", M, vh)
 
+    def rays(self, view: Tensor, uv: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The rays through pixel positions, one camera per ray: the one ray generator of the
+        project (:meth:`pixel_rays`, ``studio.nerf.render.pixel_rays`` and the NeRF's training
+        batches, renders and mesh extraction all call it, so their rays agree bit for bit).
+
+        The ray of pixel (u, v) leaves the camera centre along ``R^T K^-1 [u, v, 1]``; integer
+        coordinates are pixel centres (the module's convention; a dataset's ``pixel_offset``
+        is already folded into ``K`` by ``load_dataset``), as the rasterizer's pixel centres are.
+
+        Args:
+            view: [R] long, the camera of each ray.
+            uv: [R, 2] pixel coordinates, in the cameras' dtype.
+
+        Returns:
+            origins [R, 3] (camera centres, world), unit directions [R, 3] (world), and [R] the
+            camera depth per unit of distance along the ray (``z = t * zscale``).
+        """
+        assert uv.dim() == 2 and uv.shape[1] == 2 and view.shape == uv.shape[:1], (view.shape, uv.shape)
+        K_inv = torch.linalg.inv(self.K)[view]  # [R, 3, 3]
+        pix = torch.cat([uv, torch.ones_like(uv[:, :1])], -1)
+        d_cam = (K_inv @ pix[:, :, None])[:, :, 0]
+        R = self.R[view]
+        d = torch.nn.functional.normalize((R.transpose(1, 2) @ d_cam[:, :, None])[:, :, 0], dim=-1)
+        zscale = (R[:, 2] * d).sum(-1)
+        return self.centers[view], d, zscale
+
     def pixel_rays(self, uv: Tensor | None = None) -> Tensor:
-        """Unit ray directions in world coordinates, from the camera centre through pixels.
+        """Unit ray directions in world coordinates, from the camera centre through pixels
+        (:meth:`rays`, batched by camera).
 
         Args:
             uv: [N, P, 2] pixel coordinates; all pixel centres of the image when None.
@@ -197,11 +224,11 @@ class Cameras:
                 indexing="ij",
             )
             uv = torch.stack([u, v], -1).reshape(1, -1, 2).expand(len(self), -1, -1)
-        pix = torch.cat([uv, torch.ones_like(uv[..., :1])], -1)
-        d_cam = torch.linalg.solve(self.K[:, None], pix[..., None])[..., 0]
-        d = torch.einsum("nji,npj->npi", self.R, d_cam)  # R^T d_cam
-        d = torch.nn.functional.normalize(d, dim=-1)
-        return d.reshape(len(self), self.height, self.width, 3) if dense else d
+        n, p = uv.shape[:2]
+        assert uv.shape == (len(self), p, 2), uv.shape
+        view = torch.arange(n, device=self.device).repeat_interleave(p)
+        d = self.rays(view, uv.reshape(n * p, 2))[1].reshape(n, p, 3)
+        return d.reshape(n, self.height, self.width, 3) if dense else d
 
     # ---------------------------------------------------------------- resizing
     def scaled(self, width: int, height: int) -> "Cameras":

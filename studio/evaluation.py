@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from studio.cameras import Cameras
-from studio.metrics import mask_iou, psnr, ssim, surface_metrics
+from studio.metrics import error_map, mask_iou, psnr, ssim, surface_metrics
 from studio.nds.snapshot import RenderSnapshot
 from studio.normalization import Normalization
 from studio.runfolder import Run, RunError, RunFolder, load_run
@@ -69,10 +69,9 @@ def mean_metrics(per_view: list[dict], keys=METRIC_KEYS) -> dict[str, float]:
 
 
 def error_panel(true: np.ndarray, pred: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """[H, 3W, 3] uint8: true | rendered | |error| (x4, inside the true mask)."""
-    err = np.abs(pred - true).mean(-1, keepdims=True) * 4 * (mask[..., None] > 0.5)
-    heat = np.concatenate([err, err * 0.4, 1 - np.clip(err, 0, 1)], -1) * (err > 0.01)
-    return _to_u8(np.concatenate([true, pred, np.clip(heat, 0, 1)], 1))
+    """[H, 3W, 3] uint8: true | rendered | error (:func:`studio.metrics.error_map`, the studio's
+    colouring, inside the true mask); ``true``, ``pred`` [H, W, 3] in [0, 1], ``mask`` [H, W]."""
+    return _to_u8(np.concatenate([true, pred, error_map(pred, true, mask)], 1))
 
 
 def mesh_iou(vertices: np.ndarray, faces: np.ndarray, norm: Normalization, views, device: str = "cpu") -> float:

@@ -1,6 +1,8 @@
 """Evaluation metrics: silhouette IoU, PSNR, SSIM, and surface distances between meshes.
 
-Image metrics take numpy arrays or torch tensors (images in [0, 1]) and return Python floats.
+Image metrics take numpy arrays or torch tensors (images in [0, 1]) and return Python floats;
+:func:`error_map` colours the per-pixel error that ``evaluate``'s ``heldout.png`` and the
+studio's photo / rendering / error view both show.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ from torch import Tensor
 
 import studio.numerics  # noqa: F401  (MKL VML set up from one thread; see the module)
 
-__all__ = ["mask_iou", "psnr", "ssim", "surface_metrics", "sample_surface"]
+__all__ = ["error_map", "mask_iou", "psnr", "sample_surface", "ssim", "surface_metrics"]
 
 
 def _np(x, dtype=np.float64) -> np.ndarray:
@@ -53,6 +55,39 @@ def psnr(pred, gt, mask=None) -> float:
             return float("nan")
     mse = float(se.mean())
     return float("inf") if mse == 0 else 10.0 * math.log10(1.0 / mse)
+
+
+ERROR_GAIN = 3.0
+"""Mean absolute error (over channels) times this is the ramp position of :func:`error_map`:
+yellow from an error of 1/3 on."""
+
+
+def error_map(pred, gt, mask=None, gain: float = ERROR_GAIN) -> np.ndarray:
+    """The per-pixel error of two images as a colour image: black -> red -> yellow.
+
+    ``e = clip(gain * mean_c |pred - gt|, 0, 1)`` is coloured ``(clip(2e), clip(2e - 1/2),
+    0.3 clip(2e - 1))``: red rises over ``e`` in [0, 1/2], green over [1/4, 3/4], a little
+    blue over [1/2, 1], so black where the images agree, orange at ``e = 1/2`` and yellow at
+    ``e = 1``. The brightness grows with the error from black, so small errors stay dark
+    without a threshold.
+
+    Args:
+        pred, gt: [H, W, C] images in [0, 1] (numpy or torch, the same shape).
+        mask: optional [H, W]; black where ``mask <= 0.5`` (``evaluate`` scores inside the true
+            mask and shows the error there).
+        gain: the error shown as full colour is ``1 / gain``.
+
+    Returns:
+        [H, W, 3] floats in [0, 1], the inputs' float dtype (float32 for float32 images).
+    """
+    p, g = _np(pred, None), _np(gt, None)
+    assert p.ndim == 3 and p.shape == g.shape, (p.shape, g.shape)
+    e = np.clip(np.abs(p - g).mean(-1) * gain, 0, 1)
+    if mask is not None:
+        m = _np(mask, None) > 0.5
+        assert m.shape == e.shape, (m.shape, e.shape)
+        e = e * m
+    return np.stack([np.clip(2 * e, 0, 1), np.clip(2 * e - 0.5, 0, 1), np.clip(2 * e - 1, 0, 1) * 0.3], -1)
 
 
 def _gaussian_window(sigma: float = 1.5, radius: int = 5) -> np.ndarray:

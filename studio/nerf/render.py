@@ -2,9 +2,9 @@
 :class:`FieldSnapshot` that renders a trained field like :class:`studio.nds.snapshot.RenderSnapshot`.
 
 Rays: the ray of pixel (u, v) leaves the camera centre along ``R^T K^-1 [u, v, 1]``, pixel
-(0, 0) being the centre of the top-left pixel (OpenCV, :mod:`studio.cameras`); the rasterizer
-puts its pixel centres at the same integer coordinates, so a NeRF render and a mesh render of
-one camera align pixel for pixel.
+(0, 0) being the centre of the top-left pixel (OpenCV, :mod:`studio.cameras`, whose
+``Cameras.rays`` builds them); the rasterizer puts its pixel centres at the same integer
+coordinates, so a NeRF render and a mesh render of one camera align pixel for pixel.
 
 Marching: samples at ``t = t_near + (m + u) * step`` (``u`` a per-ray jitter in training, 1/2
 when rendering) inside the box, only in occupied cells: first whole intervals of
@@ -46,7 +46,7 @@ __all__ = ["FieldSnapshot", "composite", "distortion", "march", "march_terminate
 
 
 def pixel_rays(cameras: Cameras, view: Tensor, uv: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Rays through pixel positions.
+    """Rays through pixel positions: :meth:`studio.cameras.Cameras.rays` (see there).
 
     Args:
         cameras: N cameras.
@@ -57,14 +57,7 @@ def pixel_rays(cameras: Cameras, view: Tensor, uv: Tensor) -> tuple[Tensor, Tens
         origins [R, 3] (camera centres), unit directions [R, 3] (world axes of ``cameras``), and
         [R] the camera depth per unit of ``t`` (``z = t * zscale``).
     """
-    assert uv.dim() == 2 and uv.shape[1] == 2 and view.shape == uv.shape[:1], (view.shape, uv.shape)
-    K_inv = torch.linalg.inv(cameras.K)[view]  # [R, 3, 3]
-    pix = torch.cat([uv, torch.ones_like(uv[:, :1])], -1)
-    d_cam = (K_inv @ pix[:, :, None])[:, :, 0]
-    R = cameras.R[view]
-    d = torch.nn.functional.normalize((R.transpose(1, 2) @ d_cam[:, :, None])[:, :, 0], dim=-1)
-    zscale = (R[:, 2] * d).sum(-1)
-    return cameras.centers[view], d, zscale
+    return cameras.rays(view, uv)
 
 
 def ray_box(o: Tensor, d: Tensor, lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor]:

@@ -41,7 +41,7 @@ import torch
 from studio.cameras import Cameras
 from studio.data import Dataset
 from studio.data.images import shrink_views
-from studio.metrics import mask_iou, psnr
+from studio.metrics import error_map, mask_iou, psnr
 from studio.runfolder import RunFolder, RunInfo
 from studio.ui.auth import log_action
 from studio.ui.methods import Method
@@ -85,12 +85,6 @@ class StudioOptions(RunnerOptions):
     push carries them (the neural modes, where the mesh node is hidden); with the mesh in view
     each push carries one."""
     render: RenderOptions = dataclasses.field(default_factory=RenderOptions)
-
-
-def error_image(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Per-pixel mean absolute error of two [H, W, 3] images as a heat map (black -> yellow)."""
-    e = np.clip(np.abs(a - b).mean(-1) * 3.0, 0, 1)
-    return np.stack([np.clip(2 * e, 0, 1), np.clip(2 * e - 0.5, 0, 1), np.clip(2 * e - 1, 0, 1) * 0.3], -1)
 
 
 class _OneLineHandshakeErrors(logging.Filter):
@@ -294,7 +288,7 @@ class Studio:
         gt_mask = msk[0].cpu().numpy()
         stats = {"psnr": psnr(render, photo, mask=gt_mask), "iou": mask_iou(out["mask"], gt_mask)}
         gap = np.ones((photo.shape[0], 4, 3), np.float32) * 0.15
-        strip = np.concatenate([photo, gap, render, gap, error_image(render, photo)], 1)
+        strip = np.concatenate([photo, gap, render, gap, error_map(render, photo)], 1)
         panel = self.panels.view
         panel.compare.image = (np.clip(strip, 0, 1) * 255).astype(np.uint8)
         panel.compare.visible = True
