@@ -145,6 +145,7 @@ async def window(paths: dict[str, tuple[str, str | None]], phase: str, seconds: 
 def run(args) -> int:
     from studio.data import load_dataset
     from studio.nds.config import preset
+    from studio.overrides import with_settings
     from studio.nds.session import ReconstructionSession
     from studio.ui import Studio, StudioOptions
     from studio.ui.auth import AuthProxy, cookie_name, open_front
@@ -155,8 +156,7 @@ def run(args) -> int:
 
         data = default_scene()
     ds = load_dataset(data, holdout=8)
-    cfg = preset(args.preset)
-    cfg.optim.iterations = 10**7
+    cfg = with_settings(preset(args.preset), {"optim.iterations": 10**7})
     session = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
     front = open_front("127.0.0.1", 18600, "benchmark-token")  # a token on loopback: the proxy is used
     proxy: AuthProxy = front.proxy

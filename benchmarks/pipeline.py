@@ -23,6 +23,7 @@ import time
 import torch
 
 from studio.nds.config import preset, scale_iterations
+from studio.overrides import with_settings
 from studio.overrides import apply_overrides
 
 from studio.method import fused_adam  # noqa: E402
@@ -119,7 +120,7 @@ def main() -> None:
             continue
         for prec in args.precision:
             cfg = scale_iterations(apply_overrides(preset(args.preset), args.set), args.iterations)
-            cfg.optim.precision = prec
+            cfg = with_settings(cfg, {"optim.precision": prec})
             session = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
             prec = session.precision  # what "auto" resolved to
             print(f"{name}: {session.precision_choice}")

@@ -164,14 +164,15 @@ def reconstruct(data: Path, gt_path: Path, args, sim: dict | None) -> tuple[floa
     from studio.data import load_dataset
     from studio.metrics import surface_metrics
     from studio.nds.config import preset, scale_iterations
+    from studio.overrides import with_settings
     from studio.nds.session import ReconstructionSession
     from studio.trainer import Trainer
 
     ds = load_dataset(data)
     cfg = preset(args.recon_preset)
     if args.recon_iterations:
-        scale_iterations(cfg, args.recon_iterations)
-    cfg.polish.steps = 0  # only the surface is compared
+        cfg = scale_iterations(cfg, args.recon_iterations)
+    cfg = with_settings(cfg, {"polish.steps": 0})  # only the surface is compared
     t0 = time.perf_counter()
     session = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
     Trainer(session).run()

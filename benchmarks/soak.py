@@ -154,6 +154,7 @@ def server_main(args) -> int:
 
     from studio.data import load_dataset
     from studio.nds.config import preset
+    from studio.overrides import with_settings
     from studio.nds.session import ReconstructionSession
     from studio.ui import Studio, StudioOptions
 
@@ -166,9 +167,7 @@ def server_main(args) -> int:
 
         data = default_scene()
     ds = load_dataset(data, holdout=8)
-    cfg = preset(args.preset)
-    cfg.optim.iterations = 1_000_000
-    cfg.remesh.iterations = ()
+    cfg = with_settings(preset(args.preset), {"optim.iterations": 1_000_000, "remesh.iterations": ()})
     session = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
     for _ in range(args.remesh):
         session.remesh()

@@ -41,14 +41,14 @@ if mode == "cli":
     studio.spin_if_idle()
 import os
 from studio.data import load_dataset
+from studio.overrides import with_settings
 sys.path.insert(0, {bench!r})
 import common
 ds = load_dataset(data, holdout=8)
 if method == "nerf":
     from studio.nerf import NerfSession
     from studio.nerf.config import nerf_preset
-    cfg = nerf_preset("default")
-    cfg.optim.iterations = 10**6
+    cfg = with_settings(nerf_preset("default"), {{"optim.iterations": 10**6}})
     s = NerfSession.from_dataset(ds, cfg, log=lambda m: None)
     while s.iteration < iterations:
         s.step()
@@ -56,12 +56,12 @@ else:
     from studio.nds.config import preset, scale_iterations
     from studio.nds.session import ReconstructionSession
     cfg = scale_iterations(preset("default"), 2 * iterations)
-    cfg.optim.iterations = 10**6  # never completes here
+    cfg = with_settings(cfg, {{"optim.iterations": 10**6}})  # never completes here
     s = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
-    s.config.remesh.iterations = tuple(i for i in s.config.remesh.iterations if i <= iterations)
+    s.set_schedule(remesh_at=tuple(i for i in s.state.remesh_at if i <= iterations))
     while s.iteration < iterations:
         s.step()
-    s.config.remesh.iterations = ()
+    s.set_schedule(remesh_at=())
 out = {{"machine": common.machine(), "faces": int(s.faces.shape[0]) if method == "mesh" else 0, "policy": os.environ.get("OMP_WAIT_POLICY")}}
 if mode == "cli":
     for _ in range(5):

@@ -32,8 +32,12 @@ class Method(Protocol):
     lock: threading.RLock
     iteration: int
     config: Any
-    """The method's dataclass config (``ReconConfig`` / ``NerfConfig``); ``config.optim.iterations``
-    is the training length."""
+    """The recipe: the method's frozen dataclass config (``ReconConfig`` / ``NerfConfig``), the
+    same at the end of a run as at its start; ``config.json`` records it."""
+    state: Any
+    """What changes while the run goes (``studio.nds.state.MeshRunState`` /
+    ``studio.nerf.state.NerfRunState``), started from the config and saved in ``session.pt``;
+    ``state.iterations`` is the training length."""
     history: dict[str, list[float]]
     """Per-iteration loss terms (``losses.csv``)."""
     messages: list[str]
@@ -61,7 +65,15 @@ class Method(Protocol):
     def state_dict(self) -> dict:
         """A deep copy of everything needed to continue exactly (``session.pt``)."""
 
-    def load_state_dict(self, state: dict) -> None: ...
+    def load_state_dict(self, state: dict, keep_settings: bool = False) -> None: ...
+
+    def set_weight(self, key: str, value: float) -> None:
+        """Set one running loss weight (``state``), between steps."""
+        ...
+
+    def set_schedule(self, iterations: int | None = None, **schedule: Any) -> None:
+        """Change the training's length (and the method's own schedule settings) while it runs."""
+        ...
 
     def log(self, msg: str) -> None: ...
 

@@ -9,15 +9,35 @@ import typing
 from pathlib import Path
 
 
+def replace_path(cfg, key: str, value):
+    """A copy of the frozen dataclass ``cfg`` with the field at the dotted ``key`` set to
+    ``value`` (``"optim.iterations"``); the sections on the path are copied, the rest shared."""
+    head, _, rest = key.partition(".")
+    if not dataclasses.is_dataclass(cfg) or head not in {f.name for f in dataclasses.fields(cfg)}:
+        raise ValueError(f"{key!r}: no such setting in {type(cfg).__name__}")
+    return dataclasses.replace(cfg, **{head: replace_path(getattr(cfg, head), rest, value) if rest else value})
+
+
+def with_settings(cfg, settings: dict[str, object] | None = None, **top: object):
+    """A copy of ``cfg`` with each dotted key of ``settings`` (``{"optim.iterations": 60}``) and each
+    top-level keyword (``seed=1``) replaced: configs are frozen, so this is how one changes."""
+    for key, value in {**(settings or {}), **top}.items():
+        cfg = replace_path(cfg, key, value)
+    return cfg
+
+
 def apply_overrides(cfg, assignments: list[str]):
-    """Set fields from ``section.field=value`` strings (``shader.encoding=gaussian``, ``seed=1``).
+    """``cfg`` with fields set from ``section.field=value`` strings (``shader.encoding=gaussian``,
+    ``seed=1``): a new config (configs are frozen); ``cfg`` is not changed.
 
     Values are Python literals (``True``, ``2e-3``, ``(500, 1000)``); anything else is taken as a
-    string. An unknown name is a ``ValueError`` that names it.
+    string. An unknown name is a ``ValueError`` that names it, and so is a value the section's
+    own checks refuse (``ShaderConfig.__post_init__``).
     """
     for a in assignments:
         key, sep, value = a.partition("=")
-        *path, name = key.strip().split(".")
+        key = key.strip()
+        *path, name = key.split(".")
         obj = cfg
         for p in path:
             obj = getattr(obj, p, None)
@@ -33,6 +53,8 @@ def apply_overrides(cfg, assignments: list[str]):
         old = getattr(obj, name)
         if isinstance(old, tuple) and isinstance(v, (int, float)):
             v = (v,)
+        elif isinstance(old, tuple) and isinstance(v, list):
+            v = tuple(v)
         elif isinstance(old, float) and isinstance(v, int) and not isinstance(v, bool):
             v = float(v)
         elif old is not None and not isinstance(v, type(old)) and not (isinstance(old, Path) and isinstance(v, str)):
@@ -41,13 +63,10 @@ def apply_overrides(cfg, assignments: list[str]):
         choices = typing.get_args(hint) if typing.get_origin(hint) is typing.Literal else ()
         if choices and v not in choices:
             raise ValueError(f"{a!r}: {key} is one of {', '.join(map(str, choices))}")
-        setattr(obj, name, Path(v) if isinstance(old, Path) else v)
-        if hasattr(obj, "__post_init__"):  # the section's own checks (e.g. ShaderConfig's)
-            try:
-                obj.__post_init__()
-            except ValueError:
-                setattr(obj, name, old)
-                raise
+        try:  # dataclasses.replace runs the section's own checks (__post_init__)
+            cfg = replace_path(cfg, key, Path(v) if isinstance(old, Path) else v)
+        except ValueError as e:
+            raise ValueError(f"{a!r}: {e}") from e
     return cfg
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Callable, Literal
 
 from studio.nds.config import ReconConfig, config_from_dict, preset, scale_iterations
-from studio.overrides import apply_overrides, config_to_dict
+from studio.overrides import apply_overrides, config_to_dict, with_settings
 from studio.runfolder import RunError, RunFolder, RunInfo
 from studio.trainer import CheckpointPolicy, Trainer
 
@@ -22,33 +22,30 @@ from studio.trainer import CheckpointPolicy, Trainer
 def apply_settings(cfg, method: str = "mesh", iterations: int | None = None, sets: tuple[str, ...] | list[str] = (),
                    seed: int | None = None, lighting: str | None = None, kind: str | None = None, mesh=None,
                    hull_resolution: int | None = None, precision: str | None = None):
-    """Set the command line's settings on ``cfg`` (either method's), in place; None leaves a
-    setting as it is. The mesh method's remesh schedule scales with ``iterations``; ``sets``
-    (``section.field=value``) come last. Raises ValueError naming a bad assignment."""
+    """``cfg`` (either method's, frozen) with the command line's settings: a new config; None
+    leaves a setting as it is. The mesh method's remesh schedule scales with ``iterations``;
+    ``sets`` (``section.field=value``) come last. Raises ValueError naming a bad assignment."""
     if iterations is not None:
-        if method == "nerf":
-            cfg.optim.iterations = int(iterations)
-        else:
-            scale_iterations(cfg, int(iterations))
+        cfg = with_settings(cfg, {"optim.iterations": int(iterations)}) if method == "nerf" else scale_iterations(cfg, int(iterations))
+    changes: dict[str, object] = {}
     if method == "mesh":
-        if kind is not None:
-            cfg.init.kind = kind
         if mesh is not None:
-            cfg.init.mesh = Path(mesh)
-            cfg.init.kind = "mesh" if kind is None else cfg.init.kind
+            changes.update({"init.mesh": Path(mesh), "init.kind": "mesh"})
+        if kind is not None:
+            changes["init.kind"] = kind
         if hull_resolution is not None:
-            cfg.init.hull_resolution = int(hull_resolution)
+            changes["init.hull_resolution"] = int(hull_resolution)
         if precision is not None:
-            cfg.optim.precision = precision
+            changes["optim.precision"] = precision
         if lighting is not None:
-            cfg.lighting = lighting
+            changes["lighting"] = lighting
     if seed is not None and hasattr(cfg, "seed"):
-        cfg.seed = int(seed)
+        changes["seed"] = int(seed)
+    cfg = with_settings(cfg, changes)
     try:
-        apply_overrides(cfg, list(sets))
+        return apply_overrides(cfg, list(sets))
     except ValueError as e:
         raise ValueError(f"--set {e}") from None
-    return cfg
 
 
 def build_config(preset_name: str = "default", iterations: int | None = None, sets: tuple[str, ...] | list[str] = (),
@@ -136,8 +133,6 @@ def resume_config(folder: RunFolder, method: str, settings: Callable | None = No
     the other method, or one without saved settings, is a :class:`~studio.runfolder.RunError`
     naming ``config.json``.
     """
-    import copy
-
     saved_cfg = folder.read_config()
     saved_method = saved_cfg.get("method", "mesh")
     if saved_method != method:
@@ -148,7 +143,7 @@ def resume_config(folder: RunFolder, method: str, settings: Callable | None = No
     saved = config_from_saved(method, recon)
     if settings is None:
         return saved
-    given = settings(copy.deepcopy(saved))
+    given = settings(saved)  # configs are frozen: ``settings`` returns a new one
     diffs = config_differences(config_dict(saved), config_dict(given))
     if diffs and log is not None:
         log("resuming with changed settings: " + ", ".join(f"{k} {a!r} -> {b!r}" for k, a, b in diffs))
@@ -292,8 +287,7 @@ def fit_run(spec: RunSpec, log: Callable[[str], None] | None = None) -> dict:
     session = make_session(ds, spec.method, cfg, device=spec.device, log=note)
     if resuming:
         state = folder.load_state(spec.device)
-        state.pop("config", None)  # equal to this run's (checked above)
-        session.load_state_dict(state)
+        session.load_state_dict(state, keep_settings=True)  # the settings equal this run's (checked above)
         note(f"resumed from {folder.path(RunFolder.STATE)} at iteration {session.iteration}")
     info = RunInfo(str(Path(spec.data).resolve()), spec.holdout, spec.downscale, spec.pixel_offset, spec.device,
                    f"batch run {spec.name}")

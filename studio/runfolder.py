@@ -6,7 +6,8 @@ studio's "Save run" / "Resume" / autosave, ``evaluate``, ``render``, batch tasks
 Layout of a run folder ``DIR`` (either method; a file only the other method writes is absent)::
 
     config.json     {"method", "run": RunInfo, "iteration", "normalization", "precision",
-                     "running" (mesh: weights and step sizes the session ended with),
+                     "running": the run's state as it ended (iterations, schedule, weights and
+                     step sizes set live or moved by the remeshes; studio.nds.state),
                      "mesh" (nerf: the extraction record), "recon": the full config}
     mesh.ply        the reconstructed mesh, world units (the dataset's own)
     shader.pt       mesh method: self-describing shader checkpoint, extra = {"normalization", ...}
@@ -232,8 +233,7 @@ class RunFolder:
                 "iteration": int(session.iteration),
                 "normalization": session.norm.as_dict(),
                 "precision": session.precision_choice.as_dict(),
-                "running": {"weights": dataclasses.asdict(session.weights), "lr_vertices": float(session.lr_vertices),
-                            "lr_shader": float(session.lr_shader)},
+                "running": session.state.as_dict(),
                 "recon": config_to_dict(session.config),
             })
             self.write_losses(session.history)

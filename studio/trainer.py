@@ -2,7 +2,7 @@
 benchmarks all drive a session through a :class:`Trainer`.
 
 A run goes through phases: **training** (``session.step()`` up to
-``config.optim.iterations``, remeshing inside the session's schedule), the **polish** (the
+``state.iterations``, remeshing inside the session's schedule), the **polish** (the
 mesh method's shader fitted on the frozen final mesh, ``session.polish_step()``), the
 **texture** (``config.texture``: the final mesh's UV atlas and base-colour texture, baked and
 fitted to the training views, :class:`~studio.texture.stage.TextureStage`; written as
@@ -107,7 +107,7 @@ class Trainer:
     def phase(self) -> Phase:
         """What the next :meth:`advance` does (read under the session lock for a stable answer)."""
         s = self.session
-        if s.iteration < s.config.optim.iterations:
+        if s.iteration < s.state.iterations:
             return "training"
         if s.polish_pending:
             return "polish"
@@ -141,7 +141,7 @@ class Trainer:
 
     def _after_training_step(self, result) -> None:
         s, p = self.session, self.policy
-        if s.iteration >= s.config.optim.iterations:
+        if s.iteration >= s.state.iterations:
             return  # the polish or the final write follows
         snapshot = bool(p.snapshot_every) and s.iteration % p.snapshot_every == 0
         overdue = p.seconds > 0 and self.clock() - self._last_write >= p.seconds and (self._ready is None or self._ready())
@@ -239,7 +239,7 @@ class Trainer:
         s = self.session
         try:
             if iterations is not None:
-                while s.iteration < min(iterations, s.config.optim.iterations):
+                while s.iteration < min(iterations, s.state.iterations):
                     self.advance()
                 return
             while not self.finished:

@@ -31,6 +31,7 @@ ROOT = HERE.parent
 HOST = "10.77.0.1"  # added to lo inside the namespace
 
 from studio.ui import auth  # noqa: E402
+from studio.overrides import with_settings
 
 
 # ================================================================== pure functions
@@ -420,7 +421,7 @@ async def _websockets(r: dict, ws_url: str, cookie: str, session, studio) -> Non
                                           "part_count": 40000, "size_bytes": 20 * 10**9})
     bad["nan_camera"] = await closed_by(dict(CAMERA, fov=float("nan")))
     bad["unknown_type"] = await closed_by({"type": "NoSuchMessage"})
-    mask0, its0 = float(session.weights.mask), int(session.config.optim.iterations)
+    mask0, its0 = float(session.weights.mask), int(session.state.iterations)
     bad["iterations_before"] = its0
     async with RawClient(ws_url, cookie) as c:
         await c.until(lambda: any(m["type"] == "ReplayDoneMessage" for m in c.messages))
@@ -449,7 +450,7 @@ async def _websockets(r: dict, ws_url: str, cookie: str, session, studio) -> Non
         await c.send(update("Mask", 3.25))
         await c.until(lambda: session.weights.mask == 3.25)
     bad["mask_after"] = float(session.weights.mask)
-    bad["iterations_after"] = int(session.config.optim.iterations)
+    bad["iterations_after"] = int(session.state.iterations)
     it = session.iteration
     await asyncio.to_thread(lambda: _wait(lambda: session.iteration >= it + 5 and studio.runner.state == "training"))
     bad["advanced"] = session.iteration >= it + 5 and studio.runner.state == "training"
@@ -478,7 +479,7 @@ def child_studio(out: Path) -> None:
     auth.ACCESS_LOG.setLevel(logging.INFO)
     ds = sphere_dataset(n_views=8, size=48, holdout=4, root=out.parent / "sphere")
     cfg = preset("fast")
-    cfg.init.kind, cfg.init.sphere_subdivisions, cfg.optim.iterations = "sphere", 2, 10**6
+    cfg = with_settings(cfg, {"init.kind": "sphere", "init.sphere_subdivisions": 2, "optim.iterations": 10**6})
     session = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
     front = auth.open_front(HOST, 8080, None, env={})  # a fresh namespace: 8080 is free
     opts = StudioOptions(autostart=True, eval_every=0, initial_mode="mesh only")  # the mesh is pushed while shown

@@ -20,6 +20,7 @@ import pytest
 from net_utils import free_port
 from net_utils import wait_until as _wait_until
 from studio.ui.browser import browser_missing
+from studio.overrides import with_settings
 
 REASON = browser_missing()
 pytestmark = pytest.mark.skipif(REASON is not None, reason=f"no headless browser: {REASON}")
@@ -50,9 +51,9 @@ def test_studio_in_headless_chromium(tmp_path):
     t_start = time.monotonic()
     ds = sphere_dataset(n_views=8, size=48, holdout=4, root=tmp_path / "sphere")
     cfg = preset("fast")
-    cfg.init.kind = "sphere"
-    cfg.init.sphere_subdivisions = 2
-    cfg.optim.iterations = 100_000
+    cfg = with_settings(cfg, {"init.kind": "sphere"})
+    cfg = with_settings(cfg, {"init.sphere_subdivisions": 2})
+    cfg = with_settings(cfg, {"optim.iterations": 100_000})
     session = ReconstructionSession.from_dataset(ds, cfg)
     # Training starts from the page (step 3) so that the browser's software WebGL has the CPU
     # to itself while it loads.
@@ -194,7 +195,7 @@ def test_the_studio_through_the_token_url_in_headless_chromium(tmp_path):
 
     ds = sphere_dataset(n_views=6, size=32, holdout=3, root=tmp_path / "sphere")
     cfg = preset("fast")
-    cfg.init.kind, cfg.init.sphere_subdivisions, cfg.optim.iterations = "sphere", 1, 100_000
+    cfg = with_settings(cfg, {"init.kind": "sphere", "init.sphere_subdivisions": 1, "optim.iterations": 100_000})
     front = open_front("127.0.0.1", free_port(), token="browser-test-token")  # a given token applies on loopback too
     assert front.proxy is not None and "token=browser-test-token" in front.url
     studio = Studio(ReconstructionSession.from_dataset(ds, cfg), ds, port=front.server.get_port(),

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from studio.overrides import with_settings
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA is not available on this machine")
 
@@ -22,9 +23,9 @@ def _run(ds, device: str):
     from studio.nds.session import ReconstructionSession
 
     cfg = preset("default")
-    cfg.optim.iterations = 1000
-    cfg.remesh.iterations = (500,)
-    cfg.optim.precision = "fp32"
+    cfg = with_settings(cfg, {"optim.iterations": 1000})
+    cfg = with_settings(cfg, {"remesh.iterations": (500,)})
+    cfg = with_settings(cfg, {"optim.precision": "fp32"})
     s = ReconstructionSession.from_dataset(ds, cfg, device=device, log=lambda m: None)
     for _ in range(ITERATIONS):
         s.step()

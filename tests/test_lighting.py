@@ -16,6 +16,7 @@ from studio.nds.config import preset
 from studio.nds.session import ReconstructionError, ReconstructionSession
 from studio.nds.shader import NeuralShader, ShaderConfig, light_features, load_shader, save_shader, shade
 from studio.trainer import Trainer
+from studio.overrides import with_settings
 
 
 def test_light_features_are_lambert_and_phong_cosines():
@@ -111,13 +112,13 @@ def random_sun_scene(tmp_path_factory):
 def _fit_shader(root, ds, lighting, cosines=False, iterations=600):
     """Only the shader learns, on the true surface (frozen); returns (session, held-out L1)."""
     cfg = preset("default")
-    cfg.lighting = lighting
-    cfg.shader.light_cosines = cosines
-    cfg.init.kind = "mesh"
-    cfg.init.mesh = root / "gt_mesh.ply"
-    cfg.optim.iterations, cfg.optim.lr_vertices = iterations, 0.0
-    cfg.remesh.iterations = ()
-    cfg.polish.steps = 0  # NDS's own shader training is what is compared
+    cfg = with_settings(cfg, {"lighting": lighting})
+    cfg = with_settings(cfg, {"shader.light_cosines": cosines})
+    cfg = with_settings(cfg, {"init.kind": "mesh"})
+    cfg = with_settings(cfg, {"init.mesh": root / "gt_mesh.ply"})
+    cfg = with_settings(cfg, {"optim.iterations": iterations, "optim.lr_vertices": 0.0})
+    cfg = with_settings(cfg, {"remesh.iterations": ()})
+    cfg = with_settings(cfg, {"polish.steps": 0})  # NDS's own shader training is what is compared
     s = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
     Trainer(s).run()
     ho, err = ds.heldout, []
@@ -156,8 +157,8 @@ def test_light_input_without_lights_is_a_clear_error(tmp_path):
     _light_scene(root, n_views=4, size=32)
     ds = load_dataset(root)
     cfg = preset("default")
-    cfg.shader.light_input = True
-    cfg.init.hull_resolution = 16
+    cfg = with_settings(cfg, {"shader.light_input": True})
+    cfg = with_settings(cfg, {"init.hull_resolution": 16})
     with pytest.raises(ReconstructionError, match="records none"):
         ReconstructionSession.from_dataset(ds, cfg)
 
@@ -180,7 +181,7 @@ def test_studio_renders_novel_views_under_the_users_sun(random_sun_scene):
 
     root, ds = random_sun_scene
     cfg = preset("fast")
-    cfg.init.kind, cfg.init.mesh = "mesh", root / "gt_mesh.ply"
+    cfg = with_settings(cfg, {"init.kind": "mesh", "init.mesh": root / "gt_mesh.ply"})
     session = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
     Trainer(session).run(150)  # long enough that the head has learnt the sun (difference 0.0117 in bf16 after 60)
     st = Studio(session, ds, port=free_port(), options=StudioOptions(autostart=False, eval_every=0)).start()

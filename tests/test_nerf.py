@@ -23,6 +23,7 @@ from studio.nerf.field import RadianceField, load_field, read_field_checkpoint, 
 from studio.nerf.hashgrid import GridLayout, grid_layout, hash_encode, hash_encode_jacobian, hash_encode_reference
 from studio.nerf.render import composite, pixel_rays, ray_box, transmittance
 from studio.trainer import Trainer
+from studio.overrides import with_settings
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -125,7 +126,7 @@ def test_hash_encoding_gradients_match_finite_differences(layout: GridLayout):
 def test_field_normal_is_minus_the_density_gradient_direction():
     torch.manual_seed(0)
     cfg = NerfConfig()
-    cfg.grid.log2_table_size, cfg.grid.finest_resolution = 12, 64
+    cfg = with_settings(cfg, {"grid.log2_table_size": 12, "grid.finest_resolution": 64})
     f = RadianceField(cfg.grid, cfg.field).double()
     torch.nn.init.normal_(f.encoding.table, std=0.5)
     x = (torch.rand(20, 3, dtype=torch.float64) * 1.6 - 0.8).requires_grad_()
@@ -175,13 +176,13 @@ def test_ray_box_entry_and_exit():
 # ---------------------------------------------------------------------------------- a tiny fit
 def _tiny_config() -> NerfConfig:
     cfg = NerfConfig(preset="test")
-    cfg.optim.iterations = 160
-    cfg.optim.rays = 512
-    cfg.optim.lr_warmup = 20
-    cfg.grid.levels, cfg.grid.log2_table_size, cfg.grid.finest_resolution = 8, 13, 96
-    cfg.field.density_hidden = cfg.field.color_hidden = 32
-    cfg.occupancy.resolution, cfg.occupancy.warmup, cfg.occupancy.update_every = 48, 40, 8
-    cfg.mesh.voxel_pixels = 1.0
+    cfg = with_settings(cfg, {"optim.iterations": 160})
+    cfg = with_settings(cfg, {"optim.rays": 512})
+    cfg = with_settings(cfg, {"optim.lr_warmup": 20})
+    cfg = with_settings(cfg, {"grid.levels": 8, "grid.log2_table_size": 13, "grid.finest_resolution": 96,
+                              "field.density_hidden": 32, "field.color_hidden": 32,
+                              "occupancy.resolution": 48, "occupancy.warmup": 40, "occupancy.update_every": 8})
+    cfg = with_settings(cfg, {"mesh.voxel_pixels": 1.0})
     return cfg
 
 
@@ -220,7 +221,7 @@ def test_the_density_normal_is_a_colour_input_exactly_when_the_sun_is(tiny):
 
     def field_inputs(lights, lighting="auto", normal_input=None):
         cfg = _tiny_config()
-        cfg.lighting, cfg.field.normal_input = lighting, normal_input
+        cfg = with_settings(cfg, {"lighting": lighting, "field.normal_input": normal_input})
         f = NerfSession(img, mask, cams, bbox, cfg, light_dirs=lights).field.config
         return f.light_input, f.normal_input
 
@@ -362,11 +363,11 @@ def test_marching_cubes_mesh_matches_the_masks(tiny):
     assert s.mesh_info["train_iou"] > 0.9 and s.mesh_info["faces_marching_cubes"] == len(F)
     # With a face budget the mesh is decimated and still matches the masks.
     budget, kept = len(F) // 3, s.config.mesh.max_faces
-    s.config.mesh.max_faces, s._mesh = budget, None
+    s.config, s._mesh = with_settings(s.config, {"mesh.max_faces": budget}), None
     try:
         V2, F2 = s.mesh_world()
     finally:
-        s.config.mesh.max_faces, s._mesh = kept, None
+        s.config, s._mesh = with_settings(s.config, {"mesh.max_faces": kept}), None
     assert 0.8 * budget <= len(F2) <= budget and s.mesh_info["faces_marching_cubes"] == len(F)
     snap = RenderSnapshot(s.norm.to_norm(torch.tensor(V2)), torch.tensor(F2, dtype=torch.int64), None, s.norm)
     ious2 = [mask_iou(snap.render(cams[i], "mask")["mask"], mask[i].numpy() > 0.5) for i in range(0, 12, 3)]
@@ -538,7 +539,7 @@ def test_run_folder_and_checkpoint_round_trip_in_a_fresh_process(tiny, tmp_path)
 
 def test_field_checkpoint_is_self_describing(tmp_path):
     cfg = NerfConfig()
-    cfg.grid.log2_table_size, cfg.field.light_input = 10, True
+    cfg = with_settings(cfg, {"grid.log2_table_size": 10, "field.light_input": True})
     f = RadianceField(cfg.grid, cfg.field)
     p = save_field(f, tmp_path / "field.pt", {"center": [0.0, 0.0, 0.0], "scale": 2.0}, {"note": "x"})
     data = read_field_checkpoint(p)
@@ -560,7 +561,7 @@ def test_config_round_trip_and_the_package_stays_apart_from_the_cli_and_ui():
     from import_graph import import_graph
 
     cfg = NerfConfig()
-    cfg.optim.iterations, cfg.field.normal_input = 7, True
+    cfg = with_settings(cfg, {"optim.iterations": 7, "field.normal_input": True})
     assert nerf_config_from_dict(json.loads(json.dumps(nerf_config_to_dict(cfg)))) == cfg
     graph = import_graph(ROOT)
     for mod, deps in graph.items():

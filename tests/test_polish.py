@@ -17,6 +17,7 @@ from studio.nds.polish import cosine_lr, gbuffer_samples
 from studio.nds.config import preset, scale_iterations
 from studio.nds.session import ReconstructionSession
 from studio.trainer import Trainer
+from studio.overrides import with_settings
 
 
 def test_samples_are_the_first_surface_hits_of_the_pixel_rays():
@@ -69,8 +70,8 @@ def trained(tmp_path_factory):
     root, _ = make_scene(tmp_path_factory.mktemp("polish") / "scene", n_views=16, size=64)
     ds = load_dataset(root, holdout=4)
     cfg = scale_iterations(preset("default"), 150)
-    cfg.init.hull_resolution = 16
-    cfg.polish.steps = 0
+    cfg = with_settings(cfg, {"init.hull_resolution": 16})
+    cfg = with_settings(cfg, {"polish.steps": 0})
     s = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
     Trainer(s).run()
     return ds, s
@@ -87,7 +88,7 @@ def test_polish_predicts_heldout_views_better_and_leaves_the_mesh(trained):
     ds, s = trained
     before = _heldout_psnr(s, ds)
     V0, F0 = s.vertices.clone(), s.faces.clone()
-    s.config.polish.steps, s.config.polish.batch, s.config.polish.epochs = 150, 4096, 0.0  # a length in steps
+    s.config = with_settings(s.config, {"polish.steps": 150, "polish.batch": 4096, "polish.epochs": 0.0})  # a length in steps
     assert s.polish_pending
     seen = []
     s.polish(lambda k, loss: seen.append((k, loss)))
@@ -104,7 +105,7 @@ def test_polish_predicts_heldout_views_better_and_leaves_the_mesh(trained):
     s2 = ReconstructionSession.from_dataset(ds, s.config, log=lambda m: None)
     s2.load_state_dict(state)
     assert s2.polished_at == s.iteration and not s2.polish_pending
-    s2.config.optim.iterations += 1
+    s2.set_schedule(iterations=s2.state.iterations + 1)
     s2.step()
     assert s2.polish_pending
 
@@ -113,7 +114,7 @@ def test_polish_steps_scale_with_the_iterations_and_zero_turns_it_off():
     assert preset("default").polish.steps == 1000
     assert scale_iterations(preset("default"), 200).polish.steps == 100
     cfg = preset("default")
-    cfg.polish.steps = 0
+    cfg = with_settings(cfg, {"polish.steps": 0})
     assert scale_iterations(cfg, 200).polish.steps == 0
 
 
@@ -133,8 +134,8 @@ def test_an_epoch_polish_runs_its_computed_steps_and_decays_to_zero(tmp_path):
     root, _ = make_scene(tmp_path / "scene", n_views=6, size=32)
     ds = load_dataset(root)
     cfg = scale_iterations(preset("default"), 20)
-    cfg.remesh.iterations = ()
-    cfg.polish.batch, cfg.polish.epochs = 512, 1.5
+    cfg = with_settings(cfg, {"remesh.iterations": ()})
+    cfg = with_settings(cfg, {"polish.batch": 512, "polish.epochs": 1.5})
     s = ReconstructionSession.from_dataset(ds, cfg, log=lambda m: None)
     Trainer(s).run()
     assert not s.polish_pending and s.polished_at == 20

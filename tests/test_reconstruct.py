@@ -16,7 +16,7 @@ from scene_utils import make_scene
 from studio.data import load_dataset
 from studio.metrics import surface_metrics
 from studio.nds.config import PRESETS, config_from_dict, preset
-from studio.overrides import apply_overrides, config_to_dict
+from studio.overrides import apply_overrides, config_to_dict, with_settings
 from studio.nds.session import ReconstructionSession
 from studio.trainer import Trainer
 
@@ -25,12 +25,11 @@ def _session(tmp_path, iterations=300, **kw):
     root, gt = make_scene(tmp_path / "scene", n_views=12, size=64)
     ds = load_dataset(root)
     cfg = preset("default")
-    cfg.optim.iterations = iterations
-    cfg.remesh.iterations = (100, 200)
-    cfg.init.hull_resolution = 16
-    cfg.polish.steps = 0  # the geometry is what these tests check; test_polish.py covers the polish
-    for k, v in kw.items():
-        setattr(cfg.optim, k, v)
+    cfg = with_settings(cfg, {"optim.iterations": iterations})
+    cfg = with_settings(cfg, {"remesh.iterations": (100, 200)})
+    cfg = with_settings(cfg, {"init.hull_resolution": 16})
+    cfg = with_settings(cfg, {"polish.steps": 0})  # the geometry is what these tests check; test_polish.py covers the polish
+    cfg = with_settings(cfg, {f"optim.{k}": v for k, v in kw.items()})
     logs = []
     s = ReconstructionSession.from_dataset(ds, cfg, log=logs.append)
     return s, gt, logs
@@ -58,10 +57,8 @@ def test_optimization_reduces_surface_distance_from_the_visual_hull(tmp_path):
 def test_settings_change_between_steps_and_reset(tmp_path):
     s, _, _ = _session(tmp_path, iterations=10)
     s.step()
-    s.weights.mask = 0.0
-    s.weights.shading = 0.0
-    s.weights.laplacian = 0.0
-    s.weights.normal = 0.0
+    for key in ("mask", "shading", "laplacian", "normal"):
+        s.set_weight(key, 0.0)
     r = s.step()
     assert r.losses["total"] == 0.0  # the new weights were used
     s.set_lr(vertices=0.5, shader=0.25)
@@ -110,7 +107,7 @@ def test_session_state_round_trip_is_exact(tmp_path):
 
 def test_config_dict_round_trip():
     cfg = preset("fast")
-    cfg.remesh.iterations = (3, 7)
+    cfg = with_settings(cfg, {"remesh.iterations": (3, 7)})
     again = config_from_dict(json.loads(json.dumps(config_to_dict(cfg))))
     assert again == cfg
 
@@ -172,6 +169,7 @@ import os, runpy, sys, time
 pad, hold_at, hold_when, held = float(sys.argv[1]), int(sys.argv[2]), sys.argv[3], sys.argv[4]
 sys.argv = [sys.argv[0]] + sys.argv[5:]
 from studio.nds.session import ReconstructionSession
+from studio.overrides import with_settings
 step = ReconstructionSession.step
 def gated_step(self, *args, **kwargs):
     r = step(self, *args, **kwargs)
@@ -325,8 +323,8 @@ def test_a_run_folder_written_by_release_5e9e8b3_still_loads(tmp_path):
 
 def test_remesh_never_goes_below_the_pixel_floor(tmp_path):
     s, _, _ = _session(tmp_path, iterations=20, precision="fp32")
-    s.config.remesh.min_edge_pixels = 1.0
-    s.config.remesh.edge_length_factor = 0.01  # asks for edges far below a pixel
+    s.config = with_settings(s.config, {"remesh.min_edge_pixels": 1.0})
+    s.set_schedule(edge_length_factor=0.01)  # asks for edges far below a pixel
     from studio.geometry import mean_edge_length
 
     assert s.remesh()

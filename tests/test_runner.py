@@ -24,6 +24,7 @@ from studio.nds.session import ReconstructionSession
 from studio.runfolder import RunInfo
 from studio.ui.demo import sphere_dataset
 from studio.ui.runner import Runner, RunnerOptions
+from studio.overrides import with_settings
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,11 +36,11 @@ def dataset(tmp_path_factory):
 
 def make_session(ds, iterations: int = 10_000) -> ReconstructionSession:
     cfg = preset("fast")
-    cfg.init.kind = "sphere"
-    cfg.init.sphere_subdivisions = 2
-    cfg.optim.iterations = iterations
-    cfg.remesh.iterations = (15, 40)
-    cfg.polish.steps, cfg.polish.batch, cfg.polish.epochs = 5, 1024, 0.0
+    cfg = with_settings(cfg, {"init.kind": "sphere"})
+    cfg = with_settings(cfg, {"init.sphere_subdivisions": 2})
+    cfg = with_settings(cfg, {"optim.iterations": iterations})
+    cfg = with_settings(cfg, {"remesh.iterations": (15, 40)})
+    cfg = with_settings(cfg, {"polish.steps": 5, "polish.batch": 1024, "polish.epochs": 0.0})
     return ReconstructionSession.from_dataset(ds, cfg, profile=True)
 
 
@@ -85,7 +86,7 @@ def test_gui_callbacks_racing_the_training_thread(dataset):
     (remeshes included): no thread fails, every intermediate state is consistent, and the
     runner trains on afterwards."""
     session = make_session(dataset)
-    session.config.optim.iterations = 60
+    session.set_schedule(iterations=60)
     runner = Runner(session, dataset, RunnerOptions(autostart=True, eval_every=7, eval_resolution=32, mesh_hz=50.0)).start()
     failures: list[str] = []
     ops = {
@@ -203,7 +204,7 @@ def test_the_runner_checkpoints_the_run_while_it_trains(dataset, tmp_path):
     from studio.runfolder import load_run, load_session_state
 
     session = make_session(dataset, iterations=30)
-    session.config.remesh.iterations = (15,)
+    session.set_schedule(remesh_at=(15,))
     out = tmp_path / "autosave"
     runner = Runner(session, dataset, RunnerOptions(autostart=False, eval_every=0, checkpoint_seconds=0.0),
                     RunInfo(str(dataset.root)), autosave_dir=out).start()

@@ -82,7 +82,7 @@ def test_the_runner_drives_a_nerf_session(scene, tmp_path):
         assert runner.remesh_now() is False
         runner.set_lr(lr=5e-3, lr_final=1e-4)
         runner.set_weight("opacity", 2.0)
-        assert (session.config.optim.lr, session.config.optim.lr_final, session.config.loss.opacity) == (5e-3, 1e-4, 2.0)
+        assert (session.state.lr, session.state.lr_final, session.state.loss.opacity) == (5e-3, 1e-4, 2.0)
         with pytest.raises(ValueError, match="weights"):
             runner.set_weight("laplacian", 1.0)
         assert runner.resume() and wait_until(lambda: runner.state == "completed", timeout=60)
@@ -137,7 +137,7 @@ def test_the_studio_shows_a_nerf_session_with_its_own_panels(scene, tmp_path):
         assert p.plots.terms == NERF_LOSS_TERMS and p.export.download_shader is None
         assert p.run.reset.label == "Reset to the initial field"
         p.nerf.lr.value = 3e-3  # a GUI edit reaches the session
-        assert st.session.config.optim.lr == pytest.approx(3e-3)
+        assert st.session.state.lr == pytest.approx(3e-3)
         p.run.button.value = True  # "Start", as a click
         assert wait_until(lambda: st.runner.state == "completed", timeout=60)
         assert wait_until(lambda: st._pushed[0] == st.runner.published.version, timeout=10)  # the mesh reached the scene

@@ -17,16 +17,17 @@ from studio.nds.session import ReconstructionSession  # noqa: E402
 from studio.runfolder import RunFolder  # noqa: E402
 from studio.ui import Studio, StudioOptions  # noqa: E402
 from studio.ui.demo import sphere_dataset  # noqa: E402
+from studio.overrides import with_settings
 
 
 def _session(ds) -> ReconstructionSession:
     cfg = preset("fast")
-    cfg.init.kind = "sphere"
-    cfg.init.sphere_subdivisions = 2
-    cfg.optim.iterations = 20
-    cfg.remesh.iterations = ()
-    cfg.polish.steps, cfg.polish.batch, cfg.polish.epochs = 5, 2048, 0.0
-    cfg.texture.steps = 20
+    cfg = with_settings(cfg, {"init.kind": "sphere"})
+    cfg = with_settings(cfg, {"init.sphere_subdivisions": 2})
+    cfg = with_settings(cfg, {"optim.iterations": 20})
+    cfg = with_settings(cfg, {"remesh.iterations": ()})
+    cfg = with_settings(cfg, {"polish.steps": 5, "polish.batch": 2048, "polish.epochs": 0.0})
+    cfg = with_settings(cfg, {"texture.steps": 20})
     return ReconstructionSession.from_dataset(ds, cfg)
 
 

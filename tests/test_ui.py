@@ -24,6 +24,7 @@ from studio.ui import RenderOptions, Studio, StudioOptions, camera_from_viser  #
 from studio.ui.panels.remesh import parse_schedule  # noqa: E402
 from studio.ui.demo import sphere_dataset  # noqa: E402
 from studio.ui.render_thread import VISER_MAX_DEPTH, ClientRenderer, background_depth  # noqa: E402
+from studio.overrides import with_settings
 
 
 from conftest import FakeClock, holds_for, wait_until  # noqa: E402
@@ -37,10 +38,10 @@ def dataset(tmp_path_factory):
 
 def make_session(ds) -> ReconstructionSession:
     cfg = preset("fast")
-    cfg.init.kind = "sphere"
-    cfg.init.sphere_subdivisions = 2
-    cfg.optim.iterations = 10_000
-    cfg.polish.steps, cfg.polish.batch, cfg.polish.epochs = 15, 2048, 0.0  # a short shader polish (15 steps) whenever training completes
+    cfg = with_settings(cfg, {"init.kind": "sphere"})
+    cfg = with_settings(cfg, {"init.sphere_subdivisions": 2})
+    cfg = with_settings(cfg, {"optim.iterations": 10_000})
+    cfg = with_settings(cfg, {"polish.steps": 15, "polish.batch": 2048, "polish.epochs": 0.0})  # a short shader polish (15 steps) whenever training completes
     return ReconstructionSession.from_dataset(ds, cfg, profile=True)
 
 
@@ -120,14 +121,14 @@ def test_a_gui_edit_gets_the_session_lock_while_training_runs(studio):
 def test_gui_remesh_controls_and_iterations(studio):
     s = studio.session
     studio.panels.remesh.schedule.value = "30, 10 20"
-    assert s.config.remesh.iterations == (10, 20, 30)
+    assert s.state.remesh_at == (10, 20, 30)
     studio.panels.remesh.schedule.value = "10, banana"  # rejected: the schedule stays and the text reverts
-    assert s.config.remesh.iterations == (10, 20, 30)
+    assert s.state.remesh_at == (10, 20, 30)
     assert studio.panels.remesh.schedule.value == "10, 20, 30"
     studio.panels.remesh.edge_factor.value = 0.7
-    assert s.config.remesh.edge_length_factor == pytest.approx(0.7)
+    assert s.state.edge_length_factor == pytest.approx(0.7)
     studio.panels.run.iterations.value = 123
-    assert s.config.optim.iterations == 123
+    assert s.state.iterations == 123 and s.config.optim.iterations != 123  # the recipe stays
     with pytest.raises(ValueError, match="-5"):
         parse_schedule("-5")
 
@@ -497,7 +498,7 @@ def test_save_run_writes_a_loadable_run_folder(studio, tmp_path):
     cfg_dict = json.loads((out / "config.json").read_text())
     assert cfg_dict["run"]["data"].endswith("sphere") and cfg_dict["run"]["holdout"] == 4 and cfg_dict["iteration"] == 1
     cfg = config_from_dict(cfg_dict["recon"])
-    assert cfg.remesh.iterations == studio.session.config.remesh.iterations
+    assert cfg.remesh.iterations == studio.session.config.remesh.iterations  # the recipe
     # the GUI's button writes the same layout into the folder typed in the run folder field,
     # resolved inside the runs root (the fixture's run_dir is tmp_path / "run")
     assert studio.runs_root == tmp_path.resolve()

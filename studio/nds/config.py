@@ -15,10 +15,11 @@ from typing import Callable, Literal
 from studio.nds.losses import LossWeights
 from studio.nds.polish import PolishConfig
 from studio.nds.shader import ShaderConfig
+from studio.overrides import with_settings
 from studio.texture.stage import TextureConfig
 
 
-@dataclass
+@dataclass(frozen=True)
 class InitConfig:
     """Initial mesh."""
 
@@ -32,7 +33,7 @@ class InitConfig:
     """Mesh file (any trimesh-readable format, world units) for ``kind=mesh``."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class OptimConfig:
     """Gradient descent (NDS Sec. 4 of the supplementary: Adam, 1e-3 for both)."""
 
@@ -53,7 +54,7 @@ class OptimConfig:
     """Skip back faces when rasterizing (exact for the closed meshes NDS optimizes)."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class RemeshConfig:
     """Coarse-to-fine remeshing (NDS: at 500/1000/1500, half the mean edge length)."""
 
@@ -79,7 +80,7 @@ class RemeshConfig:
     of 0.63 px (34k -> 130k faces)."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class ReconConfig:
     """Everything a reconstruction needs; saved as ``config.json`` with each run."""
 
@@ -104,29 +105,21 @@ class ReconConfig:
 
 def _preset_nds() -> ReconConfig:
     # Neural Deferred Shading as published: the dataclass defaults (NDS's shader, 75 % of the
-    # covered pixels shaded every iteration), without this project's shader polish.
-    c = ReconConfig(preset="nds")
-    c.polish.steps = 0
-    c.texture.enabled = False  # NDS has no texture: its appearance is the shader alone
-    return c
+    # covered pixels shaded every iteration), without this project's shader polish, and no
+    # texture: NDS's appearance is the shader alone.
+    return with_settings(ReconConfig(preset="nds"), {"polish.steps": 0, "texture.enabled": False})
 
 
 def _preset_default() -> ReconConfig:
     # NDS's schedule and losses with five changes, each measured for time and held-out quality
-    # (README "Performance", the lever table): a 128-wide shader (NDS: 256; 3.1x fewer FLOPs a
+    # (docs/performance.md, the lever table): a 128-wide shader (NDS: 256; 3.1x fewer FLOPs a
     # point) without NDS's linear output layer in its positional part (the same functions, 16 %
     # fewer FLOPs), at most 8192 shaded pixels an iteration (NDS's 75 % is ~30k at 400x300), no
     # remesh to edges under a pixel, and the shader polish (not in NDS), 10 passes over the
     # samples at twice NDS's step size.
-    c = ReconConfig(preset="default")
-    c.shader.hidden_features = 128
-    c.shader.linear_output = False
-    c.weights.shading_pixels = 8192
-    c.remesh.min_edge_pixels = 1.0
-    c.polish.batch = 16384
-    c.polish.epochs = 10.0
-    c.polish.lr = 2e-3
-    return c
+    return with_settings(ReconConfig(preset="default"), {
+        "shader.hidden_features": 128, "shader.linear_output": False, "weights.shading_pixels": 8192,
+        "remesh.min_edge_pixels": 1.0, "polish.batch": 16384, "polish.epochs": 10.0, "polish.lr": 2e-3})
 
 
 def _preset_fast() -> ReconConfig:
@@ -135,27 +128,20 @@ def _preset_fast() -> ReconConfig:
     # at ~150k faces cost as much as the first three quarters together (dtu_scan65_400, 700
     # iterations: 138 s = 0.38x of default's time uncapped, 119 s = 0.33x capped).
     c = _preset_default()
-    c.preset = "fast"
-    c.optim.iterations = 640
-    c.remesh.iterations = (160, 320, 480)
-    c.polish.epochs *= 640 / 2000  # the same share of the schedule as default's over 2000 iterations
-    c.remesh.max_faces = 60_000
-    c.texture.steps = 100
-    return c
+    return with_settings(c, {"preset": "fast", "optim.iterations": 640, "remesh.iterations": (160, 320, 480),
+                             # the same share of the schedule as default's over 2000 iterations
+                             "polish.epochs": c.polish.epochs * 640 / 2000,
+                             "remesh.max_faces": 60_000, "texture.steps": 100})
 
 
 def _preset_silhouette_only() -> ReconConfig:
     # LEO's baseline: one sphere (no remeshing) deformed by a silhouette loss with smoothness and
     # edge-length regularizers only (LEO Sec. 3.3; PyTorch3D's mesh-fitting recipe, edge weight 1).
-    # Kept from NDS: Adam and 2000 iterations (LEO: SGD lr 1.2, 15,000 iterations).
-    c = ReconConfig(preset="silhouette-only")
-    c.init.kind = "sphere"
-    c.init.sphere_subdivisions = 4
-    c.weights.shading = 0.0
-    c.weights.edge = 1.0
-    c.remesh.iterations = ()
-    c.texture.enabled = False  # a silhouette fit: no appearance to bake
-    return c
+    # Kept from NDS: Adam and 2000 iterations (LEO: SGD lr 1.2, 15,000 iterations). No texture:
+    # a silhouette fit has no appearance to bake.
+    return with_settings(ReconConfig(preset="silhouette-only"), {
+        "init.kind": "sphere", "init.sphere_subdivisions": 4, "weights.shading": 0.0, "weights.edge": 1.0,
+        "remesh.iterations": (), "texture.enabled": False})
 
 
 PRESETS: dict[str, Callable[[], ReconConfig]] = {
@@ -175,19 +161,19 @@ def preset(name: str) -> ReconConfig:
 
 
 def scale_iterations(cfg: ReconConfig, iterations: int) -> ReconConfig:
-    """Set the iteration count and scale the remesh schedule (same mix of mesh sizes) and the
-    shader polish's steps with it."""
+    """``cfg`` with ``iterations`` iterations, the remesh schedule scaled with them (same mix of
+    mesh sizes) and the shader polish's steps too: a new config."""
     s = iterations / cfg.optim.iterations
-    cfg.remesh.iterations = tuple(int(round(i * s)) for i in cfg.remesh.iterations)
-    if cfg.polish.steps:
-        cfg.polish.steps = max(1, int(round(cfg.polish.steps * s)))
-    cfg.polish.epochs *= s
-    cfg.optim.iterations = iterations
-    return cfg
+    return with_settings(cfg, {
+        "remesh.iterations": tuple(int(round(i * s)) for i in cfg.remesh.iterations),
+        "polish.steps": max(1, int(round(cfg.polish.steps * s))) if cfg.polish.steps else 0,
+        "polish.epochs": cfg.polish.epochs * s,
+        "optim.iterations": iterations})
 
 
 def config_from_dict(d: dict) -> ReconConfig:
-    cfg = ReconConfig()
+    """The inverse of ``config_to_dict``: unknown keys are ignored, missing ones default."""
+    sections = {}
     for section, cls in (("init", InitConfig), ("optim", OptimConfig), ("remesh", RemeshConfig), ("weights", LossWeights), ("shader", ShaderConfig),
                          ("polish", PolishConfig), ("texture", TextureConfig)):
         vals = dict(d.get(section, {}))
@@ -197,8 +183,6 @@ def config_from_dict(d: dict) -> ReconConfig:
             vals["iterations"] = tuple(vals["iterations"])
         if section == "init" and vals.get("mesh"):
             vals["mesh"] = Path(vals["mesh"])
-        setattr(cfg, section, cls(**vals))
-    cfg.preset = d.get("preset", "default")
-    cfg.seed = int(d.get("seed", 0))
-    cfg.lighting = d.get("lighting", "auto")
-    return cfg
+        sections[section] = cls(**vals)
+    return ReconConfig(preset=d.get("preset", "default"), seed=int(d.get("seed", 0)), lighting=d.get("lighting", "auto"),
+                       **sections)

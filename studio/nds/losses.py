@@ -31,7 +31,7 @@ __all__ = [
 ]
 
 
-@dataclass
+@dataclass(frozen=True)
 class LossWeights:
     """Initial weights of the NDS objective terms (NDS paper, Sec. 4)."""
 

@@ -25,7 +25,7 @@ from studio.geometry import vertex_normals
 from studio.render import interpolate_packed, rasterize
 
 
-@dataclass
+@dataclass(frozen=True)
 class PolishConfig:
     """Shader polish after the last iteration (not in NDS; see ``studio/nds/polish.py``)."""
 

@@ -25,7 +25,8 @@ from torch import Tensor
 
 from studio.cameras import Cameras
 from studio.nds.config import ReconConfig, config_from_dict
-from studio.overrides import config_to_dict
+from studio.nds.state import MeshRunState
+from studio.overrides import config_to_dict, with_settings
 from studio.geometry import MeshTopology, face_cross, mean_edge_length, safe_remesh, vertex_normals
 from studio.geometry.visual_hull import load_init_mesh, sphere_mesh, visual_hull
 from studio.locks import WaitAwareRLock
@@ -95,8 +96,8 @@ class ReconstructionSession(MessageLog):
         profile: bool = True,
         light_dirs: Tensor | None = None,
     ) -> None:
-        # the session's own copy: GUI edits and the light switch never reach the caller's config
-        self.config = copy.deepcopy(config) if config is not None else ReconConfig()
+        # the recipe, frozen; what changes while the run goes is ``self.state`` (studio.nds.state)
+        self.config = config if config is not None else ReconConfig()
         self.device = torch.device(device)
         self.lock = WaitAwareRLock()  # re-entrant; knows whether a GUI thread waits (studio.locks)
         self.messages: list[str] = []
@@ -129,13 +130,11 @@ class ReconstructionSession(MessageLog):
         self.generator = torch.Generator().manual_seed(self.config.seed)
         torch.manual_seed(self.config.seed)
         self.shader = NeuralShader(self.config.shader).to(self.device)
-        self.lr_shader = self.config.optim.lr_shader  # running step size (halved by a roll-back), like lr_vertices
+        self.state = MeshRunState.from_config(self.config)
         self.shader_optimizer = fused_adam(self.shader.parameters(), self.lr_shader)
         self.topology_version = 0  # +1 with every new face list (remesh, reset, resume)
         self._set_mesh(V0, F0)
         self.iteration = 0
-        self.weights = copy.deepcopy(self.config.weights)  # running weights (x4 after remeshing)
-        self.lr_vertices = self.config.optim.lr_vertices
         self._new_vertex_optimizer()
         self.history: dict[str, list[float]] = {k: [] for k in ("iteration",) + LOSS_TERMS}
         self.last_views: list[int] = []
@@ -171,8 +170,40 @@ class ReconstructionSession(MessageLog):
                 )
             return None
         L = checked_lights(light_dirs, self.n_views, self.device, ReconstructionError)
-        cfg.shader.light_input = True
+        self.config = with_settings(cfg, {"shader.light_input": True})  # the data's lights decide it
         return L
+
+    # the running values (``self.state``) under the names the loop, the studio and the tests use
+    @property
+    def weights(self) -> LossWeights:
+        """The running loss weights (``state.weights``; frozen: :meth:`set_weight` changes one)."""
+        return self.state.weights
+
+    @property
+    def lr_vertices(self) -> float:
+        return self.state.lr_vertices
+
+    @property
+    def lr_shader(self) -> float:
+        return self.state.lr_shader
+
+    def set_weight(self, key: str, value: float) -> None:
+        """Set one running loss weight (``LossWeights`` field ``key``)."""
+        if key not in {f.name for f in dataclasses.fields(LossWeights)}:
+            raise ValueError(f"no loss weight {key!r}")
+        with self.lock:
+            self.state.weights = dataclasses.replace(self.state.weights, **{key: float(value)})
+
+    def set_schedule(self, iterations: int | None = None, remesh_at: tuple[int, ...] | None = None,
+                     edge_length_factor: float | None = None) -> None:
+        """Change the training's length or the remesh schedule while the run goes (the studio)."""
+        with self.lock:
+            if iterations is not None:
+                self.state.iterations = int(iterations)
+            if remesh_at is not None:
+                self.state.remesh_at = tuple(int(i) for i in remesh_at)
+            if edge_length_factor is not None:
+                self.state.edge_length_factor = float(edge_length_factor)
 
     @property
     def light_camera(self) -> Tensor | None:
@@ -229,11 +260,11 @@ class ReconstructionSession(MessageLog):
     def set_lr(self, vertices: float | None = None, shader: float | None = None) -> None:
         with self.lock:
             if vertices is not None:
-                self.lr_vertices = float(vertices)
+                self.state.lr_vertices = float(vertices)
                 for g in self.vertex_optimizer.param_groups:
                     g["lr"] = self.lr_vertices
             if shader is not None:
-                self.lr_shader = float(shader)
+                self.state.lr_shader = float(shader)
                 for g in self.shader_optimizer.param_groups:
                     g["lr"] = self.lr_shader
 
@@ -243,11 +274,11 @@ class ReconstructionSession(MessageLog):
             torch.manual_seed(self.config.seed)
             self.generator = torch.Generator().manual_seed(self.config.seed)
             self.shader = NeuralShader(self.config.shader).to(self.device)
-            self.lr_shader = self.config.optim.lr_shader
+            # weights and step sizes restart; the schedule keeps what the user set
+            self.state.weights, self.state.lr_vertices = self.config.weights, self.config.optim.lr_vertices
+            self.state.lr_shader = self.config.optim.lr_shader
             self.shader_optimizer = fused_adam(self.shader.parameters(), self.lr_shader)
             self._set_mesh(*self.initial_mesh)
-            self.weights = copy.deepcopy(self.config.weights)
-            self.lr_vertices = self.config.optim.lr_vertices
             self._new_vertex_optimizer()
             self.iteration = 0
             self.remesh_count = 0
@@ -263,7 +294,7 @@ class ReconstructionSession(MessageLog):
         with self.lock, self.profiler("remeshing"):
             rc = self.config.remesh
             V = self.vertices
-            target = float(mean_edge_length(V, self.faces)) * rc.edge_length_factor
+            target = float(mean_edge_length(V, self.faces)) * self.state.edge_length_factor
             floor = rc.min_edge_pixels * self.pixel_footprint
             if target < floor:
                 self.log(f"iteration {self.iteration}: remesh target edge {target:.4g} is under {rc.min_edge_pixels:g} px; using {floor:.4g}")
@@ -274,9 +305,9 @@ class ReconstructionSession(MessageLog):
                 return False
             self._set_mesh(torch.as_tensor(V2), torch.as_tensor(F2))
             self._last_good = None
-            self.weights.laplacian *= rc.laplacian_factor
-            self.weights.normal *= rc.normal_factor
-            self.lr_vertices *= rc.lr_vertices_factor
+            w = self.state.weights
+            self.state.weights = dataclasses.replace(w, laplacian=w.laplacian * rc.laplacian_factor, normal=w.normal * rc.normal_factor)
+            self.state.lr_vertices *= rc.lr_vertices_factor
             self._new_vertex_optimizer()
             self.remesh_count += 1
             return True
@@ -348,7 +379,7 @@ class ReconstructionSession(MessageLog):
             t0 = time.perf_counter()
             prof = self.profiler
             remeshed = False
-            if self.iteration in set(self.config.remesh.iterations) and self.iteration > 0:
+            if self.iteration in set(self.state.remesh_at) and self.iteration > 0:
                 remeshed = self.remesh()
             with prof("iteration"):
                 with prof("sampling views"):
@@ -413,7 +444,7 @@ class ReconstructionSession(MessageLog):
     @property
     def polish_pending(self) -> bool:
         """Training is complete and the shader is not yet polished on its final mesh."""
-        return self.config.polish.steps > 0 and self.iteration >= self.config.optim.iterations and self.polished_at != self.iteration
+        return self.config.polish.steps > 0 and self.iteration >= self.state.iterations and self.polished_at != self.iteration
 
     def polish_step(self) -> float:
         """One shader step of the polish (``studio/nds/polish.py``) on the current, frozen mesh;
@@ -485,9 +516,7 @@ class ReconstructionSession(MessageLog):
                 "shader": self.shader.state_dict(),
                 "shader_optimizer": self.shader_optimizer.state_dict(),
                 "vertex_optimizer": self.vertex_optimizer.state_dict(),
-                "weights": dataclasses.asdict(self.weights),
-                "lr_vertices": self.lr_vertices,
-                "lr_shader": self.lr_shader,
+                "state": self.state.as_dict(),
                 "remesh_count": self.remesh_count,
                 "history": {k: list(v) for k, v in self.history.items()},
                 "polished_at": self.polished_at,
@@ -498,27 +527,32 @@ class ReconstructionSession(MessageLog):
                 "method": "mesh",
             })
 
-    def load_state_dict(self, s: dict) -> None:
-        """Continue from :meth:`state_dict`, its settings included (a state saved before they
-        were recorded keeps this session's)."""
+    def load_state_dict(self, s: dict, keep_settings: bool = False) -> None:
+        """Continue from :meth:`state_dict`.
+
+        By default the saved settings come with it (the studio's Resume; a state saved before
+        they were recorded keeps this session's). ``keep_settings``: this session's config stays
+        (``reconstruct --resume`` made it from the saved one plus the flags given explicitly),
+        and the running state follows it wherever the saved run had not changed a schedule
+        setting live (:meth:`MeshRunState.restore`)."""
         with self.lock:
             if s.get("method", "mesh") != "mesh":
                 raise ReconstructionError("not a mesh session state (a NeRF run's session.pt?)")
+            saved_config = self.config
             if isinstance(s.get("config"), dict):
-                light_input = self.config.shader.light_input
-                self.config = config_from_dict(s["config"])
-                self.config.shader.light_input = light_input  # the data's lights decide it (_lights)
+                # the data's lights decide the light input (_lights), not the saved value
+                saved_config = with_settings(config_from_dict(s["config"]), {"shader.light_input": self.config.shader.light_input})
+            if not keep_settings:
+                self.config = saved_config
+            self.state = MeshRunState.restore(s, saved_config, self.config)
             self._set_mesh(s["base_vertices"], s["faces"])
             with torch.no_grad():
                 self.offsets.copy_(s["offsets"].to(self.device))
             self.shader.load_state_dict(s["shader"])
-            self.shader_optimizer = fused_adam(self.shader.parameters(), s["lr_shader"])
+            self.shader_optimizer = fused_adam(self.shader.parameters(), self.lr_shader)
             self.shader_optimizer.load_state_dict(s["shader_optimizer"])
-            self.lr_vertices = s["lr_vertices"]
             self._new_vertex_optimizer()
             self.vertex_optimizer.load_state_dict(s["vertex_optimizer"])
-            self.weights = LossWeights(**s["weights"])
-            self.lr_shader = float(s["lr_shader"])
             self.iteration = int(s["iteration"])
             self.remesh_count = int(s["remesh_count"])
             self.history = {k: list(v) for k, v in s["history"].items()}

@@ -59,7 +59,7 @@ __all__ = [
 ]
 
 
-@dataclass
+@dataclass(frozen=True)
 class ShaderConfig:
     """Architecture of the neural shader; the defaults are the published NDS shader."""
 

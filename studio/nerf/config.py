@@ -13,8 +13,10 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Callable, Literal
 
+from studio.overrides import with_settings
 
-@dataclass
+
+@dataclass(frozen=True)
 class HashGridConfig:
     """Multi-resolution hash encoding (Instant-NGP, Mueller et al. 2022, Table 1)."""
 
@@ -32,7 +34,7 @@ class HashGridConfig:
     footprint at 256 px; finer levels cannot be resolved by the images."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class FieldConfig:
     """The density and colour MLPs (Instant-NGP's small networks) and their inputs."""
 
@@ -64,7 +66,7 @@ class FieldConfig:
     that the young field absorbs ``march.initial_alpha`` per step, whatever the scene's scale."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class MarchConfig:
     """Ray marching inside the bounding box."""
 
@@ -89,7 +91,7 @@ class MarchConfig:
     """The coarse occupancy grid (first skipping pass) has cells this many times larger."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class OccupancyConfig:
     """The occupancy grid that decides where samples go (Instant-NGP Sec. 5.3)."""
 
@@ -122,7 +124,7 @@ class OccupancyConfig:
     of the grown shell in front of a surface costs density evaluations on every ray through it."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class NerfOptimConfig:
     """Adam on the hash table and the MLPs."""
 
@@ -151,7 +153,7 @@ class NerfOptimConfig:
     """L2 on the MLP weights (Instant-NGP: 1e-6; none on the hash table)."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class NerfLossConfig:
     """The objective."""
 
@@ -166,7 +168,7 @@ class NerfLossConfig:
     less)."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class NerfMeshConfig:
     """Marching cubes of the trained density (``mesh.ply``)."""
 
@@ -192,7 +194,7 @@ class NerfMeshConfig:
     near 150k faces at the same images."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class NerfConfig:
     """Everything a NeRF run needs; saved as ``config.json``'s ``recon`` with each run."""
 
@@ -220,10 +222,7 @@ def _preset_default() -> NerfConfig:
 
 def _preset_fast() -> NerfConfig:
     # A quarter of the iterations and a smaller hash table: a quick look, not a benchmark.
-    c = NerfConfig(preset="fast")
-    c.optim.iterations = 500
-    c.grid.log2_table_size = 16
-    return c
+    return with_settings(NerfConfig(preset="fast"), {"optim.iterations": 500, "grid.log2_table_size": 16})
 
 
 NERF_PRESETS: dict[str, Callable[[], NerfConfig]] = {"default": _preset_default, "fast": _preset_fast}
@@ -249,12 +248,10 @@ def nerf_config_to_dict(cfg: NerfConfig) -> dict:
 
 def nerf_config_from_dict(d: dict) -> NerfConfig:
     """The inverse of :func:`nerf_config_to_dict`; unknown keys are ignored, missing ones default."""
-    cfg = NerfConfig()
+    sections = {}
     for name, cls in _SECTIONS.items():
         vals = dict(d.get(name) or {})
         known = {f.name for f in dataclasses.fields(cls)}
-        setattr(cfg, name, cls(**{k: v for k, v in vals.items() if k in known}))
-    for k in ("preset", "lighting", "seed"):
-        if k in d:
-            setattr(cfg, k, type(getattr(cfg, k))(d[k]))
-    return cfg
+        sections[name] = cls(**{k: v for k, v in vals.items() if k in known})
+    top = {k: type(getattr(NerfConfig, k))(d[k]) for k in ("preset", "lighting", "seed") if k in d}
+    return NerfConfig(**sections, **top)

@@ -92,6 +92,7 @@ def save_nerf_run(session: "NerfSession", out: str | os.PathLike | RunFolder, in
             "normalization": norm,
             "precision": session.precision_choice.as_dict(),
             "mesh": mesh_record,
+            "running": session.state.as_dict(),
             "recon": nerf_config_to_dict(session.config),
         })
         folder.write_losses(session.history, LOSS_COLUMNS)  # the NeRF's own columns

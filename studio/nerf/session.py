@@ -21,6 +21,7 @@ centred at 0, longest half side 1); meshes and depths are exported in world unit
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -33,14 +34,16 @@ from torch import Tensor
 from studio.cameras import Cameras
 from studio.locks import WaitAwareRLock
 from studio.method import MessageLog, checked_lights, fused_adam, mean_light_camera
-from studio.nerf.config import NerfConfig, nerf_config_to_dict
+from studio.nerf.config import NerfConfig, nerf_config_from_dict, nerf_config_to_dict
 from studio.nerf.field import RadianceField
 from studio.nerf.mesh import extract_mesh
 from studio.nerf.occupancy import OccupancyGrid, footprint
+from studio.nerf.state import NerfRunState
 from studio.nerf.render import FieldSnapshot, distortion, pixel_rays, render_rays
 from studio.precision import PrecisionChoice, resolve_precision
 from studio.profiling import Profiler
 from studio.normalization import Normalization
+from studio.overrides import with_settings
 
 NERF_LOSS_TERMS = ("total", "color", "opacity", "psnr", "samples", "evaluated")
 """Recorded per iteration in ``NerfSession.history`` (besides "iteration"): the objective, its
@@ -88,13 +91,13 @@ class NerfSession(MessageLog):
     def __init__(self, images: Tensor, masks: Tensor, cameras: Cameras, bbox: Tensor, config: NerfConfig | None = None,
                  device: str | torch.device = "cpu", log: Callable[[str], None] | None = None, profile: bool = False,
                  light_dirs: Tensor | None = None) -> None:
-        self.config = copy.deepcopy(config) if config is not None else NerfConfig()
-        cfg = self.config
+        self.config = config if config is not None else NerfConfig()  # the recipe, frozen (live values: self.state)
         self.device = torch.device(device)
         self.lock = WaitAwareRLock()  # re-entrant; knows whether a GUI thread waits (studio.locks)
         self.messages: list[str] = []
         self._log_fn = log
         self.profiler = Profiler(enabled=profile, sync=self.device.type == "cuda")
+        cfg = self.config
         with self.profiler("setup"):
             self.bbox = torch.as_tensor(bbox, dtype=torch.float32)
             self.norm = Normalization.from_bbox(self.bbox)
@@ -110,6 +113,7 @@ class NerfSession(MessageLog):
             self.pixel_footprint = float((self.cameras.centers.norm(dim=-1) / self.cameras.K[:, 0, 0]).median())
             self.step_size = cfg.march.step_pixels * self.pixel_footprint
             self.light_dirs = self._lights(light_dirs)
+            cfg = self.config  # with the data's light switches
             # the precision the project resolves (recorded in config.json); the field runs in float32
             self.precision_choice: PrecisionChoice = resolve_precision("fp32", self.device)
             self.precision = self.precision_choice.precision
@@ -129,7 +133,8 @@ class NerfSession(MessageLog):
                  f"({100 * n_hull / self.grid.hull.numel():.1f}%), {len(self.pixels)} training rays "
                  f"({100 * len(self.pixels) / self.masks.numel():.1f}% of the pixels; {100 * missed:.2f}% of the mask pixels outside)")
         if cfg.field.density_bias is None:  # the young field absorbs initial_alpha per step
-            cfg.field.density_bias = math.log(-math.log1p(-cfg.march.initial_alpha) / self.step_size)
+            self.config = cfg = with_settings(cfg, {"field.density_bias": math.log(-math.log1p(-cfg.march.initial_alpha) / self.step_size)})
+        self.state = NerfRunState.from_config(cfg)
         self.generator = torch.Generator().manual_seed(cfg.seed)
         torch.manual_seed(cfg.seed)
         self.field = RadianceField(cfg.grid, cfg.field, torch.Generator().manual_seed(cfg.seed)).to(self.device)
@@ -160,19 +165,19 @@ class NerfSession(MessageLog):
                 raise NerfError("field.light_input needs each view's sun direction, and "
                                 + ("lighting is 'object'" if light_dirs is not None else "this dataset records none"))
             if cfg.field.normal_input is None:
-                cfg.field.normal_input = False
+                self.config = with_settings(cfg, {"field.normal_input": False})
             return None
         L = checked_lights(light_dirs, self.n_views, self.device, NerfError)
-        cfg.field.light_input = True
-        if cfg.field.normal_input is None:  # shading under a moving sun needs the surface's normal
-            cfg.field.normal_input = True
+        # shading under a moving sun needs the surface's normal (unless set explicitly)
+        normal = True if cfg.field.normal_input is None else cfg.field.normal_input
+        self.config = with_settings(cfg, {"field.light_input": True, "field.normal_input": normal})
         return L
 
     def _optimizer(self) -> torch.optim.Adam:
         o = self.config.optim
         groups = [{"params": [self.field.encoding.table], "weight_decay": 0.0},
                   {"params": self.field.mlp_parameters(), "weight_decay": o.weight_decay}]
-        return _adam(groups, o.lr)
+        return _adam(groups, o.lr)  # lr_at sets each step's
 
     # ------------------------------------------------------------------ state for viewers
     @property
@@ -194,10 +199,29 @@ class NerfSession(MessageLog):
 
     def lr_at(self, iteration: int) -> float:
         """Linear warm-up, then exponential decay from ``lr`` to ``lr_final`` at the last iteration."""
-        o = self.config.optim
-        warm = min(1.0, (iteration + 1) / max(1, o.lr_warmup))
-        frac = min(1.0, iteration / max(1, o.iterations))
-        return o.lr * warm * (o.lr_final / o.lr) ** frac
+        st = self.state
+        warm = min(1.0, (iteration + 1) / max(1, self.config.optim.lr_warmup))
+        frac = min(1.0, iteration / max(1, st.iterations))
+        return st.lr * warm * (st.lr_final / st.lr) ** frac
+
+    def set_schedule(self, iterations: int | None = None, lr: float | None = None, lr_final: float | None = None) -> None:
+        """Change the training's length or the learning-rate schedule's ends while the run goes."""
+        with self.lock:
+            if iterations is not None:
+                self.state.iterations = int(iterations)
+            if lr is not None:
+                self.state.lr = float(lr)
+            if lr_final is not None:
+                self.state.lr_final = float(lr_final)
+
+    def set_weight(self, key: str, value: float) -> None:
+        """Set one loss weight (a float field of ``NerfLossConfig``)."""
+        loss = self.state.loss
+        names = [f.name for f in dataclasses.fields(loss) if isinstance(getattr(loss, f.name), (int, float))]
+        if key not in names:
+            raise ValueError(f"no NeRF loss weight {key!r}; weights: {', '.join(names)}")
+        with self.lock:
+            self.state.loss = dataclasses.replace(loss, **{key: float(value)})
 
     def snapshot(self, field: RadianceField | None = None) -> FieldSnapshot:
         """A consistent copy of the field and its grid that renders without holding the lock.
@@ -272,17 +296,19 @@ class NerfSession(MessageLog):
                 with prof("sampling rays"):
                     view, o, d, jitter, rgb, mask, light = self._batch()
 
+                loss = self.state.loss
+
                 def objective(out: dict[str, Tensor]) -> dict[str, Tensor]:
-                    if cfg.loss.color == "huber":
+                    if loss.color == "huber":
                         color = torch.nn.functional.huber_loss(out["color"], rgb, delta=0.1)
                     else:
                         color = (out["color"] - rgb).square().mean()
                     opacity = (out["opacity"] - mask).square().mean()
                     mse = (out["color"] - rgb).detach().square().mean()
-                    total = color + cfg.loss.opacity * opacity
-                    if cfg.loss.distortion > 0:
+                    total = color + loss.opacity * opacity
+                    if loss.distortion > 0:
                         dist = distortion(out["weights"], out["t"], self.step_size, out["ray"], len(rgb)).mean()
-                        total = total + cfg.loss.distortion * dist
+                        total = total + loss.distortion * dist
                     return {"total": total, "color": color, "opacity": opacity, "mse": mse}
 
                 self.optimizer.zero_grad(set_to_none=False)  # the table's gradient stays allocated (HashGrid.forward)
@@ -323,12 +349,18 @@ class NerfSession(MessageLog):
                 "generator": self.generator.get_state(),
                 "torch_rng": torch.get_rng_state(),
                 "config": nerf_config_to_dict(self.config),
+                "state": self.state.as_dict(),
             })
 
-    def load_state_dict(self, s: dict) -> None:
+    def load_state_dict(self, s: dict, keep_settings: bool = True) -> None:
+        """Continue from :meth:`state_dict` with this session's settings (a NeRF's config shapes
+        its field and grid, so the saved one is never swapped in); the running state follows
+        :meth:`NerfRunState.restore`. ``keep_settings`` is accepted for the mesh session's signature."""
         with self.lock:
             if s.get("method") != "nerf":
                 raise NerfError("not a NeRF session state (a mesh run's session.pt?)")
+            saved_config = nerf_config_from_dict(s["config"]) if isinstance(s.get("config"), dict) else self.config
+            self.state = NerfRunState.restore(s, saved_config, self.config)
             self.field.load_state_dict(s["field"])
             self.optimizer = self._optimizer()
             self.optimizer.load_state_dict(s["optimizer"])

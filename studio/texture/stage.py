@@ -24,7 +24,7 @@ from studio.texture.bake import bake_texture, texel_surface
 from studio.texture.fit import Appearance, TexturedMesh, TextureFit, prepare_views
 
 
-@dataclass
+@dataclass(frozen=True)
 class TextureConfig:
     """The texture stage (``--set texture.field=value``)."""
 

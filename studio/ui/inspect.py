@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Callable
 
 from studio.nds.config import config_from_dict
+from studio.overrides import with_settings
 from studio.data import Dataset, load_dataset
 from studio.nds.session import ReconstructionSession
 from studio.runfolder import RunError, RunInfo, load_run, load_session_state
@@ -48,8 +49,8 @@ def open_run(run_dir: str | Path, data: str | Path | None = None, device: str = 
     if run_method(run_dir) == "nerf":
         session = _nerf_session(run_dir, run.config, ds, device, log)
     else:
-        cfg = config_from_dict(run.config["recon"])
-        cfg.init.kind, cfg.init.mesh = "mesh", run_dir / "mesh.ply"  # no visual hull: the run's mesh
+        # no visual hull: the run's mesh
+        cfg = with_settings(config_from_dict(run.config["recon"]), {"init.kind": "mesh", "init.mesh": run_dir / "mesh.ply"})
         session = ReconstructionSession.from_dataset(ds, cfg, device=device, log=log)
         if (run_dir / "session.pt").is_file():
             session.load_state_dict(load_session_state(run_dir, device))

@@ -1,7 +1,7 @@
 """What the studio's runner needs to know about a training method, behind one small interface.
 
 The runner (``studio/ui/runner.py``) drives any session that has ``step()``, a re-entrant
-``lock``, ``iteration``, ``config.optim.iterations``, ``history``, ``polish_pending``,
+``lock``, ``iteration``, ``state.iterations``, ``history``, ``polish_pending``,
 ``snapshot()``, ``state_dict()`` / ``load_state_dict()``, ``last_views``, ``messages``, ``log``
 and ``profiler``: :class:`~studio.nds.session.ReconstructionSession` (the mesh method) and
 :class:`~studio.nerf.session.NerfSession` (the volumetric baseline) both do. What differs lives
@@ -26,7 +26,6 @@ called by the runner with it held; none takes the runner's own locks.
 from __future__ import annotations
 
 import copy
-import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -164,18 +163,13 @@ class MeshMethod(Method):
         return self.session.remesh()
 
     def set_weight(self, key: str, value: float) -> None:
-        with self.session.lock:
-            setattr(self.session.weights, key, float(value))
+        self.session.set_weight(key, value)
 
     def set_lr(self, vertices: float | None = None, shader: float | None = None) -> None:
         self.session.set_lr(vertices=vertices, shader=shader)
 
     def set_remesh(self, schedule: tuple[int, ...] | None = None, edge_length_factor: float | None = None) -> None:
-        with self.session.lock:
-            if schedule is not None:
-                self.session.config.remesh.iterations = tuple(schedule)
-            if edge_length_factor is not None:
-                self.session.config.remesh.edge_length_factor = float(edge_length_factor)
+        self.session.set_schedule(remesh_at=schedule, edge_length_factor=edge_length_factor)
 
     def status(self) -> str:
         s = self.session
@@ -252,7 +246,9 @@ class NerfMethod(Method):
 
     def reset(self) -> None:
         with self.session.lock:
+            live = copy.deepcopy(self.session.state)  # the user's live settings outlast a reset
             self.session.load_state_dict(copy.deepcopy(self._initial))
+            self.session.state = live
             self._generation += 1
 
     def load_state(self, state: dict) -> None:
@@ -261,21 +257,11 @@ class NerfMethod(Method):
             self._generation += 1
 
     def set_weight(self, key: str, value: float) -> None:
-        loss = self.session.config.loss
-        names = [f.name for f in dataclasses.fields(loss) if isinstance(getattr(loss, f.name), (int, float))]
-        if key not in names:
-            raise ValueError(f"no NeRF loss weight {key!r}; weights: {', '.join(names)}")
-        with self.session.lock:
-            setattr(loss, key, float(value))
+        self.session.set_weight(key, value)
 
     def set_lr(self, lr: float | None = None, lr_final: float | None = None, **_unused: Any) -> None:
         """The schedule's peak (after warm-up) and final learning rates (``NerfSession.lr_at``)."""
-        o = self.session.config.optim
-        with self.session.lock:
-            if lr is not None:
-                o.lr = float(lr)
-            if lr_final is not None:
-                o.lr_final = float(lr_final)
+        self.session.set_schedule(lr=lr, lr_final=lr_final)
 
     def status(self) -> str:
         s = self.session

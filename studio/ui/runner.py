@@ -221,7 +221,7 @@ class Runner:
         left to polish."""
         s = self.session
         with s.lock:
-            done = s.iteration >= s.config.optim.iterations and not s.polish_pending
+            done = s.iteration >= s.state.iterations and not s.polish_pending
         if done:
             self._set_state("completed")
             self._notice("Training is complete", f"Reached {s.iteration} iterations; raise the iteration count to go on.")
@@ -278,8 +278,8 @@ class Runner:
     def set_iterations(self, n: int) -> None:
         s = self.session
         with s.lock:
-            s.config.optim.iterations = int(n)
-            reopen = s.iteration < s.config.optim.iterations
+            s.set_schedule(iterations=int(n))
+            reopen = s.iteration < s.state.iterations
         with self._cv:
             if self._state == "completed" and reopen:
                 self._state = "paused"
@@ -552,7 +552,7 @@ class Runner:
         every, last = self.options.eval_every, self._last_eval_iteration
         if not every or self.dataset.heldout is None or it == 0 or it // every == last // every:
             return False
-        return last < 0 or it >= self.session.config.optim.iterations or self._eval_pace.ready()
+        return last < 0 or it >= self.session.state.iterations or self._eval_pace.ready()
 
     def eval_views(self) -> Dataset:
         """The held-out views at ``eval_resolution`` (their own lights kept)."""

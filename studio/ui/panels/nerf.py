@@ -12,7 +12,7 @@ class NerfPanel:
     def __init__(self, view) -> None:
         gui, runner, s = view.server.gui, view.runner, view.session
         self.view = view
-        o = s.config.optim
+        o = s.state  # the running schedule (lr, lr_final), not the recipe
         with gui.add_folder("Radiance field"):
             self.lr = gui.add_number("Learning rate", o.lr, min=0.0, step=1e-4,
                                      hint="the schedule's peak, after the warm-up; it decays towards the final rate")
@@ -46,7 +46,7 @@ class NerfPanel:
 
     def refresh(self) -> None:
         s, pub = self.view.session, self.view.runner.published
-        o = s.config.optim
+        o = s.state  # the running schedule (lr, lr_final), not the recipe
         for key, handle in (("lr", self.lr), ("lr_final", self.lr_final)):
             v = float(getattr(o, key))
             if not math.isclose(self._shown[key], v, rel_tol=1e-9, abs_tol=0.0):

@@ -23,10 +23,10 @@ class RemeshPanel:
     def __init__(self, view) -> None:
         gui, runner, s = view.server.gui, view.runner, view.session
         self.view = view
-        rc = s.config.remesh
+        st = s.state
         with gui.add_folder("Remeshing", expand_by_default=False):
-            self.schedule = gui.add_text("Schedule (iterations)", ", ".join(str(i) for i in rc.iterations))
-            self.edge_factor = gui.add_slider("Edge-length factor", 0.1, 1.0, 0.05, rc.edge_length_factor)
+            self.schedule = gui.add_text("Schedule (iterations)", ", ".join(str(i) for i in st.remesh_at))
+            self.edge_factor = gui.add_slider("Edge-length factor", 0.1, 1.0, 0.05, st.edge_length_factor)
             self.button = gui.add_button("Remesh now")
 
         @self.schedule.on_update
@@ -35,14 +35,14 @@ class RemeshPanel:
                 its = parse_schedule(self.schedule.value)
             except ValueError as e:
                 view.notify(event.client, "Invalid remesh schedule", str(e), color="red")
-                self.schedule.value = ", ".join(str(i) for i in s.config.remesh.iterations)
+                self.schedule.value = ", ".join(str(i) for i in s.state.remesh_at)
                 return
             log_action(event, f"remesh schedule = {its}")
             runner.set_remesh(schedule=its)
 
         @self.edge_factor.on_update
         def _(event) -> None:
-            if check_number(view, event, self.edge_factor, 0.1, 1.0, float(s.config.remesh.edge_length_factor)):
+            if check_number(view, event, self.edge_factor, 0.1, 1.0, float(s.state.edge_length_factor)):
                 log_action(event, f"edge-length factor = {self.edge_factor.value}")
                 runner.set_remesh(edge_length_factor=float(self.edge_factor.value))
 
@@ -55,8 +55,8 @@ class RemeshPanel:
     def refresh(self) -> None:
         s = self.view.session
         try:
-            same = parse_schedule(self.schedule.value) == tuple(s.config.remesh.iterations)
+            same = parse_schedule(self.schedule.value) == tuple(s.state.remesh_at)
         except ValueError:
             same = False
         if not same:
-            self.schedule.value = ", ".join(str(i) for i in s.config.remesh.iterations)
+            self.schedule.value = ", ".join(str(i) for i in s.state.remesh_at)

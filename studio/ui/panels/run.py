@@ -25,7 +25,7 @@ class RunPanel:
         self.button = gui.add_button("Pause", icon=None)
         self.step = gui.add_button("Step once")
         self.reset = gui.add_button(runner.method.reset_label, color="red")
-        self.iterations = gui.add_number("Iterations", int(s.config.optim.iterations), min=1, step=1)
+        self.iterations = gui.add_number("Iterations", int(s.state.iterations), min=1, step=1)
         self.refresh_button()
 
         def toggle(_e) -> None:
@@ -39,7 +39,7 @@ class RunPanel:
             self.refresh_button()
 
         def set_iterations(_e) -> None:
-            if not check_number(self.view, _e, self.iterations, 1, 10**9, s.config.optim.iterations):
+            if not check_number(self.view, _e, self.iterations, 1, 10**9, s.state.iterations):
                 return
             log_action(_e, f"iterations = {self.iterations.value}")
             runner.set_iterations(int(self.iterations.value))
@@ -59,7 +59,7 @@ class RunPanel:
     def refresh(self) -> None:
         view, s = self.view, self.view.session
         r = view.runner
-        total = max(1, s.config.optim.iterations)
+        total = max(1, s.state.iterations)
         training = r.state == "training"
         ips = r.iterations_per_second() if training else 0.0
         polishing = s.polish_pending and training
@@ -71,8 +71,8 @@ class RunPanel:
         if not self.controls:
             return
         self.refresh_button()
-        if int(self.iterations.value) != s.config.optim.iterations:
-            self.iterations.value = int(s.config.optim.iterations)
+        if int(self.iterations.value) != s.state.iterations:
+            self.iterations.value = int(s.state.iterations)
 
     def refresh_slow(self) -> None:
         msgs = self.view.session.messages[-8:]
