@@ -32,7 +32,14 @@ from studio.poses.pipeline import PoseResult, evaluate_poses, recover_poses, tra
 from studio.poses.rotations import Similarity, align_trajectory, pose_errors
 from studio.poses.views import ImageSequence, Truth, finite_matrix, load_views
 
-__all__ = ["POOR_FIT_DICE", "PosesConfig"]
+__all__ = ["POOR_FIT_DICE", "REPORT_FILE", "MethodCallback", "PosesConfig"]
+
+REPORT_FILE = "pose_report.json"  # in the output folder, next to views/ and model.ply
+MethodCallback = Callable[[str, str, np.ndarray | None, np.ndarray | None], None]
+"""``on_method(method, label, R, t)`` of :meth:`PosesConfig.run`: "sfm" or "silhouettes", what it
+does or why it was decided (one line), and, when the method is accepted with its cameras, R [N, 3, 3],
+t [N, 3] (x_cam = R X + t, the frame of ``progress``) with NaN rows for the views it did not place;
+None while it runs or when it was not accepted."""
 
 POOR_FIT_DICE = 0.1  # measured: 0.03-0.05 when right (thin satellites, 128 px), 0.11-0.21 when lost
 
@@ -114,23 +121,32 @@ class PosesConfig:
             return seq.K, "views/*_k.txt"
         return intrinsics_from_fov(25.0, W, H).double().numpy()[None].repeat(N, 0), "default fov 25 deg (no --fov)"
 
-    def run(self, progress: Callable[[np.ndarray, np.ndarray, str], None] | None = None, seq: ImageSequence | None = None) -> int:
-        """Recover, write the dataset and the report; ``progress`` as in :func:`recover_poses`
-        (its cameras are in the model frame, i.e. before ``--align-output``; the SfM path calls it
-        once, when every view registered). ``seq``: the views if the caller has read them already
-        (``load_views(self.data, self.truth)``)."""
+    def run(self, progress: Callable[[np.ndarray, np.ndarray, str], None] | None = None, seq: ImageSequence | None = None,
+            on_method: MethodCallback | None = None) -> int:
+        """Recover, write the dataset and the report (``out / REPORT_FILE``); ``progress`` as in
+        :func:`recover_poses` (its cameras are in the model frame, i.e. before ``--align-output``;
+        the SfM path calls it once, when every view registered). ``seq``: the views if the caller
+        has read them already (``load_views(self.data, self.truth)``). ``on_method``: told when a
+        method starts and how it was judged (:data:`MethodCallback`), so that a viewer can say
+        which method placed which camera; an accepted SfM run that left views out reports its
+        cameras only there."""
         if self.threads:
             torch.set_num_threads(int(self.threads))
         t_start = time.perf_counter()
         seq = load_views(self.data, self.truth) if seq is None else seq
         N = len(seq)
         out = Path(self.out)
-        sfm, verdict, frame = self._try_sfm(seq, out)
+        say: MethodCallback = on_method or (lambda *_: None)
+        sfm, verdict, frame = self._try_sfm(seq, out, say)
         if frame is not None:
             report, result, kept = self._sfm_report(seq, sfm, verdict, frame)
+            R_all, t_all = np.full((N, 3, 3), np.nan), np.full((N, 3), np.nan)
+            R_all[kept], t_all[kept] = result.R, result.t
+            say("sfm", f"accepted: {verdict.removeprefix('sfm: ')}", R_all, t_all)
             if progress is not None and len(kept) == N:
                 progress(result.R, result.t, "done")
         else:
+            say("silhouettes", f"silhouette solver on {N} views ({verdict.removeprefix('silhouettes: ')})", None, None)
             report, result = self._silhouettes(seq, progress)
             kept = np.arange(N)
             report["method"] = "silhouettes"
@@ -160,7 +176,7 @@ class PosesConfig:
         write_dataset(out, out_seq, result, R_out, t_out)
         report["seconds"] = round(time.perf_counter() - t_start, 1)
         report["summary"] = _summary(report, seq.names)
-        (out / "pose_report.json").write_text(json.dumps(report, indent=1) + "\n")
+        (out / REPORT_FILE).write_text(json.dumps(report, indent=1) + "\n")
         print(report["summary"])
         line = f"wrote {len(kept)} cameras to {out} (Dice loss {report['dice_loss']['mean']:.4f})"
         if "errors" in report:
@@ -172,9 +188,10 @@ class PosesConfig:
         return 0
 
     # ------------------------------------------------------------------------ structure from motion
-    def _try_sfm(self, seq: ImageSequence, out: Path) -> tuple[SfMResult | None, str, tuple | None]:
+    def _try_sfm(self, seq: ImageSequence, out: Path, say: MethodCallback) -> tuple[SfMResult | None, str, tuple | None]:
         """Run SfM when the method allows it; (its result, the verdict, the object frame
-        (R, t, V, F, dice) of its registered views when accepted, else None)."""
+        (R, t, V, F, dice) of its registered views when accepted, else None). ``say`` hears when
+        it starts and, when it is not accepted, why (``run`` announces an acceptance)."""
         if self.method == "silhouettes":
             return None, "--method silhouettes", None
         if self.method == "auto" and (self.init_mesh is not None or self.cameras == "init"):
@@ -182,12 +199,14 @@ class PosesConfig:
         known = None
         if self.fov is not None or seq.K is not None:
             known = self.intrinsics(seq)[0]
+        say("sfm", f"structure from motion on {len(seq)} views", None, None)
         try:
             sfm = run_sfm(seq, known, self.sfm, log=print, workdir=out / "sfm")
         except ImportError as e:
             if self.method == "sfm":
                 raise ValueError(str(e)) from None
             print(f"sfm: skipped: {e}; using the silhouettes", file=sys.stderr)
+            say("sfm", f"unavailable ({e})", None, None)
             return None, f"silhouettes: SfM unavailable ({e})", None
         cfg, reg = self.sfm, sfm.registered
         reasons = []
@@ -216,6 +235,7 @@ class PosesConfig:
             if self.method == "sfm":
                 raise ValueError(f"{self.data}: structure from motion was not accepted: {'; '.join(reasons)}")
             print(f"sfm: not accepted ({'; '.join(reasons)}); falling back to the silhouette solver", file=sys.stderr)
+            say("sfm", f"not accepted: {'; '.join(reasons)}", None, None)
             return sfm, verdict, None
         verdict = (f"sfm: {int(reg.sum())} of {len(seq)} views registered (>= {100 * cfg.accept_fraction:g} %), "
                    f"reprojection {sfm.reprojection_px:.2f} px, mask Dice loss {frame[4].mean():.3f}")
