@@ -35,6 +35,7 @@ from studio.texture import (
     write_textured_mesh,
 )
 from studio.texture.atlas import face_uv_gradients
+from studio.texture.fit import view_averaged_base
 
 trimesh = pytest.importorskip("trimesh")
 pytest.importorskip("xatlas")
@@ -365,3 +366,32 @@ def test_lit_sphere_fits_albedo_and_the_sun():
     assert min(scores) > 30, scores
     flat, _ = render_textured(mesh, app, test, None, antialiased=False)  # no sun given: the albedo
     assert min(psnr(flat[i], held[0][i], held[1][i]) for i in range(2)) < min(scores) - 3
+
+
+def test_view_averaged_base_holds_what_the_training_views_saw(cube_fit):
+    """Cameras all above the cube and a view term that brightens views from above: the albedo
+    alone is too dark from every training view; the exported base colour (albedo plus the view
+    term averaged over the views that saw each texel) renders close to the full appearance."""
+    c = cube_fit
+    mesh, app = c["mesh"], c["app"]
+    d = torch.tensor(np.random.default_rng(5).normal(size=(8, 3)), dtype=torch.float32)
+    d[:, 2] = d[:, 2].abs() + 1.0  # every camera above (direction z > 0)
+    d = F.normalize(d, dim=-1)
+    cams = Cameras.look_at(3.0 * d, torch.zeros(3), torch.tensor([0.0, 1.0, 0.0]), intrinsics_from_fov(40, 64, 64), 64, 64)
+    sh = torch.zeros_like(app.sh)
+    sh[..., 3 * 1:3 * 1 + 3] = 0.3  # band-1 z basis (0.4886 z): + ~0.1..0.15 from above, every colour
+    lifted = Appearance(app.albedo.clamp(0, 0.7), sh, app.sh_degree, None, app.max_anisotropy)
+    full, cov = render_textured(mesh, lifted, cams, antialiased=False)
+    views = prepare_views(mesh, lifted, full, cov, cams)
+    base = view_averaged_base(views, lifted)
+    assert base.shape == app.albedo.shape and bool(((base >= 0) & (base <= 1)).all())
+    plain = Appearance(lifted.albedo, None, 0, None, app.max_anisotropy)
+    baked = Appearance(base, None, 0, None, app.max_anisotropy)
+    img_plain, _ = render_textured(mesh, plain, cams, antialiased=False)
+    img_base, _ = render_textured(mesh, baked, cams, antialiased=False)
+    p_plain = np.mean([psnr(img_plain[i], full[i], cov[i]) for i in range(len(cams))])
+    p_base = np.mean([psnr(img_base[i], full[i], cov[i]) for i in range(len(cams))])
+    print(f"base colour from the training views: {p_base:.1f} dB, the albedo alone {p_plain:.1f} dB")
+    assert p_plain < 22 and p_base > p_plain + 8, (p_plain, p_base)
+    # without a view term the base is the albedo; and it is what mesh.png holds
+    assert torch.equal(view_averaged_base(views, Appearance(app.albedo, None, 0)), app.albedo.clamp(0, 1))

@@ -1,8 +1,9 @@
 """A textured mesh to take away: glTF binary, OBJ + MTL + PNG, and the view-dependent part.
 
 ``mesh.glb``: glTF 2.0, one mesh with positions, normals and texture coordinates, and a
-metallic-roughness material (metallic 0, roughness 1) whose base-colour texture is the albedo
-as an embedded 8-bit PNG (written by trimesh). ``mesh.obj`` + ``mesh.mtl`` + ``mesh.png``: the
+metallic-roughness material (metallic 0, roughness 1) whose base-colour texture is the
+appearance's ``base`` (the albedo plus the view term averaged over the training views that saw
+each texel; the albedo when there is none) as an embedded 8-bit PNG (written by trimesh). ``mesh.obj`` + ``mesh.mtl`` + ``mesh.png``: the
 same geometry and texture (``map_Kd``), written here so the three names are fixed. Both in the
 mesh's units (the dataset's world units). The PNG holds the base colour in photo values (sRGB
 as the camera wrote them), which is what glTF's ``baseColorTexture`` expects; a viewer lights
@@ -41,6 +42,8 @@ _LAYOUT = {
           "1.092548 xy, 1.092548 yz, 0.315392 (3z^2 - 1), 1.092548 xz, 0.546274 (x^2 - y^2))",
     "colour": "albedo * (ambient + diffuse * max(0, n . l)) + sum_k sh_k(d) * basis_k(d); "
               "unlit: albedo + sum_k ...; clamped to [0, 1]",
+    "base": "[S, S, 3] or None: mesh.png's base colour, the albedo plus the view term averaged over the "
+            "training views that saw each texel (what a viewer without the view term should show)",
     "lookup": "trilinear mip-mapped lookups (2x2 box pyramid), level of detail log2(max(s_max / A, s_min)) "
               "of the pixel footprint's singular values in texels, A = max_anisotropy; the SH texture "
               "shares the UVs",
@@ -72,7 +75,7 @@ def textured_files(mesh: TexturedMesh, app: Appearance) -> dict[str, bytes]:
     uv = mesh.uv.detach().double().cpu().numpy()
     N = mesh.normals.detach().double().cpu().numpy()
     uv_gl = np.stack([uv[:, 0], 1.0 - uv[:, 1]], -1)  # trimesh's (and OBJ's) origin: bottom-left
-    img = _png(app.albedo)
+    img = _png(app.albedo if app.base is None else app.base)  # what a viewer without the view term shows
     material = PBRMaterial(name="texture", baseColorTexture=img, metallicFactor=0.0, roughnessFactor=1.0)
     tm = trimesh.Trimesh(V, Fc, vertex_normals=N, visual=trimesh.visual.TextureVisuals(uv=uv_gl, material=material),
                          process=False)
@@ -124,6 +127,7 @@ def appearance_payload(app: Appearance) -> dict:
         "lighting": None if shading is None else {"ambient": shading[0], "diffuse": shading[1],
                                                   "logit": float(app.lighting.detach()[0])},
         "max_anisotropy": float(app.max_anisotropy),
+        "base": f16(app.base),
     }
 
 
@@ -149,6 +153,7 @@ def load_appearance(path: str | Path, device: str | torch.device = "cpu") -> App
         sh_degree=int(d.get("sh_degree", 0)),
         lighting=None if light is None else torch.tensor([float(light["logit"])], device=device),
         max_anisotropy=float(d.get("max_anisotropy", 1.0)),
+        base=f32(d.get("base")),
     )
 
 

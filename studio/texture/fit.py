@@ -53,6 +53,7 @@ __all__ = [
     "prepare_views",
     "render_textured",
     "sh_basis",
+    "view_averaged_base",
 ]
 
 
@@ -101,6 +102,8 @@ class Appearance:
         sh_degree: 0 (no view term), 1 or 2.
         lighting: [1] logit of the ambient share ``a`` (``d = 1 - a``), or None (unlit).
         max_anisotropy: of the mip level selection (``studio.texture.sample.texture_lod``).
+        base: [S, S, 3] the base colour for viewers without the view term
+            (:func:`view_averaged_base`), or None: the albedo. Not used by :func:`render_textured`.
     """
 
     albedo: Tensor
@@ -108,6 +111,7 @@ class Appearance:
     sh_degree: int = 0
     lighting: Tensor | None = None
     max_anisotropy: float = 4.0
+    base: Tensor | None = None
 
     @staticmethod
     def initial(albedo: Tensor, sh_degree: int = 2, sh_scale: int = 4, lit: bool = False,
@@ -129,7 +133,7 @@ class Appearance:
 
     def detach(self) -> Appearance:
         d = lambda t: None if t is None else t.detach().clone()
-        return Appearance(d(self.albedo), d(self.sh), self.sh_degree, d(self.lighting), self.max_anisotropy)
+        return Appearance(d(self.albedo), d(self.sh), self.sh_degree, d(self.lighting), self.max_anisotropy, d(self.base))
 
 
 def sh_basis(dirs: Tensor, degree: int) -> Tensor:
@@ -338,6 +342,40 @@ def prepare_views(mesh: TexturedMesh, app: Appearance, images: Tensor, masks: Te
         plans.append(_plan(app, fr, None if light_dirs is None else light_dirs[i].to(fr.uv)))
         tgts.append(images[i].reshape(-1, 3).to(fr.uv).index_select(0, fr.pix))
     return PreparedViews(plans, tgts, _plan_key(app))
+
+
+@torch.no_grad()
+def view_averaged_base(views: PreparedViews, app: Appearance) -> Tensor:
+    """[S, S, 3] the base colour for viewers without the view term (``mesh.glb``, ``mesh.obj``):
+    the albedo plus, per texel, the view term averaged over the training fragments whose
+    level-0 lookups reach it (weighted by their tap weights), clamped to [0, 1].
+
+    The SH bands are not zero on average over the views a texel was seen from (the cameras sit
+    on one side of it), so the albedo alone is darker or lighter than every photo: DTU 65's
+    default mesh ray cast with the albedo scores 19.3 dB held out against 24.1 with the view
+    term. Texels no level-0 lookup reaches take the nearest reached texels' average by
+    push-pull, so chart borders and the gutter do not step.
+    """
+    from studio.texture.bake import push_pull
+
+    if app.sh is None or not views.plans:
+        return app.albedo.detach().clamp(0, 1)
+    S = app.albedo.shape[0]
+    n = S * app.albedo.shape[1]
+    tables = _tables(app)
+    acc = app.albedo.new_zeros(n, 3)
+    wsum = app.albedo.new_zeros(n)
+    for plan in views.plans:
+        _, view = _shade(app, tables, plan)  # [P, 3]
+        level0 = plan.alb_idx < n
+        rows = torch.arange(len(view), device=view.device)[:, None].expand_as(plan.alb_idx)[level0]
+        w = plan.alb_w[level0].to(acc.dtype)
+        acc.index_add_(0, plan.alb_idx[level0], w[:, None] * view[rows].to(acc.dtype))
+        wsum.index_add_(0, plan.alb_idx[level0], w)
+    known = wsum > 1e-3
+    mean = torch.where(known[:, None], acc / wsum.clamp(min=1e-12)[:, None], 0.0).reshape(app.albedo.shape)
+    mean = push_pull(mean, known.reshape(app.albedo.shape[:2]))
+    return (app.albedo.detach() + mean).clamp(0, 1)
 
 
 class TextureFit:

@@ -21,7 +21,7 @@ from studio.cameras import Cameras
 from studio.geometry import decimate
 from studio.texture.atlas import texture_size, uv_atlas
 from studio.texture.bake import bake_texture, texel_surface
-from studio.texture.fit import Appearance, TexturedMesh, TextureFit, prepare_views
+from studio.texture.fit import Appearance, TexturedMesh, TextureFit, prepare_views, view_averaged_base
 
 
 @dataclass(frozen=True)
@@ -132,6 +132,9 @@ class TextureStage:
         self.seconds["fit"] = self.seconds.get("fit", 0.0) + time.perf_counter() - t
         if self._fit.finished:
             self.appearance = self._fit.result()
+            t = time.perf_counter()
+            self.appearance.base = view_averaged_base(self._fit.views, self.appearance)
+            self.seconds["base"] = time.perf_counter() - t
         return loss
 
     def result(self) -> tuple[TexturedMesh, Appearance]:
