@@ -311,6 +311,26 @@ HEADERS = ["case", "train dB", "held-out dB", "held-out, frame on white", "true 
            "pair's view angle", "pair's sun angle"]
 
 
+GOALS = {  # issue 33's held-out goals (PSNR in the mask; lego also over the frame on white)
+    "satellite": "at or above the NeRF baseline (28.92)", "hubble": "at or above the NeRF baseline",
+    "dtu_scan65": ">= 27", "dtu_scan24": ">= 24", "dtu_scan37": ">= 22", "lego": ">= 26 (frame on white >= 30)",
+}
+
+
+def summary_of(rows: list[dict]) -> list[dict]:
+    """The README's rows: each case's held-out PSNR beside the warp through its final mesh."""
+    out = []
+    for r in rows:
+        if r.get("heldout") is None:
+            continue
+        white = f", frame on white {r['heldout_white']:.2f}" if r.get("heldout_white") is not None else ""
+        warp = f"; warp through the final mesh {r['warp1']:.2f}" if r.get("warp1") is not None else ""
+        out.append(common.case(f"held-out PSNR in the mask, {r['case']}, default preset (median of views)",
+                               f"{r['heldout']:.2f} dB{white}{warp}", GOALS.get(r["case"], ""),
+                               command=f"python benchmarks/appearance.py --train --cases {r['case']}"))
+    return out
+
+
 def main() -> None:
     ap = common.parser(__doc__)
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
@@ -345,7 +365,7 @@ def main() -> None:
         common.print_table(rows, COLUMNS, HEADERS, digits=2)
     for s in skipped:
         print("skipped: " + s)
-    common.write_result("appearance", rows, machine, args=args, skipped=skipped,
+    common.write_result("appearance", rows, machine, summary=summary_of(rows), args=args, skipped=skipped,
                         settings={"neighbours": args.neighbours, "depth_tol": args.depth_tol,
                                   "true_mesh_set": TRUE_MESH_SET, "truth_edge": TRUTH_EDGE})
 
