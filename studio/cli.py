@@ -65,9 +65,8 @@ class Reconstruct(RunArgs):
             cfg = resume_config(folder, self.method, self.apply_explicit if self.explicit_settings() else None, log)
         session = make_session(ds, self.method, cfg, device=self.device, log=log, profile=self.profile)
         if self.resume:
-            state.pop("config", None)  # the session was made with the resumed settings: keep them
-            try:
-                session.load_state_dict(state)
+            try:  # the session was made with the resumed settings: keep them
+                session.load_state_dict(state, keep_settings=True)
             except (KeyError, RuntimeError, ValueError) as e:
                 raise RunError(f"{folder.path(RunFolder.STATE)}: cannot continue with these settings "
                                f"({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
@@ -77,8 +76,6 @@ class Reconstruct(RunArgs):
     def run(self) -> int:
         import signal
 
-        from tqdm import tqdm
-
         from studio.data import load_dataset
 
         if self.device.startswith("cuda") and not torch.cuda.is_available():
@@ -87,22 +84,34 @@ class Reconstruct(RunArgs):
         t0 = time.perf_counter()
         ds = load_dataset(self.data, downscale=self.downscale, holdout=self.holdout, pixel_offset=self.pixel_offset)
         t_read = time.perf_counter() - t0
-        logs: list[str] = []
-        bars: dict = {}
-
-        def log(msg: str) -> None:
-            logs.append(msg)
-            bar = bars.get("texture") or bars.get("polish") or bars.get("train")
-            (bar.write if bar is not None else print)(msg)
-
+        bars = _Bars(self.method)
         folder = RunFolder(self.out)
-        session = self._session(ds, folder, log)
-        cfg = session.config
+        session = self._session(ds, folder, bars.log)
         session.profiler.totals["reading data"] = t_read
         session.profiler.counts["reading data"] = 1
         info = RunInfo(str(Path(self.data).resolve()), self.holdout, self.downscale, self.pixel_offset, self.device,
                        " ".join(sys.argv))
-        print(
+        print(self._summary(ds, session))
+        signal.signal(signal.SIGTERM, _terminate)
+        bars.start(session)
+        # a field's mesh is a marching-cubes pass: no snapshots of it
+        policy = CheckpointPolicy(self.snapshot_every if self.method == "mesh" else 0, self.checkpoint_seconds)
+        trainer = Trainer(session, folder, info, policy, on_step=bars.on_step, on_polish=bars.on_polish)
+        trainer.on_texture = bars.on_texture
+        try:
+            trainer.run()
+        except TrainingInterrupted as e:
+            bars.close()
+            print(_interrupted(e.phase, session.iteration, folder.root))
+            return 130
+        bars.close()
+        folder.write_log(bars.logs)
+        self._report(session, folder, trainer, time.perf_counter() - t0)
+        return 0
+
+    def _summary(self, ds, session) -> str:
+        """The line printed before training: the data, the initial model, the threads."""
+        return (
             f"{ds.format} dataset {self.data}: {len(ds)} training views"
             + (f", {len(ds.heldout)} held out" if ds.heldout is not None else "")
             + f", {ds.width}x{ds.height}; "
@@ -111,60 +120,8 @@ class Reconstruct(RunArgs):
             + (" (machine idle: spinning threads)" if os.environ.get("OMP_WAIT_POLICY") == "ACTIVE" else "")
         )
 
-        def _terminate(signum, frame):  # SIGTERM: save like Ctrl-C does
-            raise KeyboardInterrupt
-
-        signal.signal(signal.SIGTERM, _terminate)
-        bars["train"] = tqdm(total=cfg.optim.iterations, initial=session.iteration, unit="it", dynamic_ncols=True, file=sys.stdout)
-
-        def on_step(r) -> None:
-            bar = bars["train"]
-            bar.update(1)
-            if self.method == "mesh":
-                text = (f"loss {r.losses['total']:.4f} mask {r.losses['mask']:.4f} shade {r.losses['shading']:.4f} "
-                        f"faces {session.faces.shape[0]}")
-            else:
-                text = " ".join(f"{k} {v:.4f}" for k, v in list(r.losses.items())[:3])
-            bar.set_postfix_str(text, refresh=False)
-
-        def on_polish(k: int, loss: float) -> None:
-            if "polish" not in bars:
-                bars.pop("train").close()
-                bars["polish"] = tqdm(total=session.polish_steps, unit="step", desc="shader polish", dynamic_ncols=True,
-                                      file=sys.stdout)
-            bar = bars["polish"]
-            bar.total = session.polish_steps  # known once the samples are cached (polish.epochs)
-            bar.update(1)
-            bar.set_postfix_str(f"{cfg.polish.loss.upper()} {loss:.4f}", refresh=False)
-
-        def on_texture(done: int, total: int) -> None:
-            if "texture" not in bars:
-                for k in ("train", "polish"):
-                    if k in bars:
-                        bars.pop(k).close()
-                bars["texture"] = tqdm(total=total, unit="step", desc="texture", dynamic_ncols=True, file=sys.stdout)
-            bars["texture"].update(1)
-
-        # a field's mesh is a marching-cubes pass: no snapshots of it
-        policy = CheckpointPolicy(self.snapshot_every if self.method == "mesh" else 0, self.checkpoint_seconds)
-        trainer = Trainer(session, folder, info, policy, on_step=on_step, on_polish=on_polish)
-        trainer.on_texture = on_texture
-        try:
-            trainer.run()
-        except TrainingInterrupted as e:
-            for bar in bars.values():
-                bar.close()
-            if e.phase == "training":
-                print(f"interrupted at iteration {session.iteration}; saved to {folder.root} (resume with --resume)")
-            elif e.phase == "texture":
-                print(f"texture interrupted; {folder.root} holds the polished run without its texture")
-            else:
-                print(f"polish interrupted; {folder.root} holds the shader of iteration {session.iteration} before it")
-            return 130
-        for bar in bars.values():
-            bar.close()
-        folder.write_log(logs)
-        elapsed = time.perf_counter() - t0
+    def _report(self, session, folder: RunFolder, trainer: Trainer, elapsed: float) -> None:
+        """Print what a finished run wrote (and with --profile write profile.json and print its table)."""
         out = folder.root
         print(f"done: {session.iteration} iterations in {elapsed:.1f} s; mesh {session.faces.shape[0]} faces -> {out}/mesh.ply"
               + (f", {out}/field.pt" if self.method == "nerf" else "")
@@ -175,7 +132,86 @@ class Reconstruct(RunArgs):
             folder.write_json(RunFolder.PROFILE, session.profiler.rows())
             print(f"machine: {cpu_description()}; {session.precision_choice}")
             print(session.profiler.table())
-        return 0
+
+
+def _terminate(signum, frame):  # SIGTERM: save like Ctrl-C does
+    raise KeyboardInterrupt
+
+
+def _interrupted(phase: str, iteration: int, root: Path) -> str:
+    """What an interrupted run left in its folder ``root``, by the phase it was in."""
+    if phase == "training":
+        return f"interrupted at iteration {iteration}; saved to {root} (resume with --resume)"
+    if phase == "texture":
+        return f"texture interrupted; {root} holds the polished run without its texture"
+    return f"polish interrupted; {root} holds the shader of iteration {iteration} before it"
+
+
+class _Bars:
+    """The progress bars of a reconstruct run (training, then shader polish, then texture) and its log.
+
+    Messages print above the current bar and are kept for ``log.txt``.
+    """
+
+    def __init__(self, method: str) -> None:
+        self.method = method
+        self.logs: list[str] = []
+        self.bars: dict = {}
+        self.session = self.cfg = None
+
+    def log(self, msg: str) -> None:
+        """Keep ``msg`` for the log and print it above the current bar."""
+        self.logs.append(msg)
+        bar = self.bars.get("texture") or self.bars.get("polish") or self.bars.get("train")
+        (bar.write if bar is not None else print)(msg)
+
+    def start(self, session) -> None:
+        """The training bar, from the session's iteration to its last."""
+        from tqdm import tqdm
+
+        self.session, self.cfg = session, session.config
+        self.bars["train"] = tqdm(total=self.cfg.optim.iterations, initial=session.iteration, unit="it", dynamic_ncols=True,
+                                  file=sys.stdout)
+
+    def on_step(self, r) -> None:
+        """One training step: the bar advances, with the step's losses."""
+        bar = self.bars["train"]
+        bar.update(1)
+        if self.method == "mesh":
+            text = (f"loss {r.losses['total']:.4f} mask {r.losses['mask']:.4f} shade {r.losses['shading']:.4f} "
+                    f"faces {self.session.faces.shape[0]}")
+        else:
+            text = " ".join(f"{k} {v:.4f}" for k, v in list(r.losses.items())[:3])
+        bar.set_postfix_str(text, refresh=False)
+
+    def on_polish(self, k: int, loss: float) -> None:
+        """One shader polish step (the first replaces the training bar by the polish bar)."""
+        from tqdm import tqdm
+
+        if "polish" not in self.bars:
+            self.bars.pop("train").close()
+            self.bars["polish"] = tqdm(total=self.session.polish_steps, unit="step", desc="shader polish",
+                                       dynamic_ncols=True, file=sys.stdout)
+        bar = self.bars["polish"]
+        bar.total = self.session.polish_steps  # known once the samples are cached (polish.epochs)
+        bar.update(1)
+        bar.set_postfix_str(f"{self.cfg.polish.loss.upper()} {loss:.4f}", refresh=False)
+
+    def on_texture(self, done: int, total: int) -> None:
+        """One texture fit step (the first closes the other bars)."""
+        from tqdm import tqdm
+
+        if "texture" not in self.bars:
+            for k in ("train", "polish"):
+                if k in self.bars:
+                    self.bars.pop(k).close()
+            self.bars["texture"] = tqdm(total=total, unit="step", desc="texture", dynamic_ncols=True, file=sys.stdout)
+        self.bars["texture"].update(1)
+
+    def close(self) -> None:
+        """Close every open bar."""
+        for bar in self.bars.values():
+            bar.close()
 
 
 @dataclass

@@ -174,6 +174,111 @@ def _touching(occ: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return t_lo, t_hi
 
 
+def _ray_centre(fg: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """[3] the least-squares closest point to the rays through the centroids of the masks ``fg`` [N, H, W]."""
+    H, W = fg.shape[1:]
+    area = fg.sum((1, 2)).astype(np.float64)
+    cx = (fg.sum(1) * np.arange(W)).sum(1) / area
+    cy = (fg.sum(2) * np.arange(H)).sum(1) / area
+    pix = np.stack([cx, cy, np.ones_like(cx)], -1)
+    d = np.einsum("nji,nj->ni", R, np.linalg.solve(K, pix[..., None])[..., 0])  # R^T K^-1 x
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = -np.einsum("nji,nj->ni", R, t)  # camera centres
+    A = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
+    return np.linalg.lstsq(A.sum(0), np.einsum("nij,nj->i", A, o), rcond=None)[0]
+
+
+def _half_size(fg: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray, centre: np.ndarray) -> float:
+    """Half side of a cube about ``centre`` [3] that holds the object: the farthest corner of each mask's
+    pixel bounds from the projected centre, back-projected at the centre's depth (x 1.2)."""
+    xc = np.einsum("nij,j->ni", R, centre) + t
+    z = xc[:, 2]
+    if (z <= 0).any():
+        raise ValueError(
+            "the rays through the mask centres do not meet in front of the cameras (check the camera convention)"
+        )
+    uv = np.einsum("nij,nj->ni", K, xc)[:, :2] / z[:, None]
+    cols, rows = fg.any(1), fg.any(2)
+    radius = 0.0
+    for i in range(len(fg)):
+        c, r = np.nonzero(cols[i])[0], np.nonzero(rows[i])[0]
+        du = max(abs(c[0] - uv[i, 0]), abs(c[-1] - uv[i, 0]))
+        dv = max(abs(r[0] - uv[i, 1]), abs(r[-1] - uv[i, 1]))
+        radius = max(radius, math.hypot(du, dv) * z[i] / (0.5 * (K[i, 0, 0] + K[i, 1, 1])))
+    return 1.2 * radius + 1e-9
+
+
+def _coarse_pass(
+    cams: Cameras, fg_dil: np.ndarray, lo: np.ndarray, hi: np.ndarray, resolution: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The cube (lo, hi) [3] doubled until the hull is strictly inside: occupancy [r, r, r], axes [3, r], lo, hi."""
+    for _ in range(8):
+        occ, axes = _carve(cams, fg_dil, lo, hi, resolution)
+        if not occ.any():
+            raise ValueError(
+                "no point projects inside every mask: masks and cameras disagree (check the camera convention)"
+            )
+        t_lo, t_hi = _touching(occ)
+        if not (t_lo.any() or t_hi.any()):
+            return occ, axes, lo, hi
+        mid, size = 0.5 * (lo + hi), hi - lo
+        lo, hi = mid - size, mid + size
+    raise ValueError("the masks' visual hull is unbounded (do the masks fill the images?)")
+
+
+def _fine_pass(
+    cams: Cameras, fg_dil: np.ndarray, occ: np.ndarray, axes: np.ndarray, lo: np.ndarray, hi: np.ndarray, resolution: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds lo, hi [3] of a finer grid inside the coarse pass's (occ, axes over lo, hi); faces the hull
+    still touches move out by a coarse cell. The coarse bound when the hull is thinner than the fine spacing."""
+    cell_c = (hi - lo) / (resolution - 1)
+    lo_c, hi_c = _occupied_bounds(occ, axes)
+    lo, hi = lo_c - cell_c, hi_c + cell_c
+    res2 = resolution * 4 // 3
+    for _ in range(8):
+        occ2, axes2 = _carve(cams, fg_dil, lo, hi, res2)
+        if not occ2.any():  # the hull is thinner than the fine spacing: keep the coarse bound
+            break
+        t_lo, t_hi = _touching(occ2)
+        if not (t_lo.any() or t_hi.any()):
+            break
+        lo, hi = lo - cell_c * t_lo, hi + cell_c * t_hi
+    if occ2.any():
+        cell = (hi - lo) / (res2 - 1)
+        lo, hi = _occupied_bounds(occ2, axes2)
+        lo, hi = lo - cell, hi + cell
+    return lo, hi
+
+
+def _cover_masks(cams: Cameras, fg: np.ndarray, bbox: Tensor) -> Tensor:
+    """``bbox`` [2, 3] with faces pushed out, greedily, until its projection covers every mask pixel.
+
+    Views that carve an object leaving their frame can leave other views' mask pixels outside
+    the box: each step moves out the faces whose move covers more mask pixels (all of them
+    when no single face helps), by 2 % of the box's longest side.
+    """
+    rows_ = _MaskRows(torch.from_numpy(fg))
+    cov = rows_.coverage(cams, bbox, 0.0).sum()
+    step = 0.02 * float((bbox[1] - bbox[0]).max())
+    for _ in range(100):
+        if cov >= len(fg) - 1e-12:
+            break
+        gains = []
+        for side in range(2):
+            for ax in range(3):
+                b = bbox.clone()
+                b[side, ax] += step if side else -step
+                gains.append((rows_.coverage(cams, b, 0.0).sum(), side, ax))
+        if max(g[0] for g in gains) <= cov:  # no single face helps: grow them all
+            bbox = torch.stack([bbox[0] - step, bbox[1] + step])
+        else:
+            for g, side, ax in gains:
+                if g > cov:
+                    bbox[side, ax] += step if side else -step
+        cov = rows_.coverage(cams, bbox, 0.0).sum()
+    return bbox
+
+
 def estimate_bbox(
     cameras: Cameras,
     masks: Tensor,
@@ -205,90 +310,10 @@ def estimate_bbox(
     fg_dil = F.max_pool2d(torch.from_numpy(fg)[:, None].float(), k, stride=1, padding=dilate_px)[:, 0]
     fg_dil = (fg_dil > 0.5).numpy()
 
-    # Centre: least-squares closest point to the rays through the mask centroids.
-    area = fg.sum((1, 2)).astype(np.float64)
-    cx = (fg.sum(1) * np.arange(W)).sum(1) / area
-    cy = (fg.sum(2) * np.arange(H)).sum(1) / area
-    pix = np.stack([cx, cy, np.ones_like(cx)], -1)
-    d = np.einsum("nji,nj->ni", R, np.linalg.solve(K, pix[..., None])[..., 0])  # R^T K^-1 x
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    o = -np.einsum("nji,nj->ni", R, t)  # camera centres
-    A = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
-    centre = np.linalg.lstsq(A.sum(0), np.einsum("nij,nj->i", A, o), rcond=None)[0]
-
-    # Size: the farthest corner of each mask's pixel bounds from the projected centre,
-    # back-projected at the centre's depth.
-    xc = np.einsum("nij,j->ni", R, centre) + t
-    z = xc[:, 2]
-    if (z <= 0).any():
-        raise ValueError(
-            "the rays through the mask centres do not meet in front of the cameras (check the camera convention)"
-        )
-    uv = np.einsum("nij,nj->ni", K, xc)[:, :2] / z[:, None]
-    cols, rows = fg.any(1), fg.any(2)
-    radius = 0.0
-    for i in range(len(idx)):
-        c, r = np.nonzero(cols[i])[0], np.nonzero(rows[i])[0]
-        du = max(abs(c[0] - uv[i, 0]), abs(c[-1] - uv[i, 0]))
-        dv = max(abs(r[0] - uv[i, 1]), abs(r[-1] - uv[i, 1]))
-        radius = max(radius, math.hypot(du, dv) * z[i] / (0.5 * (K[i, 0, 0] + K[i, 1, 1])))
-    half = 1.2 * radius + 1e-9
-
-    # Coarse pass: double the cube until the hull is strictly inside.
-    lo, hi = centre - half, centre + half
-    for _ in range(8):
-        occ, axes = _carve(cams, fg_dil, lo, hi, resolution)
-        if not occ.any():
-            raise ValueError(
-                "no point projects inside every mask: masks and cameras disagree (check the camera convention)"
-            )
-        t_lo, t_hi = _touching(occ)
-        if not (t_lo.any() or t_hi.any()):
-            break
-        mid, size = 0.5 * (lo + hi), hi - lo
-        lo, hi = mid - size, mid + size
-    else:
-        raise ValueError("the masks' visual hull is unbounded (do the masks fill the images?)")
-
-    # Fine pass inside the coarse bound; faces the hull still touches move out by a coarse cell.
-    cell_c = (hi - lo) / (resolution - 1)
-    lo_c, hi_c = _occupied_bounds(occ, axes)
-    lo, hi = lo_c - cell_c, hi_c + cell_c
-    res2 = resolution * 4 // 3
-    for _ in range(8):
-        occ2, axes2 = _carve(cams, fg_dil, lo, hi, res2)
-        if not occ2.any():  # the hull is thinner than the fine spacing: keep the coarse bound
-            break
-        t_lo, t_hi = _touching(occ2)
-        if not (t_lo.any() or t_hi.any()):
-            break
-        lo, hi = lo - cell_c * t_lo, hi + cell_c * t_hi
-    if occ2.any():
-        cell = (hi - lo) / (res2 - 1)
-        lo, hi = _occupied_bounds(occ2, axes2)
-        lo, hi = lo - cell, hi + cell
+    centre = _ray_centre(fg, K, R, t)
+    half = _half_size(fg, K, R, t, centre)
+    occ, axes, lo, hi = _coarse_pass(cams, fg_dil, centre - half, centre + half, resolution)
+    lo, hi = _fine_pass(cams, fg_dil, occ, axes, lo, hi, resolution)
     pad = margin * (hi - lo).max()
-    bbox = torch.from_numpy(np.stack([lo - pad, hi + pad]))
-
-    # Views that carve an object leaving their frame can leave other views' mask pixels outside
-    # the box: push out, greedily, the faces whose move covers more mask pixels.
-    rows_ = _MaskRows(torch.from_numpy(fg))
-    cov = rows_.coverage(cams, bbox, 0.0).sum()
-    step = 0.02 * float((bbox[1] - bbox[0]).max())
-    for _ in range(100):
-        if cov >= len(idx) - 1e-12:
-            break
-        gains = []
-        for side in range(2):
-            for ax in range(3):
-                b = bbox.clone()
-                b[side, ax] += step if side else -step
-                gains.append((rows_.coverage(cams, b, 0.0).sum(), side, ax))
-        if max(g[0] for g in gains) <= cov:  # no single face helps: grow them all
-            bbox = torch.stack([bbox[0] - step, bbox[1] + step])
-        else:
-            for g, side, ax in gains:
-                if g > cov:
-                    bbox[side, ax] += step if side else -step
-        cov = rows_.coverage(cams, bbox, 0.0).sum()
+    bbox = _cover_masks(cams, fg, torch.from_numpy(np.stack([lo - pad, hi + pad])))
     return bbox.to(device=cameras.device, dtype=cameras.dtype)

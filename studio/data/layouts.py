@@ -247,48 +247,55 @@ def _is_number(s: str) -> bool:
     return True
 
 
-def _read_colmap(root: Path) -> Views:
-    mdir = _colmap_model_dir(root)
-    assert mdir is not None
-    cam_path, img_path = mdir / "cameras.txt", mdir / "images.txt"
+def _colmap_camera(tok: list[str], where: str) -> tuple[int, np.ndarray, int, int]:
+    """One line of cameras.txt, split: camera id, K [3, 3] in our pixel convention, width, height."""
+    if len(tok) < 4:
+        raise DatasetError(f"{where}: expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]")
+    model = tok[1].upper()
+    if model not in _COLMAP_MODELS:
+        raise DatasetError(
+            f"{where}: camera model {model} is not supported (use PINHOLE; run `colmap image_undistorter` first)"
+        )
+    n_k, n_dist = _COLMAP_MODELS[model]
+    try:
+        cid, w, h = int(tok[0]), int(tok[2]), int(tok[3])
+        params = np.array([float(x) for x in tok[4:]])
+    except ValueError as e:
+        raise DatasetError(f"{where}: unreadable camera line ({e})") from e
+    if len(params) != n_k + n_dist:
+        raise DatasetError(f"{where}: {model} needs {n_k + n_dist} parameters, got {len(params)}")
+    if not np.isfinite(params).all():
+        raise DatasetError(f"{where}: non-finite camera parameters")
+    if np.any(params[n_k:] != 0):
+        raise DatasetError(
+            f"{where}: {model} camera has non-zero distortion;"
+            " run `colmap image_undistorter` first and load its output (PINHOLE)"
+        )
+    if n_k == 3:
+        fx = fy = params[0]
+        cx, cy = params[1], params[2]
+    else:
+        fx, fy, cx, cy = params[:4]
+    K = np.array([[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1]])  # COLMAP pixel centres at +0.5
+    return cid, K, w, h
+
+
+def _colmap_cameras(cam_path: Path) -> dict[int, tuple[np.ndarray, int, int]]:
+    """cameras.txt: camera id -> (K [3, 3] in our pixel convention, width, height)."""
     cams: dict[int, tuple[np.ndarray, int, int]] = {}
     for lineno, ln in _colmap_lines(cam_path):
         tok = ln.split()
         if not tok:
             continue
-        where = f"{cam_path} line {lineno}"
-        if len(tok) < 4:
-            raise DatasetError(f"{where}: expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]")
-        model = tok[1].upper()
-        if model not in _COLMAP_MODELS:
-            raise DatasetError(
-                f"{where}: camera model {model} is not supported (use PINHOLE; run `colmap image_undistorter` first)"
-            )
-        n_k, n_dist = _COLMAP_MODELS[model]
-        try:
-            cid, w, h = int(tok[0]), int(tok[2]), int(tok[3])
-            params = np.array([float(x) for x in tok[4:]])
-        except ValueError as e:
-            raise DatasetError(f"{where}: unreadable camera line ({e})") from e
-        if len(params) != n_k + n_dist:
-            raise DatasetError(f"{where}: {model} needs {n_k + n_dist} parameters, got {len(params)}")
-        if not np.isfinite(params).all():
-            raise DatasetError(f"{where}: non-finite camera parameters")
-        if np.any(params[n_k:] != 0):
-            raise DatasetError(
-                f"{where}: {model} camera has non-zero distortion;"
-                " run `colmap image_undistorter` first and load its output (PINHOLE)"
-            )
-        if n_k == 3:
-            fx = fy = params[0]
-            cx, cy = params[1], params[2]
-        else:
-            fx, fy, cx, cy = params[:4]
-        K = np.array([[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1]])  # COLMAP pixel centres at +0.5
+        cid, K, w, h = _colmap_camera(tok, f"{cam_path} line {lineno}")
         cams[cid] = (K, w, h)
     if not cams:
         raise DatasetError(f"{cam_path}: no cameras")
+    return cams
 
+
+def _colmap_images(img_path: Path, cams: dict, cam_path: Path) -> list[tuple[str, np.ndarray, np.ndarray, int, str]]:
+    """images.txt: per image (name, R [3, 3], t [3], camera id, the line for messages), in natural name order."""
     entries = []
     expect_points = False
     for lineno, ln in _colmap_lines(img_path):
@@ -318,13 +325,11 @@ def _read_colmap(root: Path) -> Views:
     if not entries:
         raise DatasetError(f"{img_path}: no images")
     entries.sort(key=lambda e: natural_key(Path(e[0])))
+    return entries
 
-    sizes = {(cams[e[3]][1], cams[e[3]][2]) for e in entries}
-    if len(sizes) > 1:
-        raise DatasetError(
-            f"{cam_path}: the images' cameras have different sizes {sorted(sizes)}; one image size is supported"
-        )
-    idir, mdir_ = root / "images", root / "masks"
+
+def _colmap_image_files(idir: Path, entries: list, img_path: Path) -> list[Path]:
+    """The image of every entry in ``idir``; no image on disk may lack a camera (never a silently partial dataset)."""
     if not idir.is_dir():
         raise DatasetError(f"{idir}: missing image folder (COLMAP layout needs images/)")
     files = []
@@ -336,23 +341,42 @@ def _read_colmap(root: Path) -> Views:
     listed = {p.resolve() for p in files}
     on_disk = (p for p in idir.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
     extra = sorted(p for p in on_disk if p.resolve() not in listed)
-    if extra:  # never a silently partial dataset
+    if extra:
         raise DatasetError(
             f"{extra[0]}: image without a camera in {img_path} ({len(extra)} such); remove unregistered images"
         )
-    masks = None
-    if mdir_.is_dir():
-        masks = []
-        for name, *_ in entries:
-            cands = [mdir_ / name, mdir_ / (name + ".png"), (mdir_ / name).with_suffix(".png")]
-            m = next((c for c in cands if c.is_file()), None)
-            if m is None:
-                looked = ", ".join(c.name for c in cands)
-                raise DatasetError(f"{cands[1]}: missing mask for image {name} (looked for {looked})")
-            masks.append(m)
-        n_masks = sum(1 for p in mdir_.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
-        if n_masks != len(entries):
-            raise DatasetError(f"{mdir_}: {n_masks} masks for {len(entries)} images in {img_path}")
+    return files
+
+
+def _colmap_mask_files(mdir: Path, entries: list, img_path: Path) -> list[Path]:
+    """The mask of every entry in ``mdir`` (``<name>``, ``<name>.png`` or ``<stem>.png``), one per image."""
+    masks = []
+    for name, *_ in entries:
+        cands = [mdir / name, mdir / (name + ".png"), (mdir / name).with_suffix(".png")]
+        m = next((c for c in cands if c.is_file()), None)
+        if m is None:
+            looked = ", ".join(c.name for c in cands)
+            raise DatasetError(f"{cands[1]}: missing mask for image {name} (looked for {looked})")
+        masks.append(m)
+    n_masks = sum(1 for p in mdir.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    if n_masks != len(entries):
+        raise DatasetError(f"{mdir}: {n_masks} masks for {len(entries)} images in {img_path}")
+    return masks
+
+
+def _read_colmap(root: Path) -> Views:
+    mdir = _colmap_model_dir(root)
+    assert mdir is not None
+    cam_path, img_path = mdir / "cameras.txt", mdir / "images.txt"
+    cams = _colmap_cameras(cam_path)
+    entries = _colmap_images(img_path, cams, cam_path)
+    sizes = {(cams[e[3]][1], cams[e[3]][2]) for e in entries}
+    if len(sizes) > 1:
+        raise DatasetError(
+            f"{cam_path}: the images' cameras have different sizes {sorted(sizes)}; one image size is supported"
+        )
+    files = _colmap_image_files(root / "images", entries, img_path)
+    masks = _colmap_mask_files(root / "masks", entries, img_path) if (root / "masks").is_dir() else None
     names = [Path(e[0]).stem for e in entries]
     K = np.stack([cams[e[3]][0] for e in entries])
     return Views(names, files, masks, K, np.stack([e[1] for e in entries]), np.stack([e[2] for e in entries]),

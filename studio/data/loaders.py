@@ -154,6 +154,78 @@ def _read_bbox_txt(path: Path) -> np.ndarray:
     return b
 
 
+def _check_arguments(downscale: float, holdout: int, pixel_offset: float) -> None:
+    """ValueError naming the first invalid argument of :func:`load_dataset`."""
+    if not (isinstance(downscale, (int, float)) and math.isfinite(downscale) and downscale >= 1):
+        raise ValueError(f"downscale must be a number >= 1, got {downscale!r}")
+    if holdout < 0 or holdout == 1:
+        raise ValueError(f"holdout must be 0 (none) or >= 2 (every k-th view), got {holdout}")
+    if not (isinstance(pixel_offset, (int, float)) and math.isfinite(pixel_offset) and abs(pixel_offset) <= 1):
+        raise ValueError(f"pixel_offset must be a number of pixels in [-1, 1], got {pixel_offset!r}")
+
+
+def _view_ids(views: list[int] | None, n_all: int, holdout: int) -> list[int]:
+    """The indices of the views to load (all of the ``n_all`` when None), checked."""
+    ids = list(range(n_all)) if views is None else [int(i) for i in views]
+    if not ids:
+        raise ValueError("views must name at least one view")
+    if len(set(ids)) != len(ids) or not all(0 <= i < n_all for i in ids):
+        raise ValueError(f"views must be distinct indices in [0, {n_all}), got {list(views or [])}")
+    if holdout and len(ids) < 2:
+        raise ValueError("holdout needs at least two views")
+    return ids
+
+
+def _views_and_cameras(
+    v: Views, ids: list[int], pixel_offset: float, downscale: float
+) -> tuple[torch.Tensor, torch.Tensor, Cameras, Path]:
+    """Images [N, H, W, 3], masks [N, H, W] and cameras of the views ``ids``, resized by ``downscale``
+    (principal points moved by ``pixel_offset``), and the folder the masks came from."""
+    images_np, masks_np = _load_pixels(v, ids)
+    images = torch.from_numpy(images_np)
+    masks = torch.from_numpy(masks_np)
+    N, H, W = masks.shape
+    mask_src = (v.mask_files or v.image_files)[ids[0]].parent
+    if not bool((masks > 0.5).any()):
+        raise DatasetError(f"{mask_src}: the mask is empty in every view")
+    K = np.array(v.K[ids], dtype=np.float64)
+    K[:, :2, 2] -= float(pixel_offset)
+    cameras = Cameras(K, v.R[ids], v.t[ids], W, H)
+    if downscale != 1:
+        w2, h2 = max(1, round(W / downscale)), max(1, round(H / downscale))
+        binary = v.mask_files is not None
+        images, masks, cameras = resize_views(images, masks, cameras, w2, h2, binary_masks=binary)
+    return images, masks, cameras, mask_src
+
+
+def _world_lights(root: Path, v: Views) -> tuple[np.ndarray | None, str]:
+    """Unit light directions of all the layout's views in world axes [N, 3] (None: none recorded), their source."""
+    lights, light_source = camera_lights(root, v.names)
+    if lights is not None:
+        lights = np.einsum("nji,nj->ni", np.asarray(v.R, np.float64), lights)  # world = R^T camera
+    return lights, light_source
+
+
+def _bounding_box(root: Path, v: Views, cameras: Cameras, train: Dataset, holdout: int, mask_src: Path) -> tuple[torch.Tensor, str]:
+    """The box [2, 3] and where it came from: bbox.txt, the layout's, or estimated from the training masks."""
+    if (root / "bbox.txt").is_file():
+        bbox, source, bbox_file = _read_bbox_txt(root / "bbox.txt"), "bbox.txt", root / "bbox.txt"
+    elif v.bbox is not None:
+        bbox, source, bbox_file = v.bbox, v.bbox_source, v.bbox_file
+    else:
+        bbox = source = bbox_file = None
+    if bbox is not None:
+        bbox = torch.as_tensor(bbox, dtype=torch.float32)
+        if not bool(box_overlaps_image(cameras, bbox).any()):
+            raise DatasetError(f"{bbox_file}: the bounding box {bbox.tolist()} projects outside every image")
+        return bbox, source
+    try:
+        bbox = estimate_bbox(train.cameras, train.masks)
+    except ValueError as e:
+        raise DatasetError(f"{mask_src}: cannot estimate a bounding box from the masks: {e}; add a bbox.txt") from e
+    return bbox, "estimated from masks" + (" of the training views" if holdout else "")
+
+
 def load_dataset(
     path: str | Path,
     downscale: int | float = 1,
@@ -180,46 +252,15 @@ def load_dataset(
         DatasetError: malformed data; the one-line message names the file and the problem.
         ValueError: invalid arguments.
     """
-    if not (isinstance(downscale, (int, float)) and math.isfinite(downscale) and downscale >= 1):
-        raise ValueError(f"downscale must be a number >= 1, got {downscale!r}")
-    if holdout < 0 or holdout == 1:
-        raise ValueError(f"holdout must be 0 (none) or >= 2 (every k-th view), got {holdout}")
-    if not (isinstance(pixel_offset, (int, float)) and math.isfinite(pixel_offset) and abs(pixel_offset) <= 1):
-        raise ValueError(f"pixel_offset must be a number of pixels in [-1, 1], got {pixel_offset!r}")
+    _check_arguments(downscale, holdout, pixel_offset)
     fmt, src = detect_format(path)
     root = src.parent if src.is_file() else src
     v = READERS[fmt](src)
-    n_all = len(v.names)
     _check_cameras(v)
-
-    ids = list(range(n_all)) if views is None else [int(i) for i in views]
-    if not ids:
-        raise ValueError("views must name at least one view")
-    if len(set(ids)) != len(ids) or not all(0 <= i < n_all for i in ids):
-        raise ValueError(f"views must be distinct indices in [0, {n_all}), got {list(views or [])}")
-    if holdout and len(ids) < 2:
-        raise ValueError("holdout needs at least two views")
-
-    images_np, masks_np = _load_pixels(v, ids)
-    images = torch.from_numpy(images_np)
-    masks = torch.from_numpy(masks_np)
-    N, H, W = masks.shape
-    mask_src = (v.mask_files or v.image_files)[ids[0]].parent
-    if not bool((masks > 0.5).any()):
-        raise DatasetError(f"{mask_src}: the mask is empty in every view")
-    K = np.array(v.K[ids], dtype=np.float64)
-    K[:, :2, 2] -= float(pixel_offset)
-    cameras = Cameras(K, v.R[ids], v.t[ids], W, H)
-
-    if downscale != 1:
-        w2, h2 = max(1, round(W / downscale)), max(1, round(H / downscale))
-        binary = v.mask_files is not None
-        images, masks, cameras = resize_views(images, masks, cameras, w2, h2, binary_masks=binary)
-
+    ids = _view_ids(views, len(v.names), holdout)
+    images, masks, cameras, mask_src = _views_and_cameras(v, ids, pixel_offset, downscale)
     gt_mesh, poses_json = _find_extras(root)
-    lights, light_source = camera_lights(root, v.names)
-    if lights is not None:
-        lights = np.einsum("nji,nj->ni", np.asarray(v.R, np.float64), lights)  # world = R^T camera
+    lights, light_source = _world_lights(root, v)
     ds = Dataset(
         images=images, masks=masks, cameras=cameras, bbox=torch.zeros(2, 3), names=[v.names[i] for i in ids],
         format=fmt, root=root, view_ids=ids, gt_mesh=gt_mesh, poses_json=poses_json,
@@ -227,23 +268,7 @@ def load_dataset(
         pixel_offset=float(pixel_offset),
     )
     train, held = ds.split_holdout(holdout) if holdout else (ds, None)
-
-    if (root / "bbox.txt").is_file():
-        bbox, source, bbox_file = _read_bbox_txt(root / "bbox.txt"), "bbox.txt", root / "bbox.txt"
-    elif v.bbox is not None:
-        bbox, source, bbox_file = v.bbox, v.bbox_source, v.bbox_file
-    else:
-        bbox = source = bbox_file = None
-    if bbox is not None:
-        bbox = torch.as_tensor(bbox, dtype=torch.float32)
-        if not bool(box_overlaps_image(cameras, bbox).any()):
-            raise DatasetError(f"{bbox_file}: the bounding box {bbox.tolist()} projects outside every image")
-    else:
-        try:
-            bbox = estimate_bbox(train.cameras, train.masks)
-        except ValueError as e:
-            raise DatasetError(f"{mask_src}: cannot estimate a bounding box from the masks: {e}; add a bbox.txt") from e
-        source = "estimated from masks" + (" of the training views" if holdout else "")
+    bbox, source = _bounding_box(root, v, cameras, train, holdout, mask_src)
     train = dataclasses.replace(train, bbox=bbox, bbox_source=source)
     if held is not None:
         held = dataclasses.replace(held, bbox=bbox, bbox_source=source)

@@ -180,6 +180,123 @@ class Motion:
     params: dict
 
 
+def _drifting_observer(i: np.ndarray, distance: float, e1: np.ndarray, e2: np.ndarray, arc: float) -> np.ndarray:
+    """[N, 3] observer positions on a great circle (plane e1, e2), ``arc`` radians in all, centred on e1."""
+    phi = (i / max(len(i) - 1, 1) - 0.5) * arc
+    return distance * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2)
+
+
+def _inclined_axis(rng: np.random.Generator, E: np.ndarray) -> tuple[np.ndarray, float]:
+    """A random unit axis at 45-90 deg from the mean line of sight E[:, 0], and that angle (radians)."""
+    e1, e2, e3 = E[:, 0], E[:, 1], E[:, 2]
+    beta, gamma = math.radians(rng.uniform(45, 90)), rng.uniform(0, 2 * math.pi)
+    return math.cos(beta) * e1 + math.sin(beta) * (math.cos(gamma) * e2 + math.sin(gamma) * e3), beta
+
+
+def _tumble(
+    rng: np.random.Generator, E: np.ndarray, i: np.ndarray, distance: float, tumble_turns: float, observer_arc_deg: float
+) -> tuple[np.ndarray, np.ndarray, dict]:
+    """``tumble``: observer [N, 3], R_inertial_object [N, 3, 3] (a constant-rate spin), the parameters."""
+    n = len(i)
+    arc = math.radians(observer_arc_deg)
+    observer = _drifting_observer(i, distance, E[:, 0], E[:, 1], arc)
+    axis, beta = _inclined_axis(rng, E)
+    omega = 2 * math.pi * tumble_turns / n  # rad per frame: frame n would repeat frame 0
+    R0 = _random_frame(rng)
+    R_obj = np.stack([axis_angle(axis, omega * k) @ R0 for k in i])
+    params = {
+        "spin_axis_inertial": axis.tolist(), "spin_rate_deg_per_s": math.degrees(omega),
+        "spin_axis_to_line_of_sight_deg": math.degrees(beta), "initial_attitude": R0.tolist(),
+        "observer_rate_deg_per_s": math.degrees(arc / max(n - 1, 1)), "observer_plane_normal": E[:, 2].tolist(),
+    }
+    return observer, R_obj, params
+
+
+def _orbit(E: np.ndarray, i: np.ndarray, distance: float) -> tuple[np.ndarray, dict]:
+    """``orbit``: observer [N, 3] once round a great circle (plane e1, e2), the parameters."""
+    omega = 2 * math.pi / len(i)
+    phi = omega * i
+    observer = distance * (np.cos(phi)[:, None] * E[:, 0] + np.sin(phi)[:, None] * E[:, 1])
+    return observer, {"observer_rate_deg_per_s": math.degrees(omega), "observer_plane_normal": E[:, 2].tolist()}
+
+
+def _flyby(E: np.ndarray, i: np.ndarray, distance: float, flyby_half_angle_deg: float) -> tuple[np.ndarray, dict]:
+    """``flyby``: observer [N, 3] on the line ``distance`` e1 + s e2 at constant velocity, the parameters."""
+    n = len(i)
+    e1, e2 = E[:, 0], E[:, 1]
+    half = distance * math.tan(math.radians(flyby_half_angle_deg))
+    s = (i / max(n - 1, 1) * 2 - 1) * half
+    observer = distance * e1 + s[:, None] * e2
+    params = {
+        "closest_approach": (distance * e1).tolist(), "velocity": (e2 * (2 * half / max(n - 1, 1))).tolist(),
+        "closest_approach_time_s": float((n - 1) / 2), "observer_plane_normal": E[:, 2].tolist(),
+    }
+    return observer, params
+
+
+def _principal_frame(inertia: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Principal moments [3] (ascending) and axes P [3, 3] (columns, a right-handed frame) of ``inertia``."""
+    moments, P = np.linalg.eigh(np.asarray(inertia, dtype=np.float64))  # ascending; columns: principal axes
+    if np.linalg.det(P) < 0:
+        P[:, 2] = -P[:, 2]
+    return moments, P
+
+
+def _torque_free(
+    rng: np.random.Generator, E: np.ndarray, i: np.ndarray, distance: float, tumble_turns: float,
+    observer_arc_deg: float, inertia: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, dict]:
+    """``torque-free``: observer [N, 3], R_inertial_object [N, 3, 3] (Euler's equations), the parameters."""
+    n = len(i)
+    arc = math.radians(observer_arc_deg)
+    observer = _drifting_observer(i, distance, E[:, 0], E[:, 1], arc)
+    L_axis, beta = _inclined_axis(rng, E)
+    moments, P = _principal_frame(inertia)
+    Ip = moments / moments.mean()
+    k = int(rng.choice([0, 2]))  # minor or major axis
+    j, l = [a for a in range(3) if a != k]
+    nut, psi = math.radians(rng.uniform(15, 30)), rng.uniform(0, 2 * math.pi)
+    w_dir = np.zeros(3)
+    w_dir[k], w_dir[j], w_dir[l] = math.cos(nut), math.sin(nut) * math.cos(psi), math.sin(nut) * math.sin(psi)
+    w_body = w_dir * 2 * math.pi * tumble_turns / n
+    h = Ip * w_body
+    h_hat = h / np.linalg.norm(h)
+    R_ip0 = _rotation_between(h_hat, L_axis) @ axis_angle(h_hat, rng.uniform(0, 2 * math.pi))
+    R_ip, _ = torque_free_rotation(Ip, w_body, i, R_ip0)  # frame times: one per second
+    R_obj = R_ip @ P.T  # object (mesh) axes -> inertial
+    params = {
+        "principal_moments": moments.tolist(), "principal_axes": P.tolist(), "spin_about": ["minor", "", "major"][k],
+        "nutation_deg": math.degrees(nut), "initial_angular_velocity_body": w_body.tolist(),
+        "angular_momentum_axis_inertial": L_axis.tolist(), "angular_momentum_to_line_of_sight_deg": math.degrees(beta),
+        "kinetic_energy": float(0.5 * w_body @ (Ip * w_body)), "initial_attitude": (R_ip0 @ P.T).tolist(),
+        "observer_rate_deg_per_s": math.degrees(arc / max(n - 1, 1)), "observer_plane_normal": E[:, 2].tolist(),
+    }
+    return observer, R_obj, params
+
+
+def _sun_light(
+    rng: np.random.Generator, E: np.ndarray, R_obj: np.ndarray, R_ci: np.ndarray, R: np.ndarray,
+    sun_phase_deg: float, light_frame: str,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The sun [3] (inertial), ``sun_phase_deg`` from the mean line of sight e1 at a random azimuth
+    about it, and the [N, 3] light directions in mesh coordinates per ``light_frame``."""
+    e1, e3 = E[:, 0], E[:, 2]
+    az = rng.uniform(0, 2 * math.pi)
+    ph = math.radians(sun_phase_deg)
+    sun = math.cos(ph) * e1 + math.sin(ph) * (math.cos(az) * np.cross(e3, e1) + math.sin(az) * e3)
+    sun /= np.linalg.norm(sun)
+    if light_frame == "inertial":
+        light = np.einsum("nji,j->ni", R_obj, sun)  # R_obj^T sun
+    elif light_frame == "object":
+        light = np.broadcast_to(R_obj[0].T @ sun, (len(R), 3)).copy()
+    elif light_frame == "camera":
+        sun_cam = R_ci[0] @ sun  # the first view's phase geometry, kept in every view
+        light = np.einsum("nji,j->ni", R, sun_cam)
+    else:
+        raise ValueError(f"unknown light_frame {light_frame!r}")
+    return sun, light
+
+
 def trajectory(
     kind: Trajectory,
     n: int,
@@ -216,96 +333,30 @@ def trajectory(
     ``t = t_inertial - R c``.
     """
     rng = np.random.default_rng(seed)
-    E = _random_frame(rng)
-    e1, e2, e3 = E[:, 0], E[:, 1], E[:, 2]
+    E = _random_frame(rng)  # e1: the mean line of sight, e3: the normal of the observer's plane
     i = np.arange(n, dtype=np.float64)
     times = i.copy()
     R_obj = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
     params: dict = {"kind": kind, "seed": seed, "frames": n, "frame_interval_s": 1.0, "distance": distance}
-    up = e3
     if kind == "tumble":
-        arc = math.radians(observer_arc_deg)
-        phi = (i / max(n - 1, 1) - 0.5) * arc
-        observer = distance * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2)
-        beta, gamma = math.radians(rng.uniform(45, 90)), rng.uniform(0, 2 * math.pi)
-        axis = math.cos(beta) * e1 + math.sin(beta) * (math.cos(gamma) * e2 + math.sin(gamma) * e3)
-        omega = 2 * math.pi * tumble_turns / n  # rad per frame: frame n would repeat frame 0
-        R0 = _random_frame(rng)
-        R_obj = np.stack([axis_angle(axis, omega * k) @ R0 for k in i])
-        mean_dir = e1
-        params.update(
-            spin_axis_inertial=axis.tolist(), spin_rate_deg_per_s=math.degrees(omega),
-            spin_axis_to_line_of_sight_deg=math.degrees(beta), initial_attitude=R0.tolist(),
-            observer_rate_deg_per_s=math.degrees(arc / max(n - 1, 1)), observer_plane_normal=e3.tolist(),
-        )
+        observer, R_obj, extra = _tumble(rng, E, i, distance, tumble_turns, observer_arc_deg)
     elif kind == "orbit":
-        omega = 2 * math.pi / n
-        phi = omega * i
-        observer = distance * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2)
-        mean_dir = e1
-        params.update(observer_rate_deg_per_s=math.degrees(omega), observer_plane_normal=e3.tolist())
+        observer, extra = _orbit(E, i, distance)
     elif kind == "flyby":
-        half = distance * math.tan(math.radians(flyby_half_angle_deg))
-        s = (i / max(n - 1, 1) * 2 - 1) * half
-        observer = distance * e1 + s[:, None] * e2
-        mean_dir = e1
-        params.update(
-            closest_approach=(distance * e1).tolist(), velocity=(e2 * (2 * half / max(n - 1, 1))).tolist(),
-            closest_approach_time_s=float((n - 1) / 2), observer_plane_normal=e3.tolist(),
-        )
+        observer, extra = _flyby(E, i, distance, flyby_half_angle_deg)
     elif kind == "torque-free":
         if inertia is None:
             raise ValueError("the torque-free trajectory needs the object's inertia tensor")
-        arc = math.radians(observer_arc_deg)
-        phi = (i / max(n - 1, 1) - 0.5) * arc
-        observer = distance * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2)
-        beta, gamma = math.radians(rng.uniform(45, 90)), rng.uniform(0, 2 * math.pi)
-        L_axis = math.cos(beta) * e1 + math.sin(beta) * (math.cos(gamma) * e2 + math.sin(gamma) * e3)
-        moments, P = np.linalg.eigh(np.asarray(inertia, dtype=np.float64))  # ascending; columns: principal axes
-        if np.linalg.det(P) < 0:
-            P[:, 2] = -P[:, 2]
-        Ip = moments / moments.mean()
-        k = int(rng.choice([0, 2]))  # minor or major axis
-        j, l = [a for a in range(3) if a != k]
-        nut, psi = math.radians(rng.uniform(15, 30)), rng.uniform(0, 2 * math.pi)
-        w_dir = np.zeros(3)
-        w_dir[k], w_dir[j], w_dir[l] = math.cos(nut), math.sin(nut) * math.cos(psi), math.sin(nut) * math.sin(psi)
-        w_body = w_dir * 2 * math.pi * tumble_turns / n
-        h = Ip * w_body
-        h_hat = h / np.linalg.norm(h)
-        R_ip0 = _rotation_between(h_hat, L_axis) @ axis_angle(h_hat, rng.uniform(0, 2 * math.pi))
-        R_ip, _ = torque_free_rotation(Ip, w_body, times, R_ip0)
-        R_obj = R_ip @ P.T  # object (mesh) axes -> inertial
-        mean_dir = e1
-        params.update(
-            principal_moments=moments.tolist(), principal_axes=P.tolist(), spin_about=["minor", "", "major"][k],
-            nutation_deg=math.degrees(nut), initial_angular_velocity_body=w_body.tolist(),
-            angular_momentum_axis_inertial=L_axis.tolist(), angular_momentum_to_line_of_sight_deg=math.degrees(beta),
-            kinetic_energy=float(0.5 * w_body @ (Ip * w_body)), initial_attitude=(R_ip0 @ P.T).tolist(),
-            observer_rate_deg_per_s=math.degrees(arc / max(n - 1, 1)), observer_plane_normal=e3.tolist(),
-        )
+        observer, R_obj, extra = _torque_free(rng, E, i, distance, tumble_turns, observer_arc_deg, inertia)
     else:
         raise ValueError(f"unknown trajectory {kind!r}; choose tumble, torque-free, orbit or flyby")
+    params.update(extra)
 
-    R_ci = _look_at(observer, up)  # [N, 3, 3] camera <- inertial
+    R_ci = _look_at(observer, E[:, 2])  # [N, 3, 3] camera <- inertial, image-up along the plane's normal
     t_ci = -np.einsum("nij,nj->ni", R_ci, observer)
     R = R_ci @ R_obj
     t = t_ci - np.einsum("nij,j->ni", R, center)
-
-    # Sun: sun_phase from the mean observer direction, at a random azimuth about it.
-    az = rng.uniform(0, 2 * math.pi)
-    ph = math.radians(sun_phase_deg)
-    sun = math.cos(ph) * mean_dir + math.sin(ph) * (math.cos(az) * np.cross(e3, mean_dir) + math.sin(az) * e3)
-    sun /= np.linalg.norm(sun)
-    if light_frame == "inertial":
-        light = np.einsum("nji,j->ni", R_obj, sun)  # R_obj^T sun
-    elif light_frame == "object":
-        light = np.broadcast_to(R_obj[0].T @ sun, (n, 3)).copy()
-    elif light_frame == "camera":
-        sun_cam = R_ci[0] @ sun  # the first view's phase geometry, kept in every view
-        light = np.einsum("nji,j->ni", R, sun_cam)
-    else:
-        raise ValueError(f"unknown light_frame {light_frame!r}")
+    sun, light = _sun_light(rng, E, R_obj, R_ci, R, sun_phase_deg, light_frame)
     params.update(center=np.asarray(center).tolist())
     return Motion(R, t, times, R_obj, observer, sun, light, params)
 

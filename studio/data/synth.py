@@ -62,9 +62,21 @@ import trimesh
 import tyro
 
 from studio.cameras import Cameras, intrinsics_from_fov
-from studio.data.motion import Trajectory, camera_distance, mesh_inertia, trajectory
+from studio.data.motion import (
+    Motion,
+    Trajectory,
+    camera_distance,
+    mesh_inertia,
+    trajectory,
+)
 from studio.data.procedural import procedural_scene
-from studio.data.scene_parts import Part, SynthError, load_parts, merge_parts
+from studio.data.scene_parts import (
+    Part,
+    RenderMesh,
+    SynthError,
+    load_parts,
+    merge_parts,
+)
 from studio.data.truth_render import Shading, render
 
 
@@ -140,6 +152,83 @@ def _validate(cfg: SynthConfig) -> None:
             raise SynthError(msg)
 
 
+def _scene_parts(cfg: SynthConfig) -> tuple[list[Part], str]:
+    """The material parts of the mesh file or the procedural object, and a name for the source."""
+    if cfg.procedural is not None:
+        try:
+            scene = procedural_scene(cfg.procedural, cfg.seed)
+        except ValueError as e:
+            raise SynthError(str(e)) from e
+        return load_parts(scene), f"procedural:{cfg.procedural}"
+    return load_parts(cfg.mesh), str(cfg.mesh)
+
+
+def _object_frame(
+    parts: list[Part], cfg: SynthConfig, source: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, float]:
+    """Vertices [V, 3] of all parts, their bounds lo, hi [3], the centre the object turns about [3]
+    (the bounding box's; for ``torque-free`` the centre of mass), its inertia [3, 3] (``torque-free``
+    only, else None) and the bounding radius about that centre."""
+    V64 = np.concatenate([p.vertices for p in parts])
+    lo, hi = V64.min(0), V64.max(0)
+    center = (lo + hi) / 2
+    inertia = None
+    if cfg.trajectory == "torque-free":  # a free body turns about its centre of mass
+        center, inertia, _ = mesh_inertia(V64, np.concatenate(_offset_faces(parts)))
+    radius = float(np.linalg.norm(V64 - center, axis=1).max())
+    if not np.isfinite(radius) or radius <= 0:
+        raise SynthError(f"{source}: the mesh is degenerate (zero or non-finite extent)")
+    return V64, lo, hi, center, inertia, radius
+
+
+def _write_views(vdir: Path, rgb: torch.Tensor, cov: torch.Tensor, K: np.ndarray, motion: Motion) -> list[dict]:
+    """views/NNN.png (RGBA, alpha = coverage >= 0.5) with _k, _r, _t.txt, stale view files removed;
+    the cameras' entries of poses.json. ``rgb`` [N, H, W, 3], ``cov`` [N, H, W]."""
+    vdir.mkdir(parents=True, exist_ok=True)
+    for f in vdir.iterdir():
+        if f.is_file() and _VIEW_FILE.match(f.name):
+            f.unlink()
+    n = len(motion.R)
+    digits = max(3, len(str(n - 1)))
+    rgb8 = (rgb.clamp(0, 1) * 255).round().to(torch.uint8).numpy()
+    alpha = np.where(cov.numpy() >= 0.5, 255, 0).astype(np.uint8)
+    cam_list = []
+    for k in range(n):
+        name = f"{k:0{digits}d}"
+        iio.imwrite(vdir / f"{name}.png", np.concatenate([rgb8[k], alpha[k][..., None]], -1))
+        np.savetxt(vdir / f"{name}_k.txt", K)
+        np.savetxt(vdir / f"{name}_r.txt", motion.R[k])
+        np.savetxt(vdir / f"{name}_t.txt", motion.t[k])
+        cam_list.append(dict(
+            name=name, time=float(motion.times[k]), K=K.tolist(), R=motion.R[k].tolist(), t=motion.t[k].tolist(),
+            R_inertial_object=motion.R_inertial_object[k].tolist(), observer_inertial=motion.observer[k].tolist(),
+            light_dir=motion.light_dirs[k].tolist(),
+        ))
+    return cam_list
+
+
+def _scene_info(
+    cfg: SynthConfig, source: str, parts: list[Part], mesh: RenderMesh, lo: np.ndarray, hi: np.ndarray,
+    center: np.ndarray, radius: float, dist: float,
+) -> dict:
+    """scene.json: the render settings, the source and its parts (bounds lo, hi [3], centre [3]), the camera distance."""
+    settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(cfg).items() if k != "out"}
+    return dict(
+        source=source, settings=settings,
+        mesh=dict(parts=len(parts), faces=int(len(mesh.faces)), vertices=int(len(mesh.vertices)),
+                  textured_parts=[mesh.names[i] for i in sorted(mesh.textures)],
+                  bounds=[lo.tolist(), hi.tolist()], center=center.tolist(), radius=radius),
+        camera=dict(distance=dist, fov_y_deg=cfg.fov, fill=cfg.fill),
+        shading="rgb = albedo * (ambient + sun * max(n.l, 0)) + sun * specular * c_s * max(n.h, 0)^s; "
+        "double-sided, no gamma, black background",
+        antialiasing=f"{cfg.supersample}x{cfg.supersample} supersampling, box filter",
+        mask="alpha = 255 where the box-filtered coverage >= 0.5, else 0",
+        parts=[dict(name=p.name, faces=int(len(p.faces)), textured=p.texture is not None,
+                    color=np.round(p.color, 6).tolist(), metallic=p.metallic, roughness=p.roughness,
+                    shininess=float(mesh.part_shininess[i])) for i, p in enumerate(parts)],
+    )
+
+
 def synthesize(cfg: SynthConfig) -> Path:
     """Render the dataset described by ``cfg`` into ``cfg.out`` and return that folder.
 
@@ -150,23 +239,8 @@ def synthesize(cfg: SynthConfig) -> Path:
         SynthError: invalid settings or an unreadable mesh (one line, naming the file).
     """
     _validate(cfg)
-    if cfg.procedural is not None:
-        try:
-            scene = procedural_scene(cfg.procedural, cfg.seed)
-        except ValueError as e:
-            raise SynthError(str(e)) from e
-        parts, source = load_parts(scene), f"procedural:{cfg.procedural}"
-    else:
-        parts, source = load_parts(cfg.mesh), str(cfg.mesh)
-    V64 = np.concatenate([p.vertices for p in parts])
-    lo, hi = V64.min(0), V64.max(0)
-    center = (lo + hi) / 2
-    inertia = None
-    if cfg.trajectory == "torque-free":  # a free body turns about its centre of mass
-        center, inertia, _ = mesh_inertia(V64, np.concatenate(_offset_faces(parts)))
-    radius = float(np.linalg.norm(V64 - center, axis=1).max())
-    if not np.isfinite(radius) or radius <= 0:
-        raise SynthError(f"{source}: the mesh is degenerate (zero or non-finite extent)")
+    parts, source = _scene_parts(cfg)
+    V64, lo, hi, center, inertia, radius = _object_frame(parts, cfg, source)
     dist = camera_distance(radius, cfg.fov, cfg.fill)
     res = cfg.resolution
     K = intrinsics_from_fov(cfg.fov, res, res).double().numpy()
@@ -183,26 +257,7 @@ def synthesize(cfg: SynthConfig) -> Path:
     )
 
     out = Path(cfg.out)
-    vdir = out / "views"
-    vdir.mkdir(parents=True, exist_ok=True)
-    for f in vdir.iterdir():
-        if f.is_file() and _VIEW_FILE.match(f.name):
-            f.unlink()
-    digits = max(3, len(str(cfg.views - 1)))
-    rgb8 = (rgb.clamp(0, 1) * 255).round().to(torch.uint8).numpy()
-    alpha = np.where(cov.numpy() >= 0.5, 255, 0).astype(np.uint8)
-    cam_list = []
-    for k in range(cfg.views):
-        name = f"{k:0{digits}d}"
-        iio.imwrite(vdir / f"{name}.png", np.concatenate([rgb8[k], alpha[k][..., None]], -1))
-        np.savetxt(vdir / f"{name}_k.txt", K)
-        np.savetxt(vdir / f"{name}_r.txt", motion.R[k])
-        np.savetxt(vdir / f"{name}_t.txt", motion.t[k])
-        cam_list.append(dict(
-            name=name, time=float(motion.times[k]), K=K.tolist(), R=motion.R[k].tolist(), t=motion.t[k].tolist(),
-            R_inertial_object=motion.R_inertial_object[k].tolist(), observer_inertial=motion.observer[k].tolist(),
-            light_dir=motion.light_dirs[k].tolist(),
-        ))
+    cam_list = _write_views(out / "views", rgb, cov, K, motion)
     pad = 0.05 * float((hi - lo).max())
     np.savetxt(out / "bbox.txt", np.stack([lo - pad, hi + pad]))
     gt = trimesh.Trimesh(V64, np.concatenate(_offset_faces(parts)), process=False)
@@ -217,21 +272,7 @@ def synthesize(cfg: SynthConfig) -> Path:
         cameras=cam_list,
     )
     (out / "poses.json").write_text(json.dumps(poses, indent=1) + "\n")
-    settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(cfg).items() if k != "out"}
-    scene_info = dict(
-        source=source, settings=settings,
-        mesh=dict(parts=len(parts), faces=int(len(mesh.faces)), vertices=int(len(mesh.vertices)),
-                  textured_parts=[mesh.names[i] for i in sorted(mesh.textures)],
-                  bounds=[lo.tolist(), hi.tolist()], center=center.tolist(), radius=radius),
-        camera=dict(distance=dist, fov_y_deg=cfg.fov, fill=cfg.fill),
-        shading="rgb = albedo * (ambient + sun * max(n.l, 0)) + sun * specular * c_s * max(n.h, 0)^s; "
-        "double-sided, no gamma, black background",
-        antialiasing=f"{cfg.supersample}x{cfg.supersample} supersampling, box filter",
-        mask="alpha = 255 where the box-filtered coverage >= 0.5, else 0",
-        parts=[dict(name=p.name, faces=int(len(p.faces)), textured=p.texture is not None,
-                    color=np.round(p.color, 6).tolist(), metallic=p.metallic, roughness=p.roughness,
-                    shininess=float(mesh.part_shininess[i])) for i, p in enumerate(parts)],
-    )
+    scene_info = _scene_info(cfg, source, parts, mesh, lo, hi, center, radius, dist)
     (out / "scene.json").write_text(json.dumps(scene_info, indent=1) + "\n")
     return out
 

@@ -141,6 +141,92 @@ def _edge_counts(F: np.ndarray, n: int) -> tuple[np.ndarray, int]:
     return counts, len(np.unique(he[:, 0] * n + he[:, 1]))
 
 
+def _invalid(Vn: np.ndarray, Fn: np.ndarray) -> str | None:
+    """Why a mesh V [V, 3], F [F, 3] is no mesh at all (empty, non-finite, bad indices), or None."""
+    if len(Vn) == 0 or len(Fn) == 0:
+        return "empty mesh"
+    if not np.isfinite(Vn).all():
+        return f"{int((~np.isfinite(Vn).all(1)).sum())} non-finite vertices"
+    if Fn.min() < 0 or Fn.max() >= len(Vn):
+        return "face indices out of range"
+    return None
+
+
+def _area_change(a2_o: np.ndarray, a2_n: np.ndarray, min_area_ratio: float, max_area_ratio: float) -> str | None:
+    """Why the total area (from doubled face areas [F_old], [F_new]) changed too much, or None."""
+    area_o, area_n = 0.5 * a2_o.sum(), 0.5 * a2_n.sum()
+    if area_o > 0:
+        ratio = area_n / area_o
+        if ratio < min_area_ratio:
+            return f"area shrank to {100 * ratio:.1f}% of the old mesh"
+        if ratio > max_area_ratio:
+            return f"area grew to {100 * ratio:.0f}% of the old mesh (tangled?)"
+    return None
+
+
+def _flipped_faces(
+    Vo: np.ndarray, Fo: np.ndarray, Vn: np.ndarray, Fn: np.ndarray, cr_o: np.ndarray, a2_o: np.ndarray,
+    cr_n: np.ndarray, a2_n: np.ndarray, degenerate: np.ndarray, diag: float, max_flipped: float,
+) -> int:
+    """New faces whose normal opposes the old surface's (0 when no old face has an area).
+
+    A face is suspect when its normal opposes those of the 4 nearest old faces (by centroid);
+    more than ``max_flipped`` suspects are confirmed one by one against the closest old triangle.
+    ``cr_*`` [F, 3] are the faces' cross products, ``a2_*`` [F] their norms.
+    """
+    from scipy.spatial import cKDTree
+
+    good_o = a2_o > 1e-12 * diag**2
+    if not good_o.any():
+        return 0
+    n_o = cr_o[good_o] / a2_o[good_o, None]
+    c_o = Vo[Fo[good_o]].mean(1)
+    keep = ~degenerate
+    n_n = cr_n[keep] / a2_n[keep, None]
+    c_n = Vn[Fn[keep]].mean(1)
+    k = min(4, len(c_o))
+    _, idx = cKDTree(c_o).query(c_n, k=k)
+    idx = idx.reshape(len(c_n), k)
+    dots = np.einsum("fkj,fj->fk", n_o[idx], n_n)
+    suspect = np.nonzero(dots.max(1) < 0)[0]
+    if len(suspect) > max_flipped:
+        # Near a sheet thinner than the old faces (a solar array at the coarse stages) the
+        # nearest old centroids can all lie on the far side; confirm each suspect against
+        # the old triangle closest to it, which lies on its own side (a real fold fails both).
+        import trimesh
+
+        old = trimesh.Trimesh(Vo[Fo[good_o]].reshape(-1, 3), np.arange(3 * int(good_o.sum())).reshape(-1, 3), process=False)
+        _, _, tri = trimesh.proximity.closest_point(old, c_n[suspect])
+        suspect = suspect[(n_o[tri] * n_n[suspect]).sum(1) < 0]
+    return len(suspect)
+
+
+def _closed_change(
+    Vo: np.ndarray, Fo: np.ndarray, Vn: np.ndarray, Fn: np.ndarray, vol_o: float, vol_n: float, diag: float
+) -> str | None:
+    """For a closed (watertight, consistently oriented) old mesh: why the new one lost that or its
+    volume (sign flipped, or changed more than 2x), or None."""
+    counts_o, directed_o = _edge_counts(Fo, max(len(Vo), 1))
+    closed_o = len(Fo) > 0 and (counts_o == 2).all() and directed_o == 3 * len(Fo)
+    if not closed_o:
+        return None
+    if abs(vol_o) > 1e-6 * diag**3:
+        if np.sign(vol_n) != np.sign(vol_o):
+            return f"signed volume changed sign ({vol_o:.4g} -> {vol_n:.4g}): faces inverted"
+        vratio = vol_n / vol_o
+        if not 0.5 <= vratio <= 2.0:
+            return f"volume changed to {100 * vratio:.0f}% of the old mesh"
+    counts_n, directed_n = _edge_counts(Fn, len(Vn))
+    if not (counts_n == 2).all():
+        return (
+            f"no longer watertight ({int((counts_n == 1).sum())} boundary, "
+            f"{int((counts_n > 2).sum())} non-manifold edges)"
+        )
+    if directed_n != 3 * len(Fn):
+        return "no longer consistently oriented"
+    return None
+
+
 def check_remesh(
     V_old,
     F_old,
@@ -164,77 +250,24 @@ def check_remesh(
         V_old, F_old: [V, 3], [F, 3] the mesh before remeshing (numpy or torch).
         V_new, F_new: the remeshed mesh.
     """
-    from scipy.spatial import cKDTree
-
     Vo, Fo = _to_numpy(V_old, F_old)
     Vn, Fn = _to_numpy(V_new, F_new)
-    if len(Vn) == 0 or len(Fn) == 0:
-        return "empty mesh"
-    if not np.isfinite(Vn).all():
-        return f"{int((~np.isfinite(Vn).all(1)).sum())} non-finite vertices"
-    if Fn.min() < 0 or Fn.max() >= len(Vn):
-        return "face indices out of range"
-
+    reason = _invalid(Vn, Fn)
+    if reason is not None:
+        return reason
     cr_o, a2_o, vol_o = _mesh_stats(Vo, Fo)
     cr_n, a2_n, vol_n = _mesh_stats(Vn, Fn)
     diag = float(np.linalg.norm(Vo.max(0) - Vo.min(0))) if len(Vo) else 1.0
     degenerate = a2_n <= 1e-12 * diag**2
     if degenerate.mean() > max_bad_fraction:
         return f"{int(degenerate.sum())} of {len(Fn)} faces degenerate (zero area)"
-
-    area_o, area_n = 0.5 * a2_o.sum(), 0.5 * a2_n.sum()
-    if area_o > 0:
-        ratio = area_n / area_o
-        if ratio < min_area_ratio:
-            return f"area shrank to {100 * ratio:.1f}% of the old mesh"
-        if ratio > max_area_ratio:
-            return f"area grew to {100 * ratio:.0f}% of the old mesh (tangled?)"
-
-    # Flipped faces: compare with the normals of the nearest old faces.
-    good_o = a2_o > 1e-12 * diag**2
-    if good_o.any():
-        n_o = cr_o[good_o] / a2_o[good_o, None]
-        c_o = Vo[Fo[good_o]].mean(1)
-        keep = ~degenerate
-        n_n = cr_n[keep] / a2_n[keep, None]
-        c_n = Vn[Fn[keep]].mean(1)
-        k = min(4, len(c_o))
-        _, idx = cKDTree(c_o).query(c_n, k=k)
-        idx = idx.reshape(len(c_n), k)
-        dots = np.einsum("fkj,fj->fk", n_o[idx], n_n)
-        suspect = np.nonzero(dots.max(1) < 0)[0]
-        if len(suspect) > max_bad_fraction * len(Fn):
-            # Near a sheet thinner than the old faces (a solar array at the coarse stages) the
-            # nearest old centroids can all lie on the far side; confirm each suspect against
-            # the old triangle closest to it, which lies on its own side (a real fold fails both).
-            import trimesh
-
-            old = trimesh.Trimesh(Vo[Fo[good_o]].reshape(-1, 3), np.arange(3 * int(good_o.sum())).reshape(-1, 3), process=False)
-            _, _, tri = trimesh.proximity.closest_point(old, c_n[suspect])
-            suspect = suspect[(n_o[tri] * n_n[suspect]).sum(1) < 0]
-        flipped = len(suspect)
-        if flipped > max_bad_fraction * len(Fn):
-            return f"{int(flipped)} of {len(Fn)} faces flipped against the old surface"
-
-    counts_o, directed_o = _edge_counts(Fo, max(len(Vo), 1))
-    closed_o = len(Fo) > 0 and (counts_o == 2).all() and directed_o == 3 * len(Fo)
-    if closed_o and abs(vol_o) > 1e-6 * diag**3:
-        if np.sign(vol_n) != np.sign(vol_o):
-            return f"signed volume changed sign ({vol_o:.4g} -> {vol_n:.4g}): faces inverted"
-        vratio = vol_n / vol_o
-        if not 0.5 <= vratio <= 2.0:
-            return f"volume changed to {100 * vratio:.0f}% of the old mesh"
-
-    if closed_o:
-        counts_n, directed_n = _edge_counts(Fn, len(Vn))
-        if not (counts_n == 2).all():
-            return (
-                f"no longer watertight ({int((counts_n == 1).sum())} boundary, "
-                f"{int((counts_n > 2).sum())} non-manifold edges)"
-            )
-        if directed_n != 3 * len(Fn):
-            return "no longer consistently oriented"
-    return None
+    reason = _area_change(a2_o, a2_n, min_area_ratio, max_area_ratio)
+    if reason is not None:
+        return reason
+    flipped = _flipped_faces(Vo, Fo, Vn, Fn, cr_o, a2_o, cr_n, a2_n, degenerate, diag, max_bad_fraction * len(Fn))
+    if flipped > max_bad_fraction * len(Fn):
+        return f"{int(flipped)} of {len(Fn)} faces flipped against the old surface"
+    return _closed_change(Vo, Fo, Vn, Fn, vol_o, vol_n, diag)
 
 
 def safe_remesh(

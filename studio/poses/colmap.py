@@ -212,6 +212,125 @@ def _model_summary(rec, reg: np.ndarray, R: np.ndarray) -> dict:
             "mean_reprojection_px": round(float(rec.compute_mean_reprojection_error()), 4), "relative_rotations": rel}
 
 
+def _reader_options(K: np.ndarray | None, fixed: bool, mask_dir: Path | None, H: int, W: int):
+    """COLMAP's image reader: the camera model and its parameters (COLMAP's pixel convention), the feature masks."""
+    pycolmap = import_pycolmap()
+    reader = pycolmap.ImageReaderOptions()
+    if fixed:
+        reader.camera_model = "PINHOLE"
+        k0 = K[0]
+        reader.camera_params = ",".join(f"{v:.10g}" for v in (k0[0, 0], k0[1, 1], k0[0, 2] + 0.5, k0[1, 2] + 0.5))
+    else:
+        reader.camera_model = "SIMPLE_PINHOLE"
+        if K is not None:  # a guess (--fov) to start the refinement from
+            f0 = float(np.mean(K[:, [0, 1], [0, 1]]))
+            reader.camera_params = f"{f0:.10g},{W / 2:.10g},{H / 2:.10g}"
+    if mask_dir is not None:
+        reader.mask_path = str(mask_dir)
+    return reader
+
+
+def _extract_features(
+    db_path: Path, img_dir: Path, mask_dir: Path | None, names: list[str], K: np.ndarray | None, fixed: bool,
+    cfg: SfMConfig, H: int, W: int,
+) -> np.ndarray:
+    """SIFT keypoints of every image into the database (a camera per view when the fixed K differ); [N] their counts."""
+    pycolmap = import_pycolmap()
+    per_view = fixed and not np.allclose(K, K[:1], atol=1e-6)
+    reader = _reader_options(K, fixed, mask_dir, H, W)
+    ext = pycolmap.FeatureExtractionOptions()
+    ext.num_threads = cfg.threads
+    ext.sift.max_num_features = cfg.max_features
+    mode = pycolmap.CameraMode.PER_IMAGE if per_view else pycolmap.CameraMode.SINGLE
+    pycolmap.extract_features(db_path, img_dir, image_names=names, camera_mode=mode, reader_options=reader,
+                              extraction_options=ext, device=pycolmap.Device.cpu)
+    db = pycolmap.Database.open(db_path)
+    try:
+        by_name = {im.name: im for im in db.read_all_images()}
+        feats = np.array([db.num_keypoints_for_image(by_name[n].image_id) if n in by_name else 0 for n in names])
+        if per_view:  # one camera per view, each with its own K
+            for n, k in zip(names, K):
+                cam = db.read_camera(by_name[n].camera_id)
+                cam.params = [k[0, 0], k[1, 1], k[0, 2] + 0.5, k[1, 2] + 0.5]
+                cam.has_prior_focal_length = True
+                db.update_camera(cam)
+    finally:
+        db.close()
+    return feats
+
+
+def _match_features(db_path: Path, N: int, cfg: SfMConfig) -> int:
+    """Match the N views' features (exhaustive or sequential) and verify them geometrically; the verified pairs."""
+    pycolmap = import_pycolmap()
+    match = pycolmap.FeatureMatchingOptions()
+    match.num_threads = cfg.threads
+    verify = pycolmap.TwoViewGeometryOptions()
+    verify.ransac.random_seed = cfg.seed
+    sequential = cfg.matching == "sequential" or (cfg.matching == "auto" and N > cfg.exhaustive_max_views)
+    if sequential:
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = cfg.sequential_overlap
+        pycolmap.match_sequential(db_path, matching_options=match, pairing_options=pairing,
+                                  verification_options=verify, device=pycolmap.Device.cpu)
+    else:
+        pycolmap.match_exhaustive(db_path, matching_options=match, verification_options=verify, device=pycolmap.Device.cpu)
+    db = pycolmap.Database.open(db_path)
+    try:
+        return int(db.num_verified_image_pairs())
+    finally:
+        db.close()
+
+
+def _map(db_path: Path, img_dir: Path, sparse: Path, fixed: bool, cfg: SfMConfig) -> dict:
+    """COLMAP's incremental (or GLOMAP's global) mapper, intrinsics fixed or the focal length refined; its models."""
+    pycolmap = import_pycolmap()
+    sparse.mkdir(exist_ok=True)
+    if cfg.mapper == "global":
+        gopts = pycolmap.GlobalPipelineOptions()
+        gopts.num_threads = cfg.threads
+        gopts.random_seed = cfg.seed
+        gopts.mapper.bundle_adjustment.refine_focal_length = not fixed
+        gopts.mapper.bundle_adjustment.refine_extra_params = False
+        return pycolmap.global_mapping(db_path, img_dir, sparse, gopts)
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.num_threads = cfg.threads
+    opts.random_seed = cfg.seed
+    opts.ba_refine_focal_length = not fixed
+    opts.ba_refine_extra_params = False
+    opts.ba_refine_principal_point = False
+    opts.mapper.abs_pose_refine_focal_length = not fixed
+    opts.mapper.abs_pose_refine_extra_params = False
+    opts.min_model_size = 3
+    return pycolmap.incremental_mapping(db_path, img_dir, sparse, opts)
+
+
+def _unregistered(names: list[str], feats: np.ndarray, fixed: bool, seconds: dict) -> SfMResult:
+    """The result before the mapper: no view registered (NaN cameras), the features counted."""
+    N = len(names)
+    intr = "fixed" if fixed else "refined (shared focal length, principal point at the centre)"
+    return SfMResult(names=list(names), model=np.full(N, -1), R=np.full((N, 3, 3), np.nan), t=np.full((N, 3), np.nan),
+                     K=np.full((N, 3, 3), np.nan), features=feats, intrinsics=intr, seconds=seconds)
+
+
+def _collect_models(recs: dict, names: list[str], out: SfMResult, fixed: bool, prior: float) -> SfMResult:
+    """``out`` with the models, largest first: which model registered each view, the largest's cameras."""
+    recs = sorted(recs.values(), key=lambda r: -r.num_reg_images())
+    model = np.full(len(names), -1)
+    for m, rec in enumerate(recs):
+        reg, R, t, Kr = reconstruction_cameras(rec, names)
+        reg &= model < 0
+        model[reg] = m
+        out.models.append(_model_summary(rec, reg, R))
+        if m == 0:
+            out.R, out.t, out.K = R, t, Kr
+            if not fixed and reg.any():
+                out.intrinsics = f"refined: focal length {float(np.nanmean(Kr[reg][:, 0, 0])):.2f} px (start {prior:.1f})"
+    out.model = model
+    if not recs:
+        out.note = "the mapper found no initial pair (too few matches or too little parallax)"
+    return out
+
+
 def run_sfm(
     seq: ImageSequence,
     K: np.ndarray | None,
@@ -247,44 +366,9 @@ def run_sfm(
         img_dir, mask_dir, names = _write_inputs(seq, scratch, cfg)
         db_path = work / "database.db"
         db_path.unlink(missing_ok=True)
-
-        reader = pycolmap.ImageReaderOptions()
-        per_view = fixed and not np.allclose(K, K[:1], atol=1e-6)
-        if fixed:
-            reader.camera_model = "PINHOLE"
-            k0 = K[0]
-            reader.camera_params = ",".join(f"{v:.10g}" for v in (k0[0, 0], k0[1, 1], k0[0, 2] + 0.5, k0[1, 2] + 0.5))
-        else:
-            reader.camera_model = "SIMPLE_PINHOLE"
-            if K is not None:  # a guess (--fov) to start the refinement from
-                f0 = float(np.mean(K[:, [0, 1], [0, 1]]))
-                reader.camera_params = f"{f0:.10g},{W / 2:.10g},{H / 2:.10g}"
-        if mask_dir is not None:
-            reader.mask_path = str(mask_dir)
-        ext = pycolmap.FeatureExtractionOptions()
-        ext.num_threads = cfg.threads
-        ext.sift.max_num_features = cfg.max_features
-        mode = pycolmap.CameraMode.PER_IMAGE if per_view else pycolmap.CameraMode.SINGLE
-        pycolmap.extract_features(db_path, img_dir, image_names=names, camera_mode=mode, reader_options=reader,
-                                  extraction_options=ext, device=pycolmap.Device.cpu)
-        db = pycolmap.Database.open(db_path)
-        try:
-            by_name = {im.name: im for im in db.read_all_images()}
-            feats = np.array([db.num_keypoints_for_image(by_name[n].image_id) if n in by_name else 0 for n in names])
-            if per_view:  # one camera per view, each with its own K
-                for n, k in zip(names, K):
-                    cam = db.read_camera(by_name[n].camera_id)
-                    cam.params = [k[0, 0], k[1, 1], k[0, 2] + 0.5, k[1, 2] + 0.5]
-                    cam.has_prior_focal_length = True
-                    db.update_camera(cam)
-        finally:
-            db.close()
+        feats = _extract_features(db_path, img_dir, mask_dir, names, K, fixed, cfg, H, W)
         seconds["extraction"] = round(time.perf_counter() - t0, 2)
-        intr = "fixed" if fixed else "refined (shared focal length, principal point at the centre)"
-        prior = float(np.mean(K[:, [0, 1], [0, 1]])) if K is not None else 1.2 * max(W, H)
-        empty = SfMResult(names=list(seq.names), model=np.full(N, -1), R=np.full((N, 3, 3), np.nan),
-                          t=np.full((N, 3), np.nan), K=np.full((N, 3, 3), np.nan), features=feats,
-                          intrinsics=intr, seconds=seconds)
+        empty = _unregistered(seq.names, feats, fixed, seconds)
         if np.median(feats) < cfg.min_features:
             empty.note = (f"featureless: median {int(np.median(feats))} SIFT keypoints per view "
                           f"(< {cfg.min_features}){' inside the masks' if mask_dir is not None else ''}")
@@ -292,70 +376,21 @@ def run_sfm(
             return empty
 
         t0 = time.perf_counter()
-        match = pycolmap.FeatureMatchingOptions()
-        match.num_threads = cfg.threads
-        verify = pycolmap.TwoViewGeometryOptions()
-        verify.ransac.random_seed = cfg.seed
-        sequential = cfg.matching == "sequential" or (cfg.matching == "auto" and N > cfg.exhaustive_max_views)
-        if sequential:
-            pairing = pycolmap.SequentialPairingOptions()
-            pairing.overlap = cfg.sequential_overlap
-            pycolmap.match_sequential(db_path, matching_options=match, pairing_options=pairing,
-                                      verification_options=verify, device=pycolmap.Device.cpu)
-        else:
-            pycolmap.match_exhaustive(db_path, matching_options=match, verification_options=verify, device=pycolmap.Device.cpu)
-        db = pycolmap.Database.open(db_path)
-        try:
-            pairs = int(db.num_verified_image_pairs())
-        finally:
-            db.close()
+        empty.verified_pairs = _match_features(db_path, N, cfg)
         seconds["matching"] = round(time.perf_counter() - t0, 2)
-        empty.verified_pairs = pairs
-        if pairs == 0:
+        if empty.verified_pairs == 0:
             empty.note = "no image pair passed geometric verification"
             log(f"sfm: {empty.note}")
             return empty
 
         t0 = time.perf_counter()
-        sparse = work / "sparse"
-        sparse.mkdir(exist_ok=True)
-        if cfg.mapper == "global":
-            gopts = pycolmap.GlobalPipelineOptions()
-            gopts.num_threads = cfg.threads
-            gopts.random_seed = cfg.seed
-            gopts.mapper.bundle_adjustment.refine_focal_length = not fixed
-            gopts.mapper.bundle_adjustment.refine_extra_params = False
-            recs = pycolmap.global_mapping(db_path, img_dir, sparse, gopts)
-        else:
-            opts = pycolmap.IncrementalPipelineOptions()
-            opts.num_threads = cfg.threads
-            opts.random_seed = cfg.seed
-            opts.ba_refine_focal_length = not fixed
-            opts.ba_refine_extra_params = False
-            opts.ba_refine_principal_point = False
-            opts.mapper.abs_pose_refine_focal_length = not fixed
-            opts.mapper.abs_pose_refine_extra_params = False
-            opts.min_model_size = 3
-            recs = pycolmap.incremental_mapping(db_path, img_dir, sparse, opts)
+        recs = _map(db_path, img_dir, work / "sparse", fixed, cfg)
         seconds["mapping"] = round(time.perf_counter() - t0, 2)
 
-    recs = sorted(recs.values(), key=lambda r: -r.num_reg_images())
-    model = np.full(N, -1)
-    out = empty
-    for m, rec in enumerate(recs):
-        reg, R, t, Kr = reconstruction_cameras(rec, names)
-        reg &= model < 0
-        model[reg] = m
-        out.models.append(_model_summary(rec, reg, R))
-        if m == 0:
-            out.R, out.t, out.K = R, t, Kr
-            if not fixed and reg.any():
-                out.intrinsics = f"refined: focal length {float(np.nanmean(Kr[reg][:, 0, 0])):.2f} px (start {prior:.1f})"
-    out.model = model
-    if not recs:
-        out.note = "the mapper found no initial pair (too few matches or too little parallax)"
-    log(f"sfm: {int((model == 0).sum())} of {N} views registered in the largest of {len(recs)} model(s)"
-        + (f", mean reprojection error {out.reprojection_px:.3f} px" if recs else f": {out.note}"))
+    prior = float(np.mean(K[:, [0, 1], [0, 1]])) if K is not None else 1.2 * max(W, H)
+    out = _collect_models(recs, names, empty, fixed, prior)
+    log(f"sfm: {int((out.model == 0).sum())} of {N} views registered in the largest of {len(out.models)} model(s)"
+        + (f", mean reprojection error {out.reprojection_px:.3f} px" if out.models else f": {out.note}"))
     return out
 
 

@@ -58,7 +58,185 @@ def _screen(v: Tensor, H: int, W: int) -> Tensor:
 
 
 def _cross(a: Tensor, b: Tensor) -> Tensor:
+    """2-D cross product of [..., 2] vectors -> [...]."""
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _corner_rows(tri: Tensor, faces: Tensor, view: Tensor, Vn: int) -> Tensor:
+    """[K * 3] rows of a [B * V, ...] per-vertex array holding the corners of ``faces`` [K] in ``view`` [K]."""
+    return (tri.index_select(0, faces) + (view * Vn)[:, None]).reshape(-1)
+
+
+def _exit_edge(s: Tensor, pxy: Tensor, dvec: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Where the ray p -> q leaves each face of screen corners ``s`` [K, 3, 2].
+
+    Args:
+        s: [K, 3, 2] corners in pixels; pxy: [K, 2] pixel centre p; dvec: [K, 2] the step p -> q.
+
+    Returns:
+        The edge functions at p [K, 3], their rate along the ray [K, 3], the face's doubled
+        signed area [K] and the edges [K, 3, 2] (edge i is opposite corner i).
+    """
+    sj, sk = s[:, [1, 2, 0]], s[:, [2, 0, 1]]
+    e = _cross(sj - pxy[:, None], sk - pxy[:, None])  # [K, 3] edge functions at p
+    de = _cross(dvec[:, None].expand_as(sj), sj - sk)  # their derivative along p -> q
+    return e, de, e.sum(-1), sk - sj
+
+
+def _edge_pairs(tid: Tensor, col: Tensor, background_only: bool) -> tuple[Tensor, Tensor, Tensor]:
+    """Neighbouring pixels to blend: flat indices a, b [K] into ``B * H * W`` and [K] bool horizontal.
+
+    Pairs whose faces differ (one of them background when ``background_only``) and whose
+    colours differ (where both colours are equal, blending changes nothing and has no gradient,
+    e.g. a coverage mask between two faces). Shifted views of the images ``tid`` [B, H, W] and
+    ``col`` [B, H, W, C], not gathers: one boolean selection per direction.
+    """
+    B, H, W = tid.shape
+    idx = torch.arange(B * H * W, device=col.device).reshape(B, H, W)
+    pa_list, pb_list, horiz_list = [], [], []
+    for horizontal in (True, False):
+        sa = (slice(None), slice(None), slice(None, -1)) if horizontal else (slice(None), slice(None, -1))
+        sb = (slice(None), slice(None), slice(1, None)) if horizontal else (slice(None), slice(1, None))
+        ta, tb = tid[sa], tid[sb]
+        diff = ta != tb
+        if background_only:
+            diff &= (ta < 0) | (tb < 0)
+        diff &= (col[sa] != col[sb]).any(-1)
+        a, b = idx[sa][diff], idx[sb][diff]
+        pa_list.append(a)
+        pb_list.append(b)
+        horiz_list.append(torch.full_like(a, int(horizontal), dtype=torch.bool))
+    return torch.cat(pa_list), torch.cat(pb_list), torch.cat(horiz_list)
+
+
+def _front_pixels(
+    T: Tensor, depth: Tensor | None, pa: Tensor, pb: Tensor, horiz: Tensor, H: int, W: int, dtype: torch.dtype
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Each pair [K] from its front pixel p (a face; the nearer one when ``depth`` [B * H * W] is given).
+
+    Returns:
+        p, q [K] flat pixel indices (front, other), the view [K], p's centre pxy [K, 2] in pixels
+        (x = column) and the unit step p -> q, dvec [K, 2].
+    """
+    ta, tb = T.index_select(0, pa), T.index_select(0, pb)
+    if depth is None:
+        front_a = tb < 0
+    else:
+        front_a = (tb < 0) | ((ta >= 0) & (depth.index_select(0, pa) < depth.index_select(0, pb)))
+    p = torch.where(front_a, pa, pb)
+    q = torch.where(front_a, pb, pa)
+    view = p // (H * W)
+    rem = p % (H * W)
+    prow, pcol = (rem // W).to(dtype), (rem % W).to(dtype)
+    sign = torch.where(front_a, 1.0, -1.0).to(dtype)  # q - p along the axis
+    zero = torch.zeros_like(sign)
+    dvec = torch.stack([torch.where(horiz, sign, zero), torch.where(horiz, zero, sign)], -1)  # [K, 2]
+    pxy = torch.stack([pcol, prow], -1)
+    return p, q, view, pxy, dvec
+
+
+def _screen_corners(
+    scr: Tensor, w_ok: Tensor, tri: Tensor, faces: Tensor, view: Tensor, Vn: int
+) -> tuple[Tensor, Tensor]:
+    """Screen corners [K, 3, 2] of ``faces`` [K] in ``view`` [K], and [K] whether all lie in front (w > 0)."""
+    i = _corner_rows(tri, faces, view, Vn)
+    return scr.index_select(0, i).reshape(-1, 3, 2), w_ok.index_select(0, i).reshape(-1, 3).all(-1)
+
+
+def _leave_face(s: Tensor, s_ok: Tensor, pxy: Tensor, dvec: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The exit of the ray p -> q from faces ``s`` [K, 3, 2]: its parameter t [K] (inf: none), the edge
+    k [K], whether the face is usable [K] (in front, not degenerate), and the edges [K, 3, 2]."""
+    e, de, area, ev = _exit_edge(s, pxy, dvec)
+    leaving = (de / area[:, None]) < 0
+    t_edge = torch.where(leaving, -e / de, torch.full_like(e, float("inf")))
+    t_min, k = t_edge.min(-1)
+    good = s_ok & (area.abs() > 1e-12)
+    return t_min, k, good, ev
+
+
+def _walk_to_silhouette(
+    pos: Tensor, tri: Tensor, neighbors: Tensor | None, fp: Tensor, view: Tensor, pxy: Tensor, dvec: Tensor,
+    horiz: Tensor, H: int, W: int,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The silhouette edge that each pair's ray p -> q crosses (no autograd).
+
+    Walks from the front face ``fp`` [K] along p -> q through faces of the same orientation
+    until a silhouette edge (boundary, or the neighbour faces the other way) is crossed; without
+    ``neighbors`` the front face's exit edge. Screen positions of all vertices once; each step
+    gathers only its faces' corners.
+
+    Returns:
+        ids [M] (the pairs, in their finishing order), their last face [M] and its crossed edge
+        [M], and ok [M]: the crossing lies between the two centres and the edge is steep for
+        horizontal pairs, flat for vertical ones (so every edge is counted once).
+    """
+    Vn = pos.shape[1]
+    pd = pos.detach()
+    scr = _screen(pd, H, W).reshape(-1, 2)  # [B * V, 2]
+    w_ok = (pd[..., 3] > 0).reshape(-1)  # [B * V]
+    nbr_flat = neighbors.reshape(-1) if neighbors is not None else None
+    s, s_ok = _screen_corners(scr, w_ok, tri, fp, view, Vn)
+    ref_sign = torch.sign(_cross(s[:, 1] - s[:, 0], s[:, 2] - s[:, 0]))
+    steps = _MAX_WALK if neighbors is not None else 1
+    act = torch.arange(len(fp), device=fp.device)  # pairs still walking
+    face, a_view, a_pxy, a_dvec, a_ref = fp, view, pxy, dvec, ref_sign
+    done_ids, done_face, done_k, done_t, done_ev = [], [], [], [], []
+    for step in range(steps):
+        t_min, k, good, ev = _leave_face(s, s_ok, a_pxy, a_dvec)
+        if neighbors is None or step == steps - 1:
+            stop = torch.ones_like(good)
+        else:
+            nb = nbr_flat.index_select(0, face * 3 + k)
+            sn, sn_ok = _screen_corners(scr, w_ok, tri, nb.clamp(min=0), a_view, Vn)
+            an = _cross(sn[:, 1] - sn[:, 0], sn[:, 2] - sn[:, 0])
+            stop = (nb < 0) | (torch.sign(an) != a_ref) | ~sn_ok | (t_min > 1) | ~good
+        si = stop.nonzero()[:, 0]
+        done_ids.append(act.index_select(0, si))
+        done_face.append(face.index_select(0, si))
+        done_k.append(k.index_select(0, si))
+        t_s = t_min.index_select(0, si)
+        done_t.append(torch.where(good.index_select(0, si), t_s, torch.full_like(t_s, float("inf"))))
+        done_ev.append(ev.index_select(0, si).gather(1, done_k[-1][:, None, None].expand(-1, 1, 2))[:, 0])
+        if len(si) == len(stop):
+            break
+        gi = (~stop).nonzero()[:, 0]
+        act, face = act.index_select(0, gi), nb.index_select(0, gi)
+        s, s_ok = sn.index_select(0, gi), sn_ok.index_select(0, gi)
+        a_view, a_pxy, a_dvec, a_ref = (t.index_select(0, gi) for t in (a_view, a_pxy, a_dvec, a_ref))
+    ids = torch.cat(done_ids)
+    fin_face, fin_k, fin_t, ev_fin = torch.cat(done_face), torch.cat(done_k), torch.cat(done_t), torch.cat(done_ev)
+    ok = torch.isfinite(fin_t) & (fin_t >= 0) & (fin_t <= 1)
+    steep = ev_fin[:, 1].abs() >= ev_fin[:, 0].abs()
+    ok &= torch.where(horiz.index_select(0, ids), steep, ~steep)
+    return ids, fin_face, fin_k, ok
+
+
+def _crossing(
+    pos: Tensor, tri: Tensor, faces: Tensor, ks: Tensor, view: Tensor, pxy: Tensor, dvec: Tensor, H: int, W: int
+) -> Tensor:
+    """[M] where the ray p -> q crosses edge ``ks`` [M] of ``faces`` [M] (0 at p, 1 at q), with
+    gradients to that edge's clip-space vertices in ``pos`` [B, V, 4]."""
+    i = _corner_rows(tri, faces, view, pos.shape[1])
+    corners = pos.reshape(-1, 4).index_select(0, i).reshape(-1, 3, 4)  # [M, 3, 4] clip vertices in their view
+    e, de, _, _ = _exit_edge(_screen(corners, H, W), pxy, dvec)
+    return -(e.gather(1, ks[:, None]) / de.gather(1, ks[:, None]))[:, 0]
+
+
+def _blend(color: Tensor, ps: Tensor, qs: Tensor, t_star: Tensor) -> Tensor:
+    """``color`` [B, H, W, C] with each pair's colours blended by how far past the midpoint the edge lies.
+
+    The edge inside q's pixel (``t_star`` [M] > 0.5): q gains coverage alpha of p's colour;
+    else p loses -alpha of its own to q's. ``ps``, ``qs``: [M] flat pixel indices.
+    """
+    B, H, W, C = color.shape
+    flat = color.reshape(-1, C)
+    cp, cq = flat.index_select(0, ps), flat.index_select(0, qs)
+    alpha = (t_star - 0.5).to(color.dtype)[:, None]
+    into_q = alpha > 0
+    target = torch.where(into_q[:, 0], qs, ps)
+    delta = torch.where(into_q, alpha * (cp - cq), (-alpha) * (cq - cp))
+    out = flat.index_add(0, target, delta)
+    return out.reshape(B, H, W, C)
 
 
 def antialias(
@@ -84,133 +262,22 @@ def antialias(
     if pos.dim() == 2:
         pos = pos[None]
     tri = tri.long()
-    B, H, W, C = color.shape
+    B, H, W = color.shape[:3]
     assert (B, H, W) == tuple(frags.tri_id.shape), (color.shape, frags.tri_id.shape)
-    tid = frags.tri_id
-    T = tid.reshape(-1)
+    T = frags.tri_id.reshape(-1)
     depth = frags.depth.detach().reshape(-1) if neighbors is not None else None
-    idx = torch.arange(B * H * W, device=color.device).reshape(B, H, W)
-    col = color.detach()
-
-    # Pairs of neighbouring pixels with different faces (one of them background when there
-    # is no adjacency) and different colours (where both colours are equal, blending changes
-    # nothing and has no gradient, e.g. a coverage mask between two faces). Shifted views of
-    # the images, not gathers: one boolean selection per direction.
-    pa_list, pb_list, horiz_list = [], [], []
-    for horizontal in (True, False):
-        sa = (slice(None), slice(None), slice(None, -1)) if horizontal else (slice(None), slice(None, -1))
-        sb = (slice(None), slice(None), slice(1, None)) if horizontal else (slice(None), slice(1, None))
-        ta, tb = tid[sa], tid[sb]
-        diff = ta != tb
-        if neighbors is None:
-            diff &= (ta < 0) | (tb < 0)
-        diff &= (col[sa] != col[sb]).any(-1)
-        a, b = idx[sa][diff], idx[sb][diff]
-        pa_list.append(a)
-        pb_list.append(b)
-        horiz_list.append(torch.full_like(a, int(horizontal), dtype=torch.bool))
-    pa, pb, horiz = torch.cat(pa_list), torch.cat(pb_list), torch.cat(horiz_list)
+    pa, pb, horiz = _edge_pairs(frags.tri_id, color.detach(), neighbors is None)
     if len(pa) == 0:
         return color
-
-    ta, tb = T.index_select(0, pa), T.index_select(0, pb)
-    if depth is None:
-        front_a = tb < 0
-    else:
-        front_a = (tb < 0) | ((ta >= 0) & (depth.index_select(0, pa) < depth.index_select(0, pb)))
-    p = torch.where(front_a, pa, pb)
-    q = torch.where(front_a, pb, pa)
-    fp = T.index_select(0, p)
-    view = p // (H * W)
-    rem = p % (H * W)
-    prow, pcol = (rem // W).to(pos.dtype), (rem % W).to(pos.dtype)
-    sign = torch.where(front_a, 1.0, -1.0).to(pos.dtype)  # q - p along the axis
-    zero = torch.zeros_like(sign)
-    dvec = torch.stack([torch.where(horiz, sign, zero), torch.where(horiz, zero, sign)], -1)  # [K, 2]
-    pxy = torch.stack([pcol, prow], -1)
-
-    Vn = pos.shape[1]
-    pos_flat = pos.reshape(-1, 4)
-
-    def corners(faces: Tensor, view: Tensor) -> Tensor:  # [K] faces -> [K, 3, 4] clip vertices in their view
-        i = (tri.index_select(0, faces) + (view * Vn)[:, None]).reshape(-1)
-        return pos_flat.index_select(0, i).reshape(-1, 3, 4)
-
-    def exit_edge(s: Tensor, pxy: Tensor, dvec: Tensor):
-        """Where the ray p -> q leaves each face of screen corners ``s`` [K, 3, 2]: edge
-        functions at p, their rate along the ray, the face's doubled signed area, the edges."""
-        sj, sk = s[:, [1, 2, 0]], s[:, [2, 0, 1]]
-        e = _cross(sj - pxy[:, None], sk - pxy[:, None])  # [K, 3] edge functions at p
-        de = _cross(dvec[:, None].expand_as(sj), sj - sk)  # their derivative along p -> q
-        return e, de, e.sum(-1), sk - sj
-
+    p, q, view, pxy, dvec = _front_pixels(T, depth, pa, pb, horiz, H, W, pos.dtype)
     with torch.no_grad():
-        # Walk from the front face along p -> q through faces of the same orientation until a
-        # silhouette edge (boundary, or the neighbour faces the other way) is crossed. Screen
-        # positions of all vertices once; each step gathers only its faces' corners.
-        pd = pos.detach()
-        scr = _screen(pd, H, W).reshape(-1, 2)  # [B * V, 2]
-        w_ok = (pd[..., 3] > 0).reshape(-1)  # [B * V]
-        nbr_flat = neighbors.reshape(-1) if neighbors is not None else None
-
-        def screen_corners(faces: Tensor, view: Tensor) -> tuple[Tensor, Tensor]:
-            i = (tri.index_select(0, faces) + (view * Vn)[:, None]).reshape(-1)
-            return scr.index_select(0, i).reshape(-1, 3, 2), w_ok.index_select(0, i).reshape(-1, 3).all(-1)
-
-        s, s_ok = screen_corners(fp, view)
-        ref_sign = torch.sign(_cross(s[:, 1] - s[:, 0], s[:, 2] - s[:, 0]))
-        steps = _MAX_WALK if neighbors is not None else 1
-        act = torch.arange(len(fp), device=fp.device)  # pairs still walking
-        face, a_view, a_pxy, a_dvec, a_ref = fp, view, pxy, dvec, ref_sign
-        done_ids, done_face, done_k, done_t, done_ev = [], [], [], [], []
-        for step in range(steps):
-            e, de, area, ev = exit_edge(s, a_pxy, a_dvec)
-            leaving = (de / area[:, None]) < 0
-            t_edge = torch.where(leaving, -e / de, torch.full_like(e, float("inf")))
-            t_min, k = t_edge.min(-1)
-            good = s_ok & (area.abs() > 1e-12)
-            if neighbors is None or step == steps - 1:
-                stop = torch.ones_like(good)
-            else:
-                nb = nbr_flat.index_select(0, face * 3 + k)
-                sn, sn_ok = screen_corners(nb.clamp(min=0), a_view)
-                an = _cross(sn[:, 1] - sn[:, 0], sn[:, 2] - sn[:, 0])
-                stop = (nb < 0) | (torch.sign(an) != a_ref) | ~sn_ok | (t_min > 1) | ~good
-            si = stop.nonzero()[:, 0]
-            done_ids.append(act.index_select(0, si))
-            done_face.append(face.index_select(0, si))
-            done_k.append(k.index_select(0, si))
-            t_s = t_min.index_select(0, si)
-            done_t.append(torch.where(good.index_select(0, si), t_s, torch.full_like(t_s, float("inf"))))
-            done_ev.append(ev.index_select(0, si).gather(1, done_k[-1][:, None, None].expand(-1, 1, 2))[:, 0])
-            if len(si) == len(stop):
-                break
-            gi = (~stop).nonzero()[:, 0]
-            act, face = act.index_select(0, gi), nb.index_select(0, gi)
-            s, s_ok = sn.index_select(0, gi), sn_ok.index_select(0, gi)
-            a_view, a_pxy, a_dvec, a_ref = (t.index_select(0, gi) for t in (a_view, a_pxy, a_dvec, a_ref))
-        ids = torch.cat(done_ids)
-        fin_face, fin_k, fin_t, ev_fin = torch.cat(done_face), torch.cat(done_k), torch.cat(done_t), torch.cat(done_ev)
-        ok = torch.isfinite(fin_t) & (fin_t >= 0) & (fin_t <= 1)
-        steep = ev_fin[:, 1].abs() >= ev_fin[:, 0].abs()
-        ok &= torch.where(horiz.index_select(0, ids), steep, ~steep)
-
+        ids, fin_face, fin_k, ok = _walk_to_silhouette(pos, tri, neighbors, T.index_select(0, p), view, pxy, dvec,
+                                                       horiz, H, W)
     keep = ok.nonzero()[:, 0]
     if len(keep) == 0:
         return color
     sel = ids.index_select(0, keep)  # the pairs, in their finishing order (the sums below do not care)
     # the crossing point, now with gradients to the crossing edge's vertices
-    view, pxy, dvec = view.index_select(0, sel), pxy.index_select(0, sel), dvec.index_select(0, sel)
-    fs, ks = fin_face.index_select(0, keep), fin_k.index_select(0, keep)
-    e, de, _, _ = exit_edge(_screen(corners(fs, view), H, W), pxy, dvec)
-    t_star = -(e.gather(1, ks[:, None]) / de.gather(1, ks[:, None]))[:, 0]
-    flat = color.reshape(-1, C)
-    ps, qs = p.index_select(0, sel), q.index_select(0, sel)
-    cp, cq = flat.index_select(0, ps), flat.index_select(0, qs)
-    alpha = (t_star - 0.5).to(color.dtype)[:, None]
-    into_q = alpha > 0
-    # edge inside q's pixel: q gains coverage alpha of p's colour; else p loses -alpha
-    target = torch.where(into_q[:, 0], qs, ps)
-    delta = torch.where(into_q, alpha * (cp - cq), (-alpha) * (cq - cp))
-    out = flat.index_add(0, target, delta)
-    return out.reshape(B, H, W, C)
+    t_star = _crossing(pos, tri, fin_face.index_select(0, keep), fin_k.index_select(0, keep), view.index_select(0, sel),
+                       pxy.index_select(0, sel), dvec.index_select(0, sel), H, W)
+    return _blend(color, p.index_select(0, sel), q.index_select(0, sel), t_star)

@@ -198,24 +198,22 @@ def _clip_near(fv: Tensor) -> tuple[Tensor, Tensor]:
     return torch.cat(out_v), torch.cat(out_i)
 
 
-def _visibility(pos: Tensor, tri: Tensor, H: int, W: int, cull_backfaces: bool) -> Tensor:
-    """[B, H, W] int64 id of the nearest face covering each pixel centre, -1 where none."""
-    B, _, _ = pos.shape
+def _face_corners(pos: Tensor, tri: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Every face in every view: corners [B * F, 3, 4] (clip space), face ids [B * F], view ids [B * F]."""
+    B, Vn, _ = pos.shape
     F = tri.shape[0]
     device = pos.device
-    keys = torch.full((B * H * W,), _KEY_EMPTY, dtype=torch.int64, device=device)
-    if F == 0:
-        return torch.full((B, H, W), -1, dtype=torch.int64, device=device)
-
-    # [B, F, 3, 4] corner positions; index_select, ~3x faster on CPU than pos[:, tri]
-    Vn = pos.shape[1]
+    # index_select, ~3x faster on CPU than pos[:, tri]
     corner = (tri.reshape(1, -1) + (torch.arange(B, device=device) * Vn)[:, None]).reshape(-1)
     fv = pos.reshape(-1, 4).index_select(0, corner).reshape(B, F, 3, 4)
     face_ids = torch.arange(F, device=device).expand(B, F)
     view_ids = torch.arange(B, device=device)[:, None].expand(B, F)
-    fv, face_ids, view_ids = fv.reshape(-1, 3, 4), face_ids.reshape(-1), view_ids.reshape(-1)
+    return fv.reshape(-1, 3, 4), face_ids.reshape(-1), view_ids.reshape(-1)
 
-    # Near-plane clipping only where needed (rare in object-centric scenes).
+
+def _in_front(fv: Tensor, face_ids: Tensor, view_ids: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The triangles [T, 3, 4] in front of the near plane, those crossing it clipped (rare in object-centric
+    scenes, so only where needed), with their face and view ids [T']."""
     d = fv[..., 2] + fv[..., 3]
     all_front = (d >= 0).all(-1) & (fv[..., 3] > 0).all(-1)
     any_front = (d >= 0).any(-1)
@@ -226,15 +224,24 @@ def _visibility(pos: Tensor, tri: Tensor, H: int, W: int, cull_backfaces: bool) 
         fv = torch.cat([fv[all_front], cv])
         face_ids = torch.cat([face_ids[all_front], face_ids[cross_idx]])
         view_ids = torch.cat([view_ids[all_front], view_ids[cross_idx]])
-    else:
-        fv, face_ids, view_ids = fv[all_front], face_ids[all_front], view_ids[all_front]
+        return fv, face_ids, view_ids
+    return fv[all_front], face_ids[all_front], view_ids[all_front]
 
-    # Screen space, in pixel units (pixel centres at integers).
+
+def _screen_triangles(
+    fv: Tensor, face_ids: Tensor, view_ids: Tensor, H: int, W: int, cull_backfaces: bool
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The triangles [T, 3, 4] that can cover a pixel centre, in screen space.
+
+    Returns:
+        tf [T', 10] (sx0..2, sy0..2 in pixels, pixel centres at integers; NDC depth sz0..2;
+        1 / signed area), the first row y0 [T'] and row count ny [T'] of each, and their face
+        and view ids [T'].
+    """
     w = fv[..., 3]
     sx = (fv[..., 0] / w + 1) * (0.5 * W) - 0.5
     sy = (fv[..., 1] / w + 1) * (0.5 * H) - 0.5
     sz = fv[..., 2] / w  # NDC depth in [-1, 1] for the visible range
-
     # Signed area: < 0 for front faces in this y-down frame (see module tests).
     area = (sx[:, 1] - sx[:, 0]) * (sy[:, 2] - sy[:, 0]) - (sx[:, 2] - sx[:, 0]) * (sy[:, 1] - sy[:, 0])
     keep = area.abs() > 1e-12
@@ -247,15 +254,26 @@ def _visibility(pos: Tensor, tri: Tensor, H: int, W: int, cull_backfaces: bool) 
     keep &= (y1 >= y0) & (x_hi >= 0) & (x_lo <= W - 1) & (sz.min(-1).values <= 1)
     idx = keep.nonzero()[:, 0]
     sx, sy, sz, area = sx[idx], sy[idx], sz[idx], area[idx]
-    face_ids, view_ids = face_ids[idx], view_ids[idx]
     y0 = y0[idx].long()
     ny = y1[idx].long() - y0 + 1
     tf = torch.cat([sx, sy, sz, (1.0 / area)[:, None]], -1)  # [T, 10]
+    return tf, y0, ny, face_ids[idx], view_ids[idx]
 
-    # Row spans: each triangle expands into the pixel rows it crosses, each row into the
-    # pixel centres between the row's intersections with the triangle's edges. Candidates
-    # are then about the covered pixels plus two per row, instead of the whole bounding box
-    # (>= 2x fewer for any triangle, 100x fewer for long thin ones).
+
+def _row_spans(
+    tf: Tensor, y0: Tensor, ny: Tensor, face_ids: Tensor, view_ids: Tensor, W: int
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Each triangle expanded into the pixel rows it crosses, each row into the pixel centres between
+    the row's intersections with the triangle's edges.
+
+    Candidates are then about the covered pixels plus two per row, instead of the whole bounding
+    box (>= 2x fewer for any triangle, 100x fewer for long thin ones).
+
+    Returns:
+        per row R: its triangle's tf [R, 10], (first column, row, face, view) [R, 4] and the
+        number of candidate pixels [R].
+    """
+    device = tf.device
     n_rows = int(ny.sum())
     rt = torch.repeat_interleave(torch.arange(len(ny), device=device), ny, output_size=n_rows)
     rstart = torch.cumsum(ny, 0) - ny
@@ -279,6 +297,20 @@ def _visibility(pos: Tensor, tri: Tensor, H: int, W: int, cull_backfaces: bool) 
     rx1 = torch.floor((xr + pad).clamp(min=-1, max=W - 1)).long()
     counts = (rx1 - rx0 + 1).clamp(min=0)
     ti = torch.stack([rx0, ry, face_ids.index_select(0, rt), view_ids.index_select(0, rt)], -1)  # [R, 4]
+    return rf, ti, counts
+
+
+def _visibility(pos: Tensor, tri: Tensor, H: int, W: int, cull_backfaces: bool) -> Tensor:
+    """[B, H, W] int64 id of the nearest face covering each pixel centre, -1 where none."""
+    B, _, _ = pos.shape
+    F = tri.shape[0]
+    device = pos.device
+    keys = torch.full((B * H * W,), _KEY_EMPTY, dtype=torch.int64, device=device)
+    if F == 0:
+        return torch.full((B, H, W), -1, dtype=torch.int64, device=device)
+    fv, face_ids, view_ids = _in_front(*_face_corners(pos, tri))
+    tf, y0, ny, face_ids, view_ids = _screen_triangles(fv, face_ids, view_ids, H, W, cull_backfaces)
+    rf, ti, counts = _row_spans(tf, y0, ny, face_ids, view_ids, W)
 
     # Process rows in chunks of bounded candidate count.
     csum = torch.cumsum(counts, 0)
