@@ -9,6 +9,7 @@ import json
 
 import imageio.v3 as iio
 import numpy as np
+import torch
 import pytest
 import trimesh
 
@@ -48,6 +49,13 @@ def test_reconstruct_writes_a_textured_mesh_that_trimesh_opens_with_its_colours(
     assert np.array_equal(tex_obj, tex)
     assert np.abs(colours_obj.astype(int) - colours.astype(int)).max() <= 1
     assert "map_Kd mesh.png" in (out / "mesh.mtl").read_text()
+    # the PNG holds the exported base colour (albedo plus the view term averaged over the views
+    # that saw each texel), which appearance.pt records beside the albedo; not the bare albedo
+    app = torch.load(out / "appearance.pt", weights_only=True)
+    assert app["base"] is not None and app["base"].shape == app["albedo"].shape
+    base8 = (app["base"].float().clamp(0, 1) * 255).round().numpy()
+    assert np.abs(base8 - tex.astype(np.float64)).max() <= 1  # float16 on disk, 8 bits in the PNG
+    assert np.abs(app["base"].float() - app["albedo"].float()).mean() > 1e-4
     log = (out / "log.txt").read_text()
     assert "texture:" in log and "charts" in log
 

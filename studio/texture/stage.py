@@ -141,5 +141,4 @@ class TextureStage:
         """The textured mesh and its appearance (the bake's until the fit has finished)."""
         if self.mesh is None:
             raise RuntimeError("the texture stage has not run yet")
-        app = self._fit.result() if self._fit is not None and self._fit.finished else self.appearance
-        return self.mesh, app
+        return self.mesh, self.appearance  # the fit's, with its exported base colour, once it finished
