@@ -130,13 +130,30 @@ def score_run(run: Path, white: bool, stride: int) -> dict:
         print(f"  {run.name} view {i}: ray cast {row['raycast']:.2f} dB, neural {row['neural']:.2f} dB"
               + (f"; on white {row['raycast_white']:.2f} / {row['neural_white']:.2f}" if white else ""), flush=True)
     metrics = json.loads((run / "metrics.json").read_text()) if (run / "metrics.json").exists() else {}
-    out = {"run": str(run), "views": len(per_view), "faces": int(len(mesh.faces)), "texture": f"{texture.shape[1]}x{texture.shape[0]}",
+    out = {"run": str(run), "data": str(info["data"]), "holdout": int(info.get("holdout", 0)), "pixel_offset": float(info.get("pixel_offset", 0.0)), "white": white, "views": len(per_view), "faces": int(len(mesh.faces)), "texture": f"{texture.shape[1]}x{texture.shape[0]}",
            "seconds": time.perf_counter() - t0, "textured": metrics.get("psnr_textured"), "per_view": per_view}
     for k in ("raycast", "neural", "raycast_white", "neural_white", "coverage"):
         vals = [r[k] for r in per_view if k in r]
         if vals:
             out[k] = statistics.mean(vals)
             out[k + "_median"] = statistics.median(vals)
+    return out
+
+
+def summary_of(rows: list[dict]) -> list[dict]:
+    """The README's rows: per run, the ray cast against the neural renders (on white for lego)."""
+    out = []
+    for r in rows:
+        name = Path(r["data"]).name
+        ray, neural = (r["raycast_white"], r["neural_white"]) if r.get("white") else (r["raycast"], r["neural"])
+        where = "whole frame on white" if r.get("white") else "in the mask"
+        data = str(r["data"]).replace(str(common.DATA.resolve()), "../shared/data")
+        offset = f" --pixel-offset {r['pixel_offset']:g}" if r.get("pixel_offset") else ""
+        cmd = (f"python -m studio reconstruct {data} --out RUN --holdout {r['holdout']}{offset}; "
+               f"python benchmarks/textured_raycast.py RUN" + (" --white RUN" if r.get("white") else ""))
+        out.append(common.case(f"textured mesh.glb by a plain ray caster (trimesh), {name}, held out, {where}",
+                               f"{ray:.2f} dB vs neural {neural:.2f} dB ({ray - neural:+.2f})",
+                               "within 1.5 dB of the neural renders", command=cmd))
     return out
 
 
@@ -153,7 +170,7 @@ def main() -> None:
     if not trimesh.ray.has_embree:
         print("note: embreex is not installed; trimesh's pure-Python ray caster is slow (pip install embreex)")
     white = {Path(p).resolve() for p in args.white}
-    rows, summary = [], []
+    rows = []
     for run in args.runs:
         if not (run / "mesh.glb").exists():
             print(f"skipped {run}: no mesh.glb")
@@ -161,16 +178,10 @@ def main() -> None:
         r = score_run(run, run.resolve() in white, args.stride)
         r["case"] = run.name
         rows.append(r)
-        key = "white" if run.resolve() in white else ""
-        ray, neural = (r["raycast_white"], r["neural_white"]) if key else (r["raycast"], r["neural"])
-        where = "whole frame on white" if key else "in the mask"
-        summary.append(common.case(f"textured GLB by a plain ray caster, {run.name} ({where})",
-                                   f"{ray:.2f} dB vs neural {neural:.2f} dB ({ray - neural:+.2f})", "within 1.5 dB of the neural renders",
-                                   command=f"python benchmarks/textured_raycast.py {run}" + (f" --white {run}" if key else "")))
     common.print_table(rows, ["case", "views", "faces", "texture", "raycast", "raycast_white", "neural", "neural_white", "textured", "coverage", "seconds"],
                        ["run", "views", "faces", "texture", "ray cast dB (mask)", "ray cast, frame on white", "neural dB (mask)",
                         "neural, frame on white", "our textured render (metrics.json)", "coverage of the mask", "s"], digits=2)
-    common.write_result("textured_raycast", rows, machine, summary=summary, args=args)
+    common.write_result("textured_raycast", rows, machine, summary=summary_of(rows), args=args)
 
 
 if __name__ == "__main__":
