@@ -1,5 +1,5 @@
 """The take-away file scored by an independent renderer: a run's ``mesh.glb`` ray cast by trimesh
-(Embree when ``embreex`` is installed), its base-colour texture sampled the way a glTF viewer
+(Embree when ``embreex`` is installed: ``pip install -e ".[bench]"``), its base-colour texture sampled the way a glTF viewer
 does (bilinear, texel centres at (i + 0.5) / W), unlit and with no shader, on the held-out
 views; beside the neural renders and the project's own textured render (``metrics.json``).
 
@@ -168,7 +168,7 @@ def main() -> None:
     machine = common.machine()
     print(common.machine_text(machine), flush=True)
     if not trimesh.ray.has_embree:
-        print("note: embreex is not installed; trimesh's pure-Python ray caster is slow (pip install embreex)")
+        print("note: embreex is not installed; trimesh's pure-Python ray caster is slow (pip install -e \".[bench]\")")
     white = {Path(p).resolve() for p in args.white}
     rows = []
     for run in args.runs:
