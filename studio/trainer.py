@@ -166,7 +166,7 @@ class Trainer:
                 light = getattr(s, "light_dirs", None)
                 dev = s.images.device  # the session's device: the stage runs where the training ran
                 self.texture = TextureStage(s.config.texture, torch.as_tensor(V, device=dev), torch.as_tensor(F, device=dev).long(),
-                                            s.images, s.masks, s.cameras_world, light, seed=s.config.seed)
+                                            s.images, s.masks, _training_cameras_world(s), light, seed=s.config.seed)
                 self._texture_key, self.textured = key, None
                 s.log(f"texturing the final mesh ({len(F):,} faces): atlas, bake, then {s.config.texture.steps} fit steps")
         stage = self.texture
@@ -249,3 +249,10 @@ class Trainer:
             if phase == "training":
                 self.write(checkpoint=True)  # resumable at once (a field's mesh would take seconds more)
             raise TrainingInterrupted(phase if phase in ("polish", "texture") else "training", s.iteration) from None
+
+
+def _training_cameras_world(session):
+    """The world-unit cameras the texture is baked with: the session's corrected ones where it
+    refines its cameras (``ReconstructionSession.training_cameras_world``), else as given."""
+    fn = getattr(session, "training_cameras_world", None)
+    return fn() if callable(fn) else session.cameras_world

@@ -52,6 +52,10 @@ class OptimConfig:
     "bf16" / "fp32" force one."""
     cull_backfaces: bool = True
     """Skip back faces when rasterizing (exact for the closed meshes NDS optimizes)."""
+    lr_cameras: float = 0.0
+    """Adam step size of per-view camera corrections optimized with the mesh (rotation in
+    radians, translation in normalized units; ``studio/nds/camera_refine.py``), for cameras a few
+    pixels off (structure from motion, DTU). 0: the cameras stay as given (NDS)."""
 
 
 @dataclass(frozen=True)

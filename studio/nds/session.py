@@ -25,6 +25,7 @@ from torch import Tensor
 
 from studio.cameras import Cameras
 from studio.nds.config import ReconConfig, config_from_dict
+from studio.nds.camera_refine import corrected, recentre_, to_world
 from studio.nds.state import MeshRunState
 from studio.overrides import config_to_dict, with_settings
 from studio.geometry import MeshTopology, face_cross, mean_edge_length, safe_remesh, vertex_normals
@@ -136,6 +137,7 @@ class ReconstructionSession(MessageLog):
         self._set_mesh(V0, F0)
         self.iteration = 0
         self._new_vertex_optimizer()
+        self._new_camera_corrections()
         self.history: dict[str, list[float]] = {k: [] for k in ("iteration",) + LOSS_TERMS}
         self.last_views: list[int] = []
         self.last_step_seconds = 0.0
@@ -233,6 +235,28 @@ class ReconstructionSession(MessageLog):
         self.offsets = torch.zeros_like(self.base_vertices, requires_grad=True)
         self.topology_version += 1
 
+    def _new_camera_corrections(self) -> None:
+        """Zero corrections [N, 6] of the training cameras, and their optimizer when refined."""
+        self.camera_delta = torch.zeros(self.n_views, 6, device=self.device, requires_grad=True)
+        lr = self.config.optim.lr_cameras
+        self.camera_optimizer = fused_adam([self.camera_delta], lr) if lr > 0 else None
+
+    def training_cameras(self, idx: Tensor | None = None) -> Cameras:
+        """The training cameras (normalized space) the loss sees: as given, or with their
+        corrections when ``optim.lr_cameras`` > 0 (differentiable in ``camera_delta``)."""
+        cams = self.cameras if idx is None else self.cameras[idx]
+        if self.camera_optimizer is None:
+            return cams
+        return corrected(cams, self.camera_delta if idx is None else self.camera_delta[idx])
+
+    def training_cameras_world(self) -> Cameras:
+        """The training cameras in world units, corrected (detached) when refined: what the
+        texture stage bakes and fits with."""
+        if self.camera_optimizer is None:
+            return self.cameras_world
+        with torch.no_grad():
+            return to_world(self.training_cameras(), self.norm)
+
     def _new_vertex_optimizer(self) -> None:
         self.vertex_optimizer = fused_adam([self.offsets], self.lr_vertices)
 
@@ -280,6 +304,7 @@ class ReconstructionSession(MessageLog):
             self.shader_optimizer = fused_adam(self.shader.parameters(), self.lr_shader)
             self._set_mesh(*self.initial_mesh)
             self._new_vertex_optimizer()
+            self._new_camera_corrections()
             self.iteration = 0
             self.remesh_count = 0
             for v in self.history.values():
@@ -321,7 +346,7 @@ class ReconstructionSession(MessageLog):
             V = self.base_vertices + self.offsets
         F = self.faces
         idx = torch.as_tensor(views, device=self.device)
-        cams = self.cameras[idx]
+        cams = self.training_cameras(idx)
         with prof("g-buffers"):
             with prof("rasterization"):
                 pos = cams.project_clip(V, self.near[idx], self.far[idx])
@@ -349,7 +374,7 @@ class ReconstructionSession(MessageLog):
                 out["mask"] = mask_loss(mask, gt_mask)
             if need_shading and len(cand):
                 with prof("shading"):
-                    view_dir = torch.nn.functional.normalize(self.centers[idx][sub.pix_batch] - p_px, dim=-1)
+                    view_dir = torch.nn.functional.normalize(cams.centers[sub.pix_batch] - p_px, dim=-1)
                     l_px = None if self.light_dirs is None else self.light_dirs[idx][sub.pix_batch]
                     rgb = shade(self.shader, p_px, n_px, view_dir, self.precision, light_dir=l_px)
                     gt_rgb = self.images[idx].reshape(-1, 3)[sub.pix]
@@ -390,10 +415,16 @@ class ReconstructionSession(MessageLog):
                 with prof("computing gradients"):
                     self.vertex_optimizer.zero_grad(set_to_none=True)
                     self.shader_optimizer.zero_grad(set_to_none=True)
+                    if self.camera_optimizer is not None:
+                        self.camera_optimizer.zero_grad(set_to_none=True)
                     if torch.isfinite(total):
                         total.backward()
                 with prof("descent step"):
                     ok = self._guarded_step(total)
+                    if ok and self.camera_optimizer is not None and self.camera_delta.grad is not None \
+                            and bool(self.camera_delta.grad.sum().isfinite()):
+                        self.camera_optimizer.step()
+                        recentre_(self.camera_delta)
             self.iteration += 1
             self.polish_progress, self._polish_state = 0, None  # a new mesh: polish again at the end
             losses = {k: float(v.detach()) for k, v in terms.items()}
@@ -454,8 +485,10 @@ class ReconstructionSession(MessageLog):
             if self._polish_state is None:
                 with self.profiler("g-buffer samples"):
                     g = torch.Generator().manual_seed(self.config.seed + 1)
+                    with torch.no_grad():
+                        cams = self.training_cameras()
                     samples = gbuffer_samples(
-                        self.vertices, self.faces, self.cameras, self.images, self.masks, self.near, self.far,
+                        self.vertices, self.faces, cams, self.images, self.masks, self.near, self.far,
                         self.light_dirs, self.config.optim.cull_backfaces, pc.max_samples, g,
                     )
                 if samples["position"].shape[0] == 0:
@@ -517,6 +550,8 @@ class ReconstructionSession(MessageLog):
                 "shader_optimizer": self.shader_optimizer.state_dict(),
                 "vertex_optimizer": self.vertex_optimizer.state_dict(),
                 "state": self.state.as_dict(),
+                "camera_delta": self.camera_delta.detach().cpu(),
+                "camera_optimizer": None if self.camera_optimizer is None else self.camera_optimizer.state_dict(),
                 "remesh_count": self.remesh_count,
                 "history": {k: list(v) for k, v in self.history.items()},
                 "polished_at": self.polished_at,
@@ -553,6 +588,12 @@ class ReconstructionSession(MessageLog):
             self.shader_optimizer.load_state_dict(s["shader_optimizer"])
             self._new_vertex_optimizer()
             self.vertex_optimizer.load_state_dict(s["vertex_optimizer"])
+            self._new_camera_corrections()  # a state saved before corrections existed: zero ones
+            if s.get("camera_delta") is not None and tuple(s["camera_delta"].shape) == (self.n_views, 6):
+                with torch.no_grad():
+                    self.camera_delta.copy_(s["camera_delta"].to(self.device))
+                if self.camera_optimizer is not None and s.get("camera_optimizer") is not None:
+                    self.camera_optimizer.load_state_dict(s["camera_optimizer"])
             self.iteration = int(s["iteration"])
             self.remesh_count = int(s["remesh_count"])
             self.history = {k: list(v) for k, v in s["history"].items()}
