@@ -16,10 +16,11 @@ import torch
 from torch import Tensor
 
 from studio.cameras import Cameras
+from studio.method import fused_adam
 from studio.normalization import Normalization
 from studio.poses.rotations import so3_exp
 
-__all__ = ["corrected", "recentre_", "to_world"]
+__all__ = ["CameraCorrections", "corrected", "recentre_", "to_world"]
 
 
 def corrected(cams: Cameras, delta: Tensor) -> Cameras:
@@ -45,3 +46,31 @@ def to_world(cams: Cameras, norm: Normalization) -> Cameras:
     c = norm.center.to(cams.t)
     t = norm.scale * cams.t - (cams.R @ c[:, None])[..., 0]
     return Cameras(cams.K, cams.R, t, cams.width, cams.height)
+
+
+class CameraCorrections:
+    """The session's side of the corrections (a mixin of ``ReconstructionSession``): it needs
+    ``cameras`` / ``cameras_world`` (N training views), ``n_views``, ``device``, ``norm`` and
+    ``config.optim.lr_cameras``, and keeps ``camera_delta`` [N, 6] and ``camera_optimizer``."""
+
+    def _new_camera_corrections(self) -> None:
+        """Zero corrections [N, 6] of the training cameras, and their optimizer when refined."""
+        self.camera_delta = torch.zeros(self.n_views, 6, device=self.device, requires_grad=True)
+        lr = self.config.optim.lr_cameras
+        self.camera_optimizer = fused_adam([self.camera_delta], lr) if lr > 0 else None
+
+    def training_cameras(self, idx: Tensor | None = None) -> Cameras:
+        """The training cameras (normalized space) the loss sees: as given, or with their
+        corrections when ``optim.lr_cameras`` > 0 (differentiable in ``camera_delta``)."""
+        cams = self.cameras if idx is None else self.cameras[idx]
+        if self.camera_optimizer is None:
+            return cams
+        return corrected(cams, self.camera_delta if idx is None else self.camera_delta[idx])
+
+    def training_cameras_world(self) -> Cameras:
+        """The training cameras in world units, corrected (detached) when refined: what the
+        texture stage bakes and fits with."""
+        if self.camera_optimizer is None:
+            return self.cameras_world
+        with torch.no_grad():
+            return to_world(self.training_cameras(), self.norm)

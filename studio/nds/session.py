@@ -25,7 +25,7 @@ from torch import Tensor
 
 from studio.cameras import Cameras
 from studio.nds.config import ReconConfig, config_from_dict
-from studio.nds.camera_refine import corrected, recentre_, to_world
+from studio.nds.camera_refine import CameraCorrections, recentre_
 from studio.nds.state import MeshRunState
 from studio.overrides import config_to_dict, with_settings
 from studio.geometry import MeshTopology, face_cross, mean_edge_length, safe_remesh, vertex_normals
@@ -67,7 +67,7 @@ class StepResult:
     remeshed: bool = False
 
 
-class ReconstructionSession(MessageLog):
+class ReconstructionSession(CameraCorrections, MessageLog):
     """One NDS optimization, advanced by :meth:`step`.
 
     Args:
@@ -234,28 +234,6 @@ class ReconstructionSession(MessageLog):
         self.neighbors = face_neighbors(self.faces)
         self.offsets = torch.zeros_like(self.base_vertices, requires_grad=True)
         self.topology_version += 1
-
-    def _new_camera_corrections(self) -> None:
-        """Zero corrections [N, 6] of the training cameras, and their optimizer when refined."""
-        self.camera_delta = torch.zeros(self.n_views, 6, device=self.device, requires_grad=True)
-        lr = self.config.optim.lr_cameras
-        self.camera_optimizer = fused_adam([self.camera_delta], lr) if lr > 0 else None
-
-    def training_cameras(self, idx: Tensor | None = None) -> Cameras:
-        """The training cameras (normalized space) the loss sees: as given, or with their
-        corrections when ``optim.lr_cameras`` > 0 (differentiable in ``camera_delta``)."""
-        cams = self.cameras if idx is None else self.cameras[idx]
-        if self.camera_optimizer is None:
-            return cams
-        return corrected(cams, self.camera_delta if idx is None else self.camera_delta[idx])
-
-    def training_cameras_world(self) -> Cameras:
-        """The training cameras in world units, corrected (detached) when refined: what the
-        texture stage bakes and fits with."""
-        if self.camera_optimizer is None:
-            return self.cameras_world
-        with torch.no_grad():
-            return to_world(self.training_cameras(), self.norm)
 
     def _new_vertex_optimizer(self) -> None:
         self.vertex_optimizer = fused_adam([self.offsets], self.lr_vertices)
