@@ -87,17 +87,13 @@ def raycast(mesh, texture: np.ndarray, K, R, t, H: int, W: int, stride: int) -> 
     return img, cov
 
 
-def _psnr(a: np.ndarray, b: np.ndarray, m: np.ndarray) -> float:
-    mse = float(((a - b) ** 2)[m].mean())
-    return 10 * np.log10(1.0 / max(mse, 1e-12))
-
-
 def score_run(run: Path, white: bool, stride: int) -> dict:
     """Per-view and summary scores of one run folder (see the module docstring)."""
     import torch
 
     from studio.data import load_dataset
     from studio.evaluation import run_and_snapshot
+    from studio.metrics import psnr
 
     cfg = json.loads((run / "config.json").read_text())
     info = cfg["run"]
@@ -119,13 +115,13 @@ def score_run(run: Path, white: bool, stride: int) -> dict:
         neural, ncov = pred["image"].astype(np.float64), pred["mask"].astype(np.float64)
         sub = np.zeros((H, W), bool)
         sub[::stride, ::stride] = True  # the pixels the ray cast covered
-        row = {"view": i, "raycast": _psnr(img, photo * m[..., None], m & sub), "neural": _psnr(neural, photo * m[..., None], m & sub),
+        row = {"view": i, "raycast": psnr(img, photo * m[..., None], m & sub), "neural": psnr(neural, photo * m[..., None], m & sub),
                "coverage": float((cov & m).sum() / max(1, (m & sub).sum()))}
         if white:
             truth_w = photo * m[..., None] + (1 - m[..., None])
             ray_w = img + (1 - cov[..., None])
             neural_w = neural + (1 - ncov[..., None])  # the render over black, composited by its own coverage
-            row.update(raycast_white=_psnr(ray_w, truth_w, sub), neural_white=_psnr(neural_w, truth_w, sub))
+            row.update(raycast_white=psnr(ray_w, truth_w, sub), neural_white=psnr(neural_w, truth_w, sub))
         per_view.append(row)
         print(f"  {run.name} view {i}: ray cast {row['raycast']:.2f} dB, neural {row['neural']:.2f} dB"
               + (f"; on white {row['raycast_white']:.2f} / {row['neural_white']:.2f}" if white else ""), flush=True)

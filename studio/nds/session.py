@@ -399,10 +399,6 @@ class ReconstructionSession(CameraCorrections, MessageLog):
                         total.backward()
                 with prof("descent step"):
                     ok = self._guarded_step(total)
-                    if ok and self.camera_optimizer is not None and self.camera_delta.grad is not None \
-                            and bool(self.camera_delta.grad.sum().isfinite()):
-                        self.camera_optimizer.step()
-                        recentre_(self.camera_delta)
             self.iteration += 1
             self.polish_progress, self._polish_state = 0, None  # a new mesh: polish again at the end
             losses = {k: float(v.detach()) for k, v in terms.items()}
@@ -422,13 +418,17 @@ class ReconstructionSession(CameraCorrections, MessageLog):
             # One reduction per tensor and a single sync: a sum is non-finite exactly when an
             # element is NaN/inf (or the sum overflows, which is no good gradient either).
             # 0.75 ms instead of 4 ms for per-tensor isfinite().all() on 2 cores.
-            grads = [p.grad for p in [self.offsets, *self.shader.parameters()] if p.grad is not None]
+            refined = [self.camera_delta] if self.camera_optimizer is not None else []
+            grads = [p.grad for p in [self.offsets, *self.shader.parameters(), *refined] if p.grad is not None]
             grads_ok = not grads or bool(torch.stack([g.sum() for g in grads]).isfinite().all())
         if grads_ok:
             if self._last_good is None or self.iteration % _GOOD_STATE_EVERY == 0:
                 self._last_good = (self.offsets.detach().clone(), copy.deepcopy(self.shader.state_dict()))
             self.vertex_optimizer.step()
             self.shader_optimizer.step()
+            if self.camera_optimizer is not None:
+                self.camera_optimizer.step()
+                recentre_(self.camera_delta)
             if bool(self.offsets.detach().sum().isfinite()):
                 return True
         # roll back to the last good state and lower the step sizes
