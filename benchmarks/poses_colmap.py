@@ -20,7 +20,12 @@ Intrinsics: ``calibrated`` gives the solver the calibration's K (extrinsics with
 principal point at the image centre).
 
 ``--recon CASE``: reconstruct (``ReconstructionSession`` with ``--recon-preset``, holdout 8) from
-the recovered cameras and from the calibrated ones, and report the held-out PSNR of both.
+the recovered cameras and from the calibrated ones, and report the held-out PSNR of both. Both
+runs see the same views: where SfM left views out, the calibrated run is made from the views it
+registered (an NDS-layout folder of links beside the recovered one, the calibration's cameras),
+so that every 8th view is the same photo in both. ``--align`` scores both a second time after
+the test-time pose optimization (``evaluate --align-poses``): each held-out camera fitted to its
+photo through the frozen model, as methods that recover cameras are scored.
 
 Goal (issue 34): <= 0.5 deg and <= 1 % against the calibration; held-out PSNR from the recovered
 cameras within 0.5 dB of the calibrated run.
@@ -112,14 +117,38 @@ def spread_pct(rep: dict, truth_cams, kept: list[int]) -> float:
     return float(100 * err.mean() / spread)
 
 
-def heldout_psnr(data: Path, args, pixel_offset: float, name: str) -> float:
+def heldout_psnr(data: Path, args, pixel_offset: float, name: str) -> dict:
     """Held-out PSNR of a reconstruction of ``data`` (``studio.recipe.fit_run``, what a batch task
-    and benchmarks/dtu.py run: preset ``args.recon_preset``, every 8th view held out)."""
+    and benchmarks/dtu.py run: preset ``args.recon_preset``, every 8th view held out), and with
+    ``--align`` the aligned PSNR and the alignment's corrections."""
     from studio.recipe import RunSpec, fit_run
 
     spec = RunSpec(name, str(Path(data).resolve()), str((args.out / "recon" / name).resolve()), args.recon_preset,
-                   args.recon_iterations, holdout=8, pixel_offset=pixel_offset, checkpoint_seconds=0.0)
-    return float(fit_run(spec)["psnr"])
+                   args.recon_iterations, holdout=8, pixel_offset=pixel_offset, checkpoint_seconds=0.0,
+                   align_poses=args.align)
+    m = fit_run(spec)
+    out = {"psnr": float(m["psnr"]), "seconds": float(m["seconds"])}
+    if args.align:
+        out |= {"psnr_aligned": float(m["psnr_aligned"]), "pose_alignment": m["pose_alignment"]}
+    return out
+
+
+def calibrated_views(recovered: Path, truth, out: Path) -> Path:
+    """An NDS-layout folder of the views that ``recovered`` (``studio poses``' output) holds, with
+    the calibration's cameras (K already in the pixel-centre convention) and box: links to the
+    recovered folder's RGBA views, so that both runs see the same photos in the same order."""
+    names = sorted(p.stem for p in (recovered / "views").glob("*.png"))
+    vdir = out / "views"
+    vdir.mkdir(parents=True, exist_ok=True)
+    for n in names:
+        i = truth.names.index(n)
+        link = vdir / f"{n}.png"
+        if not link.is_symlink():
+            link.symlink_to((recovered / "views" / f"{n}.png").resolve())
+        for key, arr in (("k", truth.cameras.K[i]), ("r", truth.cameras.R[i]), ("t", truth.cameras.t[i])):
+            np.savetxt(vdir / f"{n}_{key}.txt", arr.double().numpy())
+    np.savetxt(out / "bbox.txt", truth.bbox.double().numpy())
+    return out
 
 
 def main() -> None:
@@ -135,6 +164,7 @@ def main() -> None:
     ap.add_argument("--recon", nargs="*", default=[], choices=list(CASES), help="cases to reconstruct from recovered vs calibrated cameras")
     ap.add_argument("--recon-preset", default="fast")
     ap.add_argument("--recon-iterations", type=int, default=None)
+    ap.add_argument("--align", action="store_true", help="score the reconstructions again after test-time pose alignment")
     args = ap.parse_args()
     machine = common.machine()
     print(common.machine_text(machine), flush=True)
@@ -174,10 +204,17 @@ def main() -> None:
             print(f"{case} / {intr}: {row['summary']}", flush=True)
             if case in args.recon and intr == args.intrinsics[0]:
                 t0 = time.perf_counter()
-                row["psnr_calibrated"] = heldout_psnr(DATA / CASES[case][0], args, CASES[case][1], f"{case}-calibrated")
-                row["psnr_recovered"] = heldout_psnr(out, args, 0.0, f"{case}-{intr}")
-                print(f"{case}: held-out PSNR ({args.recon_preset}) calibrated {row['psnr_calibrated']:.2f} dB, "
-                      f"recovered {row['psnr_recovered']:.2f} dB ({time.perf_counter() - t0:.0f} s)", flush=True)
+                same = calibrated_views(out, truth, args.out / f"{case}-calibrated-views")
+                cal = heldout_psnr(same, args, 0.0, f"{case}-calibrated")
+                rec = heldout_psnr(out, args, 0.0, f"{case}-{intr}")
+                row["psnr_calibrated"], row["psnr_recovered"] = cal["psnr"], rec["psnr"]
+                row["recon_seconds"] = {"calibrated": cal["seconds"], "recovered": rec["seconds"]}
+                if args.align:
+                    row["psnr_calibrated_aligned"], row["psnr_recovered_aligned"] = cal["psnr_aligned"], rec["psnr_aligned"]
+                    row["pose_alignment"] = {"calibrated": cal["pose_alignment"], "recovered": rec["pose_alignment"]}
+                print(f"{case}: held-out PSNR ({args.recon_preset}) calibrated {cal['psnr']:.2f} dB, recovered {rec['psnr']:.2f} dB"
+                      + (f"; aligned: {cal['psnr_aligned']:.2f} / {rec['psnr_aligned']:.2f} dB" if args.align else "")
+                      + f" ({time.perf_counter() - t0:.0f} s)", flush=True)
 
     print()
     print(f"{'case':>6} {'intrinsics':>10} {'method':>11} {'registered':>10} {'rot mean':>8} {'rot max':>7} "
@@ -199,6 +236,10 @@ def main() -> None:
             d = r["psnr_recovered"] - r["psnr_calibrated"]
             print(f"{r['case']:>6}: calibrated {r['psnr_calibrated']:.2f} dB, recovered ({r['intrinsics']} K) {r['psnr_recovered']:.2f} dB, "
                   f"difference {d:+.2f} dB ({'within' if abs(d) <= 0.5 else 'outside'} 0.5 dB)")
+            if "psnr_recovered_aligned" in r:
+                da = r["psnr_recovered_aligned"] - r["psnr_calibrated_aligned"]
+                print(f"{'':>6}  held-out cameras aligned: calibrated {r['psnr_calibrated_aligned']:.2f} dB, recovered "
+                      f"{r['psnr_recovered_aligned']:.2f} dB, difference {da:+.2f} dB ({'within' if abs(da) <= 0.5 else 'outside'} 0.5 dB)")
     summary = [common.case(f"poses, {r['case']} ({r['intrinsics']} K)",
                            f"{r['rot_mean']:.2f} deg / {r['trans_spread_pct']:.2f} %, {r['registered']}/{r['views']} by {r['method']}, "
                            f"{r['seconds']:.0f} s", f"<= {GOAL_DEG} deg / {GOAL_PCT:g} %") for r in rows if r["method"] != "rejected"]

@@ -41,12 +41,29 @@ def check_plain(obj: Any, where: str = "extra") -> None:
     )
 
 
+def _read_umask() -> int:
+    """The process's umask (read by setting it and putting it back: once, at import, before
+    any thread of ours could create a file in between)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _read_umask()
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
+    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename.
+
+    The file gets the mode a plain ``open()`` would give it (0o666 less the umask), not
+    ``mkstemp``'s private 0o600: run folders are shared (a studio served to others, a batch on
+    a cluster) and read by other users' viewers."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        if hasattr(os, "fchmod"):  # POSIX
+            os.fchmod(fd, 0o666 & ~_UMASK)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

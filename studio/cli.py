@@ -227,11 +227,17 @@ class Evaluate:
     samples: int = 100_000
     """Surface samples per mesh for the distances."""
     device: str = "cpu"
+    align_poses: bool = False
+    """Score each view again after fitting its camera alone to its photo (frozen mesh and shader):
+    the test-time pose optimization for runs on recovered cameras (keys psnr_aligned, ...)."""
+    align_steps: int | None = None
+    """Adam steps of that alignment per view (default 120)."""
 
     def run(self) -> int:
         from studio.evaluation import evaluate_run
 
-        metrics = evaluate_run(self.run_dir, self.data, self.gt_mesh, self.samples, self.device)
+        metrics = evaluate_run(self.run_dir, self.data, self.gt_mesh, self.samples, self.device,
+                               self.align_poses, self.align_steps)
         print(format_metrics(metrics))
         return 0
 
@@ -264,10 +270,12 @@ class Render:
 
 
 def format_metrics(m: dict) -> str:
-    lines = [f"{'metric':<22} {'value':>12}"]
+    lines = [f"{'metric':<34} {'value':>12}"]
     for k, v in m.items():
         if isinstance(v, (int, float)):
-            lines.append(f"{k:<22} {v:>12.4f}")
+            lines.append(f"{k:<34} {v:>12.4f}")
+        elif isinstance(v, dict):  # a block (pose_alignment): its numbers, named by block.key
+            lines += [f"{k + '.' + kk:<34} {vv:>12.4f}" for kk, vv in v.items() if isinstance(vv, (int, float))]
     return "\n".join(lines)
 
 

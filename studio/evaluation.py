@@ -133,13 +133,19 @@ def textured_render(textured, camera: Cameras, light_dir: torch.Tensor | None = 
 
 
 def evaluate_run(
-    run_dir: Path, data: Path | None = None, gt_mesh: Path | None = None, samples: int = 100_000, device: str = "cpu"
+    run_dir: Path, data: Path | None = None, gt_mesh: Path | None = None, samples: int = 100_000, device: str = "cpu",
+    align_poses: bool = False, align_steps: int | None = None,
 ) -> dict:
     """Write ``metrics.json`` and ``heldout.png`` into the run folder and return the metrics.
 
     A run with a texture (``mesh.glb``) is scored twice, neurally and textured: the keys
     ``psnr``, ``ssim``, ... and ``psnr_textured``, ``ssim_textured``, ...; ``heldout.png``'s
-    rows are then true | neural | error | textured."""
+    rows are then true | neural | error | textured.
+
+    ``align_poses``: each view is scored a second time after its camera alone was fitted to its
+    photo through the frozen mesh and shader (:mod:`studio.nds.pose_align`, the test-time pose
+    optimization of methods that recover cameras): the keys ``psnr_aligned``, ... and
+    ``pose_alignment`` (the corrections' mean and largest angle and shift). A mesh run's only."""
     from studio.data import load_dataset
 
     run, snap = run_and_snapshot(run_dir, device)
@@ -149,10 +155,16 @@ def evaluate_run(
     ds = load_dataset(data, downscale=run.downscale, holdout=run.holdout, pixel_offset=run.pixel_offset)
     views = ds.heldout if ds.heldout is not None else ds
     textured = textured_of(run_dir, device)
-    per_view, per_tex, panels = [], [], []
+    if align_poses and not isinstance(snap, RenderSnapshot):
+        raise RunError(f"{run_dir}: --align-poses needs a mesh run (a mesh and its shader); this is a NeRF run")
+    per_view, per_tex, per_al, changes, panels = [], [], [], [], []
     for i, (pred, view_scores) in enumerate(scored_views(snap, views)):
         per_view.append(view_scores)
         img, m = views.images[i].numpy(), views.masks[i].numpy()
+        if align_poses:
+            al_scores, change = _aligned_scores(snap, views, i, align_steps)
+            per_al.append(al_scores)
+            changes.append(change)
         tex = None
         if textured is not None:  # the textured mesh, scored the same way
             tex = textured_render(textured, views.cameras[i], views.light_dir(i))
@@ -165,6 +177,9 @@ def evaluate_run(
     metrics: dict = mean_metrics(per_view)
     if per_tex:
         metrics.update({f"{k}_textured": v for k, v in mean_metrics(per_tex).items()})
+    if per_al:
+        metrics.update({f"{k}_aligned": v for k, v in mean_metrics(per_al).items()})
+        metrics["pose_alignment"] = _alignment_summary(changes, views.cameras)
     if not isinstance(snap, RenderSnapshot):  # a NeRF run: its mesh.ply's silhouettes as well
         metrics["mesh_iou"] = mesh_iou(run.vertices, run.faces, run.norm, views, device)
     metrics["views"] = len(views)
@@ -177,13 +192,37 @@ def evaluate_run(
         g = trimesh.load(gt, force="mesh", process=False)
         metrics.update(surface_metrics(run.vertices, run.faces, np.asarray(g.vertices), np.asarray(g.faces), samples))
     metrics["per_view"] = [{"name": views.names[i], **per_view[i],
-                            **({f"{k}_textured": v for k, v in per_tex[i].items()} if per_tex else {})}
+                            **({f"{k}_textured": v for k, v in per_tex[i].items()} if per_tex else {}),
+                            **({f"{k}_aligned": v for k, v in per_al[i].items()} if per_al else {}),
+                            **({"alignment": changes[i]} if changes else {})}
                            for i in range(len(views))]
     folder = RunFolder(run_dir)
     folder.write_metrics(metrics)
     if panels:
         folder.write_image(RunFolder.HELDOUT, np.concatenate(panels, 0))
     return {k: v for k, v in metrics.items() if k != "per_view"}
+
+
+def _aligned_scores(snap: RenderSnapshot, views, i: int, steps: int | None) -> tuple[dict, dict]:
+    """View ``i``'s scores after its camera was aligned to its photo, and the correction."""
+    from studio.nds.pose_align import AlignConfig, align_camera
+
+    cfg = AlignConfig() if steps is None else AlignConfig(steps=steps)
+    light = views.light_dir(i)
+    cam, change = align_camera(snap, views.cameras[i], views.images[i], views.masks[i], light, cfg)
+    pred = snap.render(cam, "shaded", light_dir=light)
+    return view_metrics(pred, views.images[i].numpy(), views.masks[i].numpy()), change
+
+
+def _alignment_summary(changes: list[dict], cameras: Cameras) -> dict:
+    """The test-time corrections: angle (degrees) and centre shift (% of the mean camera distance
+    to the origin of the dataset's frame, and world units), mean and largest."""
+    rot = np.array([c["rotation_deg"] for c in changes])
+    sh = np.array([c["translation"] for c in changes])
+    dist = float(cameras.centers.double().norm(dim=-1).mean())
+    return {"rotation_deg_mean": float(rot.mean()), "rotation_deg_max": float(rot.max()),
+            "translation_mean": float(sh.mean()), "translation_max": float(sh.max()),
+            "translation_pct_mean": float(100 * sh.mean() / dist) if dist > 0 else float("nan")}
 
 
 def orbit_cameras(cameras: Cameras, bbox: torch.Tensor, n: int) -> Cameras:

@@ -251,6 +251,9 @@ class RunSpec:
     resume: bool = False
     """Continue from ``out/session.pt`` when it is there (a batch rerun after a kill); the
     saved settings must equal this spec's."""
+    align_poses: bool = False
+    """Score the held-out views a second time with their cameras aligned to the photos
+    (``evaluate --align-poses``: the ``*_aligned`` metrics)."""
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -295,7 +298,7 @@ def fit_run(spec: RunSpec, log: Callable[[str], None] | None = None) -> dict:
     fit_seconds = time.perf_counter() - t0
     folder.write_log(logs)
     metrics = evaluate_run(folder.root, gt_mesh=Path(spec.gt_mesh) if spec.gt_mesh else None, samples=spec.samples,
-                           device=spec.device)
+                           device=spec.device, align_poses=spec.align_poses)
     metrics.update(seconds=time.perf_counter() - t0, fit_seconds=fit_seconds, iterations=int(session.iteration),
                    faces=int(session.faces.shape[0]))
     return metrics

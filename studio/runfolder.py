@@ -42,7 +42,6 @@ from typing import TYPE_CHECKING, Literal, Sequence
 
 import numpy as np
 import torch
-import trimesh
 
 from studio.checkpoint import atomic_write_bytes
 from studio.overrides import config_to_dict
@@ -92,6 +91,8 @@ def mesh_bytes(V: np.ndarray, F: np.ndarray, fmt: MeshFormat = "ply") -> bytes:
     assert F.ndim == 2 and F.shape[1] == 3, F.shape
     if fmt not in ("ply", "obj", "glb"):
         raise ValueError(f"unknown mesh format {fmt!r}; use ply, obj or glb")
+    import trimesh  # here, not at the top: 0.5-0.8 s of every CLI start that writes no mesh
+
     m = trimesh.Trimesh(vertices=np.asarray(V, dtype=np.float64), faces=np.asarray(F, np.int64), process=False)
     data = m.export(file_type=fmt)
     return data.encode() if isinstance(data, str) else bytes(data)
@@ -326,6 +327,8 @@ def load_run(root: Path, need_shader: bool = True) -> Run:
         raise RunError(f"{root}: not a run folder (no such directory)")
     if not mesh_path.exists():
         raise RunError(f"{mesh_path}: missing (is {root} a folder written by `studio reconstruct`?)")
+    import trimesh
+
     try:
         m = trimesh.load(mesh_path, force="mesh", process=False)
     except Exception as e:  # trimesh raises many types on corrupt files
