@@ -206,7 +206,7 @@ def main() -> None:
                 t0 = time.perf_counter()
                 same = calibrated_views(out, truth, args.out / f"{case}-calibrated-views")
                 cal = heldout_psnr(same, args, 0.0, f"{case}-calibrated")
-                rec = heldout_psnr(out, args, 0.0, f"{case}-{intr}")
+                rec = heldout_psnr(out, args, 0.0, f"{case}-recovered-{intr}")
                 row["psnr_calibrated"], row["psnr_recovered"] = cal["psnr"], rec["psnr"]
                 row["recon_seconds"] = {"calibrated": cal["seconds"], "recovered": rec["seconds"]}
                 if args.align:
@@ -231,7 +231,7 @@ def main() -> None:
     recon = [r for r in rows if "psnr_recovered" in r]
     if recon:
         print()
-        print(f"held-out PSNR, NDS preset {args.recon_preset}, holdout 8 (views of the recovered dataset differ where SfM left some out):")
+        print(f"held-out PSNR, NDS preset {args.recon_preset}, holdout 8, the same views and held-out photos in both:")
         for r in recon:
             d = r["psnr_recovered"] - r["psnr_calibrated"]
             print(f"{r['case']:>6}: calibrated {r['psnr_calibrated']:.2f} dB, recovered ({r['intrinsics']} K) {r['psnr_recovered']:.2f} dB, "
@@ -240,10 +240,25 @@ def main() -> None:
                 da = r["psnr_recovered_aligned"] - r["psnr_calibrated_aligned"]
                 print(f"{'':>6}  held-out cameras aligned: calibrated {r['psnr_calibrated_aligned']:.2f} dB, recovered "
                       f"{r['psnr_recovered_aligned']:.2f} dB, difference {da:+.2f} dB ({'within' if abs(da) <= 0.5 else 'outside'} 0.5 dB)")
-    summary = [common.case(f"poses, {r['case']} ({r['intrinsics']} K)",
-                           f"{r['rot_mean']:.2f} deg / {r['trans_spread_pct']:.2f} %, {r['registered']}/{r['views']} by {r['method']}, "
-                           f"{r['seconds']:.0f} s", f"<= {GOAL_DEG} deg / {GOAL_PCT:g} %") for r in rows if r["method"] != "rejected"]
-    common.write_result("poses_colmap", rows, machine, summary, args=args)
+    common.write_result("poses_colmap", rows, machine, summaries(rows), args=args)
+
+
+def summaries(rows: list[dict]) -> list[dict]:
+    """The README's rows: each case's pose error, and where it was reconstructed, the held-out
+    PSNR from the recovered cameras against the calibrated ones (aligned where measured)."""
+    out = [common.case(f"poses, {r['case']} ({r['intrinsics']} K)",
+                       f"{r['rot_mean']:.2f} deg / {r['trans_spread_pct']:.2f} %, {r['registered']}/{r['views']} by {r['method']}, "
+                       f"{r['seconds']:.0f} s", f"<= {GOAL_DEG} deg / {GOAL_PCT:g} %") for r in rows if r["method"] != "rejected"]
+    for r in rows:
+        if "psnr_recovered" not in r:
+            continue
+        res = f"{r['psnr_recovered']:.2f} vs calibrated {r['psnr_calibrated']:.2f} dB"
+        if "psnr_recovered_aligned" in r:
+            res += (f"; held-out cameras aligned {r['psnr_recovered_aligned']:.2f} vs "
+                    f"{r['psnr_calibrated_aligned']:.2f} dB")
+        out.append(common.case(f"held-out PSNR from COLMAP's cameras, {r['case']} (same views)", res,
+                               "within 0.5 dB of calibrated"))
+    return out
 
 
 if __name__ == "__main__":

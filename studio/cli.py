@@ -229,7 +229,8 @@ class Evaluate:
     device: str = "cpu"
     align_poses: bool = False
     """Score each view again after fitting its camera alone to its photo (frozen mesh and shader):
-    the test-time pose optimization for runs on recovered cameras (keys psnr_aligned, ...)."""
+    the test-time pose optimization for runs on recovered cameras (keys psnr_aligned, ...).
+    Always on for a run that refined its cameras (optim.lr_cameras > 0)."""
     align_steps: int | None = None
     """Adam steps of that alignment per view (default 120)."""
 

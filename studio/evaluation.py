@@ -132,6 +132,11 @@ def textured_render(textured, camera: Cameras, light_dir: torch.Tensor | None = 
     return {"image": img[0].cpu().numpy(), "mask": hard[0].cpu().numpy() > 0.5, "coverage": cov[0].cpu().numpy()}
 
 
+def cameras_refined(config: dict) -> bool:
+    """Whether a mesh run's ``config.json`` records camera corrections trained with the mesh."""
+    return float(((config.get("recon") or {}).get("optim") or {}).get("lr_cameras") or 0.0) > 0
+
+
 def evaluate_run(
     run_dir: Path, data: Path | None = None, gt_mesh: Path | None = None, samples: int = 100_000, device: str = "cpu",
     align_poses: bool = False, align_steps: int | None = None,
@@ -145,7 +150,8 @@ def evaluate_run(
     ``align_poses``: each view is scored a second time after its camera alone was fitted to its
     photo through the frozen mesh and shader (:mod:`studio.nds.pose_align`, the test-time pose
     optimization of methods that recover cameras): the keys ``psnr_aligned``, ... and
-    ``pose_alignment`` (the corrections' mean and largest angle and shift). A mesh run's only."""
+    ``pose_alignment`` (the corrections' mean and largest angle and shift). A mesh run's only;
+    always on for a run that refined its cameras (``optim.lr_cameras`` > 0)."""
     from studio.data import load_dataset
 
     run, snap = run_and_snapshot(run_dir, device)
@@ -155,6 +161,8 @@ def evaluate_run(
     ds = load_dataset(data, downscale=run.downscale, holdout=run.holdout, pixel_offset=run.pixel_offset)
     views = ds.heldout if ds.heldout is not None else ds
     textured = textured_of(run_dir, device)
+    # a run that refined its training cameras is scored aligned too: its held-out cameras did not move
+    align_poses = align_poses or (isinstance(snap, RenderSnapshot) and cameras_refined(run.config))
     if align_poses and not isinstance(snap, RenderSnapshot):
         raise RunError(f"{run_dir}: --align-poses needs a mesh run (a mesh and its shader); this is a NeRF run")
     per_view, per_tex, per_al, changes, panels = [], [], [], [], []

@@ -280,6 +280,10 @@ def fit_run(spec: RunSpec, log: Callable[[str], None] | None = None) -> dict:
 
     ds = load_dataset(spec.data, downscale=spec.downscale, holdout=spec.holdout, pixel_offset=spec.pixel_offset)
     cfg = config_for(spec.method, spec.preset, spec.iterations, spec.sets, spec.seed)
+    if spec.method == "mesh":  # what the data decides (as the session will), so a rerun compares like with like
+        from studio.nds.camera_refine import for_dataset
+
+        cfg, _ = for_dataset(cfg, ds)
     folder = RunFolder(spec.out)
     resuming = spec.resume and folder.has_state()
     if resuming:

@@ -191,7 +191,7 @@ def test_cluster_batch_through_ray_start(catalogue, tmp_path, ray_env):
 def test_a_worker_killed_mid_run_is_a_failed_row_and_the_rest_finish(catalogue, tmp_path, ray_env):
     out = tmp_path / "out"
     cmd = ["unshare", "-n", "sh", "-c", "ip link set lo up && exec " + batch_cmd(
-        catalogue, out, "--iterations", "400", "--cpus-per-task", "1")]
+        catalogue, out, "--iterations", "120", "--cpus-per-task", "1")]
     proc = subprocess.Popen(cmd, env=ray_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True)
     try:

@@ -97,3 +97,31 @@ def test_refinement_pulls_knocked_cameras_back(tmp_path, lr):
     while s0.iteration < 5:
         s0.step()
     assert s0.camera_optimizer is None and float(s0.camera_delta.detach().abs().sum()) == 0.0
+
+
+def test_cameras_recovered_by_studio_poses_are_refined_unless_said_otherwise(tmp_path):
+    from studio.evaluation import cameras_refined
+    from studio.nds.camera_refine import for_dataset
+    from studio.recipe import config_dict
+
+    root, _ = make_scene(tmp_path / "scene", n_views=4, size=32)
+    cfg = preset("default")
+    calibrated = load_dataset(root)
+    assert not calibrated.cameras_recovered
+    assert for_dataset(cfg, calibrated) == (cfg, [])  # a calibration stays as given (NDS)
+    (root / "pose_report.json").write_text("{}")  # what `studio poses` writes beside its views
+    ds = load_dataset(root)
+    assert ds.cameras_recovered
+    refined, notes = for_dataset(cfg, ds)
+    assert refined.optim.lr_cameras == cfg.optim.lr_cameras_recovered > 0
+    assert len(notes) == 1 and "pose_report.json" in notes[0] and "lr_cameras_recovered=0" in notes[0]
+    assert for_dataset(refined, ds) == (refined, [])  # idempotent: a saved run resumes as it was
+    off = with_settings(cfg, {"optim.lr_cameras_recovered": 0.0})
+    assert for_dataset(off, ds) == (off, [])
+    own = with_settings(cfg, {"optim.lr_cameras": 3e-4})
+    assert for_dataset(own, ds)[0].optim.lr_cameras == 3e-4  # an explicit step size wins
+    # evaluate aligns the held-out cameras of exactly those runs
+    assert cameras_refined({"recon": config_dict(refined)}) and not cameras_refined({"recon": config_dict(cfg)})
+    assert not cameras_refined({})  # a NeRF run's or an old run's config
+    s = ReconstructionSession.from_dataset(ds, with_settings(cfg, {"optim.iterations": 1}), log=lambda m: None)
+    assert s.camera_optimizer is not None and any("refined with the mesh" in m for m in s.messages)

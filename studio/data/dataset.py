@@ -96,6 +96,12 @@ class Dataset:
     def device(self) -> torch.device:
         return self.images.device
 
+    @property
+    def cameras_recovered(self) -> bool:
+        """Whether the cameras were recovered from the images by ``studio poses`` (its
+        ``pose_report.json`` beside the views), not taken from a calibration."""
+        return (self.root / "pose_report.json").is_file()
+
     def light_dir(self, i: int) -> Tensor | None:
         """[3] view ``i``'s light direction (world axes), or None when the capture records none."""
         return None if self.light_dirs is None else self.light_dirs[i]

@@ -18,9 +18,10 @@ from torch import Tensor
 from studio.cameras import Cameras
 from studio.method import fused_adam
 from studio.normalization import Normalization
+from studio.overrides import with_settings
 from studio.poses.rotations import so3_exp
 
-__all__ = ["CameraCorrections", "corrected", "recentre_", "to_world"]
+__all__ = ["CameraCorrections", "corrected", "for_dataset", "recentre_", "to_world"]
 
 
 def corrected(cams: Cameras, delta: Tensor) -> Cameras:
@@ -46,6 +47,18 @@ def to_world(cams: Cameras, norm: Normalization) -> Cameras:
     c = norm.center.to(cams.t)
     t = norm.scale * cams.t - (cams.R @ c[:, None])[..., 0]
     return Cameras(cams.K, cams.R, t, cams.width, cams.height)
+
+
+def for_dataset(config, ds) -> tuple[object, list[str]]:
+    """``config`` (a ``ReconConfig``) with the settings that the dataset decides, and what was decided: cameras that
+    ``studio poses`` recovered are refined with the mesh at ``optim.lr_cameras_recovered`` where
+    ``optim.lr_cameras`` is 0. Idempotent (a run saved with the result resumes with it)."""
+    o = config.optim
+    if not (ds.cameras_recovered and o.lr_cameras == 0 and o.lr_cameras_recovered > 0):
+        return config, []
+    note = (f"cameras recovered from the images ({ds.root / 'pose_report.json'}): refined with the mesh "
+            f"(optim.lr_cameras={o.lr_cameras_recovered:g}; --set optim.lr_cameras_recovered=0 keeps them as given)")
+    return with_settings(config, {"optim.lr_cameras": o.lr_cameras_recovered}), [note]
 
 
 class CameraCorrections:

@@ -55,10 +55,15 @@ class OptimConfig:
     lr_cameras: float = 0.0
     """Adam step size of per-view camera corrections optimized with the mesh (rotation in
     radians, translation in normalized units; ``studio/nds/camera_refine.py``), for cameras a few
-    pixels off (structure from motion, DTU). 0: the cameras stay as given (NDS). Measured on DTU
-    65 (every 8th view held out, the held-out cameras as given, not aligned): held-out PSNR 22.7
-    dB at 1e-4 against 25.1 without, and 18.1 at 3e-4 from COLMAP's cameras against 21.8: the
-    training cameras move away from the held-out ones, so it stays off by default."""
+    pixels off. 0: the cameras stay as given (NDS), unless they were recovered from the images
+    (``lr_cameras_recovered``). A refined run's held-out cameras no longer match its training
+    ones to the pixel, so ``evaluate`` scores it after test-time alignment too (``*_aligned``)."""
+    lr_cameras_recovered: float = 1e-4
+    """``lr_cameras`` for cameras recovered from the images (``studio poses`` wrote
+    ``pose_report.json`` beside the views) where ``lr_cameras`` is 0; 0 keeps them as given too.
+    Measured on DTU 65 from COLMAP's cameras (0.35 deg off; the same 47 views, every 8th held
+    out, held-out cameras aligned): 25.01 dB at 1e-4 against 22.26 without refinement and 25.43
+    from DTU's calibration (docs/performance.md, "Pose recovery")."""
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ from torch import Tensor
 
 from studio.cameras import Cameras
 from studio.nds.config import ReconConfig, config_from_dict
-from studio.nds.camera_refine import CameraCorrections, recentre_
+from studio.nds.camera_refine import CameraCorrections, for_dataset, recentre_
 from studio.nds.state import MeshRunState
 from studio.overrides import config_to_dict, with_settings
 from studio.geometry import MeshTopology, face_cross, mean_edge_length, safe_remesh, vertex_normals
@@ -153,7 +153,10 @@ class ReconstructionSession(CameraCorrections, MessageLog):
     @classmethod
     def from_dataset(cls, ds, config: ReconConfig | None = None, **kwargs) -> "ReconstructionSession":
         """A session on the training views of a :class:`~studio.data.Dataset` (its lights included)."""
+        config, notes = for_dataset(config if config is not None else ReconConfig(), ds)
         s = cls(ds.images, ds.masks, ds.cameras, ds.bbox, config, light_dirs=ds.light_dirs, **kwargs)
+        for note in notes:
+            s.log(note)
         if s.light_dirs is not None:
             s.log(f"lighting: each view's sun direction (from {ds.light_source}) is a shader input")
         return s
