@@ -127,7 +127,10 @@ def heldout_psnr(data: Path, args, pixel_offset: float, name: str) -> dict:
                    args.recon_iterations, holdout=8, pixel_offset=pixel_offset, checkpoint_seconds=0.0,
                    align_poses=args.align)
     m = fit_run(spec)
-    out = {"psnr": float(m["psnr"]), "seconds": float(m["seconds"])}
+    from studio.evaluation import cameras_refined
+
+    config = json.loads((Path(spec.out) / "config.json").read_text())
+    out = {"psnr": float(m["psnr"]), "seconds": float(m["seconds"]), "cameras_refined": cameras_refined(config)}
     if args.align:
         out |= {"psnr_aligned": float(m["psnr_aligned"]), "pose_alignment": m["pose_alignment"]}
     return out
@@ -209,6 +212,7 @@ def main() -> None:
                 rec = heldout_psnr(out, args, 0.0, f"{case}-recovered-{intr}")
                 row["psnr_calibrated"], row["psnr_recovered"] = cal["psnr"], rec["psnr"]
                 row["recon_seconds"] = {"calibrated": cal["seconds"], "recovered": rec["seconds"]}
+                row["cameras_refined"] = {"calibrated": cal["cameras_refined"], "recovered": rec["cameras_refined"]}
                 if args.align:
                     row["psnr_calibrated_aligned"], row["psnr_recovered_aligned"] = cal["psnr_aligned"], rec["psnr_aligned"]
                     row["pose_alignment"] = {"calibrated": cal["pose_alignment"], "recovered": rec["pose_alignment"]}
@@ -234,6 +238,8 @@ def main() -> None:
         print(f"held-out PSNR, NDS preset {args.recon_preset}, holdout 8, the same views and held-out photos in both:")
         for r in recon:
             d = r["psnr_recovered"] - r["psnr_calibrated"]
+            refined = [k for k, v in r.get("cameras_refined", {}).items() if v]
+            print(f"{r['case']:>6}: cameras refined with the mesh: {', '.join(refined) or 'neither'}")
             print(f"{r['case']:>6}: calibrated {r['psnr_calibrated']:.2f} dB, recovered ({r['intrinsics']} K) {r['psnr_recovered']:.2f} dB, "
                   f"difference {d:+.2f} dB ({'within' if abs(d) <= 0.5 else 'outside'} 0.5 dB)")
             if "psnr_recovered_aligned" in r:
@@ -252,7 +258,8 @@ def summaries(rows: list[dict]) -> list[dict]:
     for r in rows:
         if "psnr_recovered" not in r:
             continue
-        res = f"{r['psnr_recovered']:.2f} vs calibrated {r['psnr_calibrated']:.2f} dB"
+        refined = " (refined with the mesh)" if r.get("cameras_refined", {}).get("recovered") else ""
+        res = f"{r['psnr_recovered']:.2f}{refined} vs calibrated {r['psnr_calibrated']:.2f} dB"
         if "psnr_recovered_aligned" in r:
             res += (f"; held-out cameras aligned {r['psnr_recovered_aligned']:.2f} vs "
                     f"{r['psnr_calibrated_aligned']:.2f} dB")

@@ -283,7 +283,9 @@ def fit_run(spec: RunSpec, log: Callable[[str], None] | None = None) -> dict:
     if spec.method == "mesh":  # what the data decides (as the session will), so a rerun compares like with like
         from studio.nds.camera_refine import for_dataset
 
-        cfg, _ = for_dataset(cfg, ds)
+        cfg, decided = for_dataset(cfg, ds)
+        for msg in decided:
+            note(msg)
     folder = RunFolder(spec.out)
     resuming = spec.resume and folder.has_state()
     if resuming:

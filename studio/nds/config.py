@@ -62,8 +62,9 @@ class OptimConfig:
     """``lr_cameras`` for cameras recovered from the images (``studio poses`` wrote
     ``pose_report.json`` beside the views) where ``lr_cameras`` is 0; 0 keeps them as given too.
     Measured on DTU 65 from COLMAP's cameras (0.35 deg off; the same 47 views, every 8th held
-    out, held-out cameras aligned): 25.01 dB at 1e-4 against 22.26 without refinement and 25.43
-    from DTU's calibration (docs/performance.md, "Pose recovery")."""
+    out, held-out cameras aligned): 25.01 and 22.54 dB in two runs at 1e-4 against 22.26 without
+    refinement and 25.43 from DTU's calibration; unaligned it costs 0.5-2.2 dB (docs/performance.md,
+    "Pose recovery")."""
 
 
 @dataclass(frozen=True)
