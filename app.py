@@ -13,6 +13,7 @@ training; ``RUN_A --compare RUN_B`` renders two runs of the same data side by si
 from __future__ import annotations
 
 import dataclasses
+import signal
 import sys
 import time
 from pathlib import Path
@@ -84,12 +85,24 @@ def open_front(args: AppArgs):
     return open_(args.host, args.port, args.token, args.no_token)
 
 
+def _stop_on_signals() -> None:
+    """Ctrl+C and ``kill`` (SIGINT, SIGTERM) both end the studio cleanly (threads stopped, the run
+    folder left as last checkpointed), also when a shell started it in the background, where
+    SIGINT arrives ignored and Python would otherwise never see it."""
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, stop)
+
+
 def serve(studio, front) -> int:
     from studio.ui.auth import configure_access_log
 
-    configure_access_log(studio.run_dir)
-    print(f"studio running at {front.url}  (Ctrl+C to stop)", flush=True)
-    try:
+    _stop_on_signals()
+    try:  # a signal from here on stops the studio: the URL is the first thing a waiting caller sees
+        configure_access_log(studio.run_dir)
+        print(f"studio running at {front.url}  (Ctrl+C to stop)", flush=True)
         while True:
             time.sleep(1.0)
     except KeyboardInterrupt:

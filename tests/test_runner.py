@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import signal
 import subprocess
 import sys
 import threading
@@ -166,6 +167,31 @@ def _inspect_in_app(run_dir: Path) -> str:
     finally:
         proc.terminate()
         proc.wait(timeout=30)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "kill"])
+def test_training_studio_stops_cleanly_on_ctrl_c_and_on_kill_also_as_a_background_job(tmp_path, sig):
+    """SIGINT and SIGTERM end a training studio through its own stop (threads joined, servers
+    closed, exit status 0) within seconds, also when it inherited SIGINT ignored."""
+    from scene_utils import make_scene
+
+    data, _ = make_scene(tmp_path / "scene", n_views=6, size=32)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    app = [sys.executable, "app.py", str(data), "--preset", "fast", "--holdout", "0", "--port", str(free_port()),
+           "--run-dir", str(tmp_path / "run"), "--set", "init.kind=sphere", "init.sphere_subdivisions=2"]
+    # SIGINT ignored, as a shell leaves it for a job it starts in the background (`app.py ... &`)
+    proc = subprocess.Popen(["sh", "-c", 'trap "" INT; exec "$@"', "sh", *app], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        _wait_for_line(proc, "studio running at", timeout=120)
+        proc.send_signal(sig)
+        rest, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, rest
+    assert "Traceback" not in rest, rest
 
 
 def test_app_inspects_run_folders_written_by_the_cli_and_by_the_studio(tmp_path):
