@@ -388,10 +388,6 @@ def test_cli_writes_a_loadable_nds_dataset(scene, recovered):
     lo, hi = ds.bbox.numpy()
     V = trimesh.load(out / "model.ply", process=False).vertices
     assert (V.min(0) >= lo).all() and (V.max(0) <= hi).all()
-    # a cube centred on the model's box (the initial hull's grid is as fine along every axis)
-    np.testing.assert_allclose(hi - lo, (hi - lo).max(), rtol=1e-6)
-    np.testing.assert_allclose((lo + hi) / 2, (V.min(0) + V.max(0)) / 2, atol=1e-5 * float((hi - lo).max()))
-    assert (hi - lo).max() == pytest.approx(1.1 * (V.max(0) - V.min(0)).max(), rel=1e-5)
     # the copied views are the input files
     np.testing.assert_array_equal(iio.imread(out / "views" / "000.png"), iio.imread(scene / "scene" / "views" / "000.png"))
     report = json.loads((out / "pose_report.json").read_text())

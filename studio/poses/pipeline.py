@@ -441,20 +441,6 @@ def trajectory_stats(R: np.ndarray) -> dict:
 
 
 # ====================================================================================== output
-def cube_around(V: np.ndarray, pad: float = 0.05) -> np.ndarray:
-    """[2, 3] the bounding cube of points ``V`` [P, 3]: centred on their box, its side their largest
-    extent plus ``pad`` of it on each side.
-
-    A cube, as the calibrated formats give (IDR's unit sphere, NeRF-synthetic's box): the initial
-    visual hull is carved on a grid over this box, and a box tight on each axis made the grid
-    finer across the object than along it. Measured on DTU 65 from COLMAP's cameras (every 8th
-    of 47 views held out, no camera refinement, test-time alignment): 21.52 dB held out with the
-    tight box, 25.28 with this cube, 25.43 from DTU's calibration (docs/performance.md)."""
-    lo, hi = V.min(0), V.max(0)
-    c, half = (lo + hi) / 2, float((hi - lo).max()) / 2 * (1 + 2 * pad)
-    return np.stack([c - half, c + half])
-
-
 def write_dataset(out: Path, seq: ImageSequence, result: PoseResult, R: np.ndarray | None = None, t: np.ndarray | None = None) -> None:
     """The NDS layout with the recovered cameras: views/<name>.png (+ _k, _r, _t), bbox.txt, model.ply.
 
@@ -481,5 +467,7 @@ def write_dataset(out: Path, seq: ImageSequence, result: PoseResult, R: np.ndarr
     if lights is not None:
         np.savetxt(Path(out) / "light_dirs.txt", lights)
     V = result.vertices
-    np.savetxt(Path(out) / "bbox.txt", cube_around(V))
+    lo, hi = V.min(0), V.max(0)
+    pad = 0.05 * float((hi - lo).max())  # as studio synth pads its bbox.txt
+    np.savetxt(Path(out) / "bbox.txt", np.stack([lo - pad, hi + pad]))
     trimesh.Trimesh(V, result.faces, process=False).export(Path(out) / "model.ply")
