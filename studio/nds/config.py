@@ -61,10 +61,10 @@ class OptimConfig:
     lr_cameras_recovered: float = 1e-4
     """``lr_cameras`` for cameras recovered from the images (``studio poses`` wrote
     ``pose_report.json`` beside the views) where ``lr_cameras`` is 0; 0 keeps them as given too.
-    Measured on DTU 65 from COLMAP's cameras (0.35 deg off; the same 47 views, every 8th held
-    out, held-out cameras aligned): 25.01 and 22.54 dB in two runs at 1e-4 against 22.26 without
-    refinement and 25.43 from DTU's calibration; unaligned it costs 0.5-2.2 dB (docs/performance.md,
-    "Pose recovery")."""
+    Measured from COLMAP's cameras (every 8th view held out, held-out cameras aligned), refined
+    against not, the same cameras and box: DTU 65 25.01 / 22.26, 22.54 / 21.52, 25.06 / 25.28 dB
+    (calibrated 25.43), DTU 24 19.65 / 19.14, 19.30 / 19.12 (calibrated 19.95); unaligned it costs 0.5-4 dB
+    (docs/performance.md, "Pose recovery")."""
 
 
 @dataclass(frozen=True)
