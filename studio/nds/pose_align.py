@@ -35,7 +35,7 @@ from studio.nds.camera_refine import to_world
 from studio.nds.shader import shade
 from studio.nds.snapshot import RenderSnapshot
 from studio.normalization import HEADLIGHT
-from studio.poses.rotations import so3_exp
+from studio.poses.rotations import geodesic_deg, so3_exp
 from studio.render import antialias, face_neighbors, rasterize
 
 __all__ = ["AlignConfig", "about_object", "align_camera", "camera_change"]
@@ -184,6 +184,5 @@ def align_camera(
 def camera_change(a: Cameras, b: Cameras) -> tuple[float, float]:
     """(angle in degrees between the two cameras' orientations, distance between their centres)
     of two single cameras."""
-    Ra, Rb = a.R[0].double().cpu(), b.R[0].double().cpu()
-    c = ((torch.trace(Rb @ Ra.T) - 1) / 2).clamp(-1, 1)
-    return math.degrees(math.acos(float(c))), float((a.centers[0].double().cpu() - b.centers[0].double().cpu()).norm())
+    angle = geodesic_deg(a.R[0].double().cpu().numpy(), b.R[0].double().cpu().numpy())
+    return float(angle), float((a.centers[0].double().cpu() - b.centers[0].double().cpu()).norm())
